@@ -1,0 +1,1 @@
+//! Frame sources for the daemon: simulated rig, dataset replay, MMAL, V4L2.

@@ -1,0 +1,1 @@
+//! Recorded datasets (simulator output or flight logs): `vectors.imv`, `meta.json`, CSV files.

@@ -1,0 +1,1 @@
+//! MAVLink: message building, parameter service, commands, transports.

@@ -1,0 +1,1 @@
+//! Camera model, undistortion, gyro derotation and the robust similarity fit.

@@ -1,0 +1,1 @@
+//! The parameter table, validation and persistence.

@@ -1,0 +1,1 @@
+//! The simulated rig: textured ground, trajectories, sensor models, CME emulator, ground truth.

@@ -1,0 +1,1 @@
+//! PID-1 duties, real-time thread set-up, watchdog.

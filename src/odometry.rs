@@ -1,6 +1,18 @@
 //! Odometry: similarity fit + range + gyro + frame interval → metric body
 //! velocity, yaw, scale change, quality and integrated position.
+//!
+//! [`Pipeline`] is created once and fed one [`MotionField`] per frame
+//! interval. Per frame it undistorts the correspondences, removes the
+//! roll/pitch rotation measured by the gyro, fits a similarity previous →
+//! current with RANSAC and turns it into metric motion with the range.
 
+use heapless::Vec;
+use nalgebra::{UnitQuaternion, Vector3};
+
+use crate::flow::{MotionField, MAX_VECTORS};
+use crate::motion::gyro::{self, Derotation, IntervalRotation};
+use crate::motion::{CameraModel, Fit, Ransac, RansacConfig};
+use crate::sensors::{GyroSample, RangeSample};
 use crate::time::Micros;
 
 /// The estimate for one frame interval, in the sensor frame (x right in the
@@ -35,4 +47,348 @@ pub struct Estimate {
     pub position: [f32; 2],
     /// Tilt-corrected distance to the ground used for scaling (m), if known.
     pub distance_m: Option<f32>,
+    /// What happened to the frame; anything but `Ok` comes with quality 0.
+    pub status: FrameStatus,
+}
+
+/// Outcome of one frame.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum FrameStatus {
+    /// Motion measured.
+    #[default]
+    Ok,
+    /// The field is empty: first or intra frame, or every vector rejected.
+    NoMotionInfo,
+    /// The current timestamp is not after the previous one, or the interval
+    /// exceeds [`PipelineConfig::max_interval_us`].
+    BadInterval,
+    /// Fewer usable vectors than [`PipelineConfig::min_vectors`].
+    TooFewVectors,
+    /// No consistent motion (too few inliers or too low an inlier ratio).
+    NoConsensus,
+    /// The image motion was measured (flow, yaw) but there is no valid
+    /// range, so there is no metric velocity.
+    NoRange,
+}
+
+/// Settings of the estimation pipeline.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PipelineConfig {
+    /// Camera intrinsics and distortion.
+    pub camera: CameraModel,
+    /// Robust fit settings (threshold in ideal pixels).
+    pub ransac: RansacConfig,
+    /// CME vectors with a larger SAD are dropped by the selection
+    /// ([`crate::flow::cme::select`]).
+    pub max_sad: u16,
+    /// Fewest vectors a frame needs.
+    pub min_vectors: usize,
+    /// Fewest inliers a fit needs.
+    pub min_inliers: usize,
+    /// Smallest inlier ratio a fit needs.
+    pub min_inlier_ratio: f32,
+    /// Inlier count at and above which quality is limited only by the ratio.
+    pub full_quality_inliers: usize,
+    /// A range reading older than this is not used ([`latest_range`]).
+    pub range_timeout_us: Micros,
+    /// Gyro rates are held at most this long beyond the last sample.
+    pub gyro_extrapolation_us: Micros,
+    /// Longest frame interval accepted.
+    pub max_interval_us: Micros,
+    /// Time constant (s) of the leak of the gyro tilt estimate to level.
+    pub tilt_leak_s: f32,
+    /// After a failed frame the position keeps moving with the last good
+    /// velocity for at most this long since that measurement.
+    pub hold_max_us: Micros,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        Self {
+            camera: CameraModel::default(),
+            ransac: RansacConfig::default(),
+            max_sad: 6000,
+            min_vectors: 20,
+            min_inliers: 12,
+            min_inlier_ratio: 0.25,
+            full_quality_inliers: 100,
+            range_timeout_us: 500_000,
+            gyro_extrapolation_us: 5_000,
+            max_interval_us: 500_000,
+            tilt_leak_s: 2.0,
+            hold_max_us: 100_000,
+        }
+    }
+}
+
+/// The latest valid range reading at `t_us`: taken at or before `t_us` and
+/// not older than `timeout_us`. `readings` must be sorted by time; invalid
+/// distances (not finite or not positive) are skipped.
+pub fn latest_range(readings: &[RangeSample], t_us: Micros, timeout_us: Micros) -> Option<f32> {
+    let upto = readings.partition_point(|r| r.t_us <= t_us);
+    readings[..upto]
+        .iter()
+        .rev()
+        .take_while(|r| t_us - r.t_us <= timeout_us)
+        .find(|r| r.distance_m.is_finite() && r.distance_m > 0.0)
+        .map(|r| r.distance_m)
+}
+
+/// Metric motion measured over one interval.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Motion {
+    velocity: [f32; 2],
+    yaw_rate: f32,
+    t_us: Micros,
+}
+
+/// The per-frame estimator. Create once; [`Pipeline::process`] allocates
+/// nothing.
+#[derive(Clone, Debug)]
+pub struct Pipeline {
+    config: PipelineConfig,
+    ransac: Ransac,
+    prev: Vec<[f32; 2], MAX_VECTORS>,
+    cur: Vec<[f32; 2], MAX_VECTORS>,
+    /// Tilt of the camera from level as a rotation vector in body x/y (rad).
+    tilt: [f32; 2],
+    yaw: f32,
+    position: [f32; 2],
+    last_motion: Option<Motion>,
+}
+
+impl Pipeline {
+    /// A pipeline at the origin, level, heading 0.
+    pub fn new(config: PipelineConfig) -> Self {
+        Self {
+            config,
+            ransac: Ransac::new(config.ransac),
+            prev: Vec::new(),
+            cur: Vec::new(),
+            tilt: [0.0; 2],
+            yaw: 0.0,
+            position: [0.0; 2],
+            last_motion: None,
+        }
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &PipelineConfig {
+        &self.config
+    }
+
+    /// Estimates the motion between the frames at `t_prev_us` and `t_us`.
+    ///
+    /// `field` holds the correspondences (raw pixels), `gyro` samples
+    /// around the interval (sorted; interpolated to its ends), `range_m` the
+    /// distance along the optical axis, if known (see [`latest_range`]).
+    pub fn process(
+        &mut self,
+        field: &MotionField,
+        t_prev_us: Micros,
+        t_us: Micros,
+        gyro: &[GyroSample],
+        range_m: Option<f32>,
+    ) -> Estimate {
+        let interval = t_us.checked_sub(t_prev_us).filter(|&dt| dt > 0);
+        let mut est = Estimate {
+            t_us,
+            dt_us: interval.map_or(0, |dt| dt.min(u64::from(u32::MAX)) as u32),
+            scale: 1.0,
+            ..Estimate::default()
+        };
+        let Some(dt_us) = interval.filter(|&dt| dt <= self.config.max_interval_us) else {
+            return self.fail(est, FrameStatus::BadInterval);
+        };
+        let dt = dt_us as f32 * 1e-6;
+        let rotation = gyro::integrate(gyro, t_prev_us, t_us, self.config.gyro_extrapolation_us);
+        est.gyro_rad = rotation.map(|r| r.angle);
+        self.update_tilt(rotation.as_ref(), dt);
+        let range = range_m.filter(|r| r.is_finite() && *r > 0.0);
+        est.distance_m = range.map(|r| r * self.tilt_rotation().transform_vector(&Vector3::z()).z);
+
+        let derotation = rotation
+            .as_ref()
+            .map_or(Derotation::identity(), Derotation::new);
+        let fit = match self.fit(field, &derotation) {
+            Ok(fit) => fit,
+            Err(status) => return self.fail(est, status),
+        };
+        let focal = self.config.camera.focal();
+        let phi = fit.model.angle();
+        est.scale = fit.model.scale();
+        est.inliers = fit.inliers.min(usize::from(u16::MAX)) as u16;
+        est.yaw_rate = -phi / dt;
+        est.flow_rad = flow_angles(&fit, &derotation, focal);
+        self.yaw = wrap_angle(self.yaw - phi);
+        est.yaw = self.yaw;
+
+        let Some(range) = range else {
+            self.hold_position(t_us, dt);
+            est.position = self.position;
+            est.status = FrameStatus::NoRange;
+            return est;
+        };
+        let t_norm = [fit.model.tx / focal, fit.model.ty / focal];
+        let d = self.ground_displacement(t_norm, range);
+        est.velocity = [d[0] / dt, d[1] / dt];
+        self.advance(d);
+        self.last_motion = Some(Motion {
+            velocity: est.velocity,
+            yaw_rate: est.yaw_rate,
+            t_us,
+        });
+        est.position = self.position;
+        est.quality = self.quality(&fit);
+        est
+    }
+
+    /// Undistorts and derotates the field into the scratch buffers and runs
+    /// the robust fit previous → current (ideal pixels about the principal
+    /// point).
+    fn fit(&mut self, field: &MotionField, derotation: &Derotation) -> Result<Fit, FrameStatus> {
+        if field.vectors.is_empty() {
+            return Err(FrameStatus::NoMotionInfo);
+        }
+        let camera = self.config.camera;
+        let focal = camera.focal();
+        let scaled = |p: [f32; 2]| [p[0] * focal, p[1] * focal];
+        self.prev.clear();
+        self.cur.clear();
+        for v in &field.vectors {
+            let prev = derotation.apply(camera.undistort(v.prev));
+            let cur = camera.undistort(v.cur);
+            if !(prev[0].is_finite() && prev[1].is_finite()) {
+                continue;
+            }
+            // Both buffers have the field's capacity.
+            let _ = self.prev.push(scaled(prev));
+            let _ = self.cur.push(scaled(cur));
+        }
+        if self.prev.len() < self.config.min_vectors.max(2) {
+            return Err(FrameStatus::TooFewVectors);
+        }
+        let fit = self
+            .ransac
+            .fit(&self.prev, &self.cur)
+            .ok_or(FrameStatus::NoConsensus)?;
+        if fit.inliers < self.config.min_inliers.max(2)
+            || fit.inlier_ratio() < self.config.min_inlier_ratio
+        {
+            return Err(FrameStatus::NoConsensus);
+        }
+        Ok(fit)
+    }
+
+    /// Quality 1–255 from the inlier ratio, reduced for few inliers.
+    fn quality(&self, fit: &Fit) -> u8 {
+        let full = self.config.full_quality_inliers.max(1) as f32;
+        let count_factor = (fit.inliers as f32 / full).min(1.0);
+        let q = 255.0 * fit.inlier_ratio() * count_factor;
+        (q.clamp(1.0, 255.0) + 0.5) as u8
+    }
+
+    /// Camera displacement over the interval in the current level heading
+    /// frame (m), from the fitted translation `t_norm` (normalized units)
+    /// and the range along the optical axis.
+    ///
+    /// The ground point seen at the image centre now was seen at `−t` (to
+    /// first order), so the camera moved by `J·(−t)` with `J` the Jacobian of
+    /// the image-to-ground mapping at the centre for the current tilt; for a
+    /// level camera `J = Z·I`, i.e. `ΔX = −(Δu/f)·Z`.
+    fn ground_displacement(&self, t_norm: [f32; 2], range: f32) -> [f32; 2] {
+        let r = self.tilt_rotation().to_rotation_matrix();
+        let m = r.matrix();
+        let c3z = m[(2, 2)];
+        let height = range * c3z;
+        let jac =
+            |i: usize, j: usize| height * (m[(i, j)] * c3z - m[(i, 2)] * m[(2, j)]) / (c3z * c3z);
+        [
+            -(jac(0, 0) * t_norm[0] + jac(0, 1) * t_norm[1]),
+            -(jac(1, 0) * t_norm[0] + jac(1, 1) * t_norm[1]),
+        ]
+    }
+
+    /// Moves the integrated position by `d` (current heading frame).
+    fn advance(&mut self, d: [f32; 2]) {
+        let (s, c) = (libm::sinf(self.yaw), libm::cosf(self.yaw));
+        self.position[0] += c * d[0] - s * d[1];
+        self.position[1] += s * d[0] + c * d[1];
+    }
+
+    /// Bridges a short gap with the last good velocity: an isolated lost
+    /// frame (intra frame, blur, a sonar dropout) is better carried over than
+    /// counted as standing still, which would shorten every path; a longer
+    /// outage stops the integration because the motion is unknown.
+    fn hold_position(&mut self, t_us: Micros, dt: f32) {
+        let Some(last) = self.last_motion else {
+            return;
+        };
+        if t_us.saturating_sub(last.t_us) > self.config.hold_max_us {
+            return;
+        }
+        self.advance([last.velocity[0] * dt, last.velocity[1] * dt]);
+    }
+
+    /// A failed frame: quality 0, motion values void, position only bridged
+    /// over a short gap (yaw with the last yaw rate).
+    fn fail(&mut self, mut est: Estimate, status: FrameStatus) -> Estimate {
+        let dt = est.dt_us as f32 * 1e-6;
+        if status != FrameStatus::BadInterval {
+            if let Some(last) = self.last_motion {
+                if est.t_us.saturating_sub(last.t_us) <= self.config.hold_max_us {
+                    self.yaw = wrap_angle(self.yaw + last.yaw_rate * dt);
+                }
+            }
+            self.hold_position(est.t_us, dt);
+        }
+        est.status = status;
+        est.quality = 0;
+        est.yaw = self.yaw;
+        est.position = self.position;
+        est
+    }
+
+    /// Propagates the tilt estimate with the interval rotation and leaks it
+    /// to level (there is no accelerometer to observe gravity).
+    fn update_tilt(&mut self, rotation: Option<&IntervalRotation>, dt: f32) {
+        let [mut x, mut y] = self.tilt;
+        if let Some(r) = rotation {
+            let (s, c) = (libm::sinf(r.angle[2]), libm::cosf(r.angle[2]));
+            // The tilt vector is fixed in the level frame: in body axes it
+            // turns opposite to the yaw.
+            (x, y) = (c * x + s * y, -s * x + c * y);
+            x += r.angle[0];
+            y += r.angle[1];
+        }
+        let leak = libm::expf(-dt / self.config.tilt_leak_s.max(1e-3));
+        self.tilt = [x * leak, y * leak];
+    }
+
+    /// Camera → level rotation for the current tilt estimate.
+    fn tilt_rotation(&self) -> UnitQuaternion<f32> {
+        UnitQuaternion::from_scaled_axis(Vector3::new(self.tilt[0], self.tilt[1], 0.0))
+    }
+}
+
+/// Uncompensated flow angles about x and y: the direction, in the previous
+/// frame, of the ray now seen at the image centre. Under a pure rotation
+/// +θ about x the centre ray was at `y = −tan θ`, giving `+θ`.
+fn flow_angles(fit: &Fit, derotation: &Derotation, focal: f32) -> [f32; 2] {
+    let Some(p) = fit.model.apply_inverse([0.0, 0.0]) else {
+        return [0.0; 2];
+    };
+    let prev = derotation.undo([p[0] / focal, p[1] / focal]);
+    [-libm::atanf(prev[1]), libm::atanf(prev[0])]
+}
+
+/// Wraps an angle to (−π, π].
+fn wrap_angle(a: f32) -> f32 {
+    use core::f32::consts::{PI, TAU};
+    let w = a - TAU * libm::floorf((a + PI) / TAU);
+    if w <= -PI {
+        w + TAU
+    } else {
+        w
+    }
 }

@@ -6,6 +6,8 @@
 //! Lucas-Kanade, the simulator) produces one, and the rest of the pipeline
 //! does not care which.
 
+pub mod cme;
+
 /// Largest number of vectors a field can hold (1280×720 in 16×16 blocks,
 /// including the CME padding column, is 81×45 = 3645).
 pub const MAX_VECTORS: usize = 4096;

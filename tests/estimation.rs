@@ -1,0 +1,425 @@
+//! End-to-end checks of the estimation pipeline against an independent
+//! geometric model: a camera above a flat ground plane, rays intersected
+//! with the plane, known velocity and rotation.
+
+use nalgebra::{UnitQuaternion, Vector3};
+use piflow::flow::cme::{self, CmeFrame};
+use piflow::flow::{FlowVector, MotionField};
+use piflow::motion::CameraModel;
+use piflow::odometry::{latest_range, FrameStatus, Pipeline, PipelineConfig};
+use piflow::sensors::{GyroSample, RangeSample};
+
+const DT_US: u64 = 33_333;
+
+/// Camera pose: position (world, z down, ground at z = 0) and orientation
+/// (camera → world).
+#[derive(Clone, Copy)]
+struct Pose {
+    position: Vector3<f32>,
+    orientation: UnitQuaternion<f32>,
+}
+
+/// Constant body-frame motion.
+#[derive(Clone, Copy)]
+struct Motion {
+    /// World velocity (m/s).
+    velocity: Vector3<f32>,
+    /// Body rates (rad/s).
+    rate: Vector3<f32>,
+}
+
+fn camera() -> CameraModel {
+    CameraModel {
+        distortion: [0.1, -0.2, 0.0005, -0.0008, 0.05],
+        ..CameraModel::default()
+    }
+}
+
+impl Pose {
+    fn level(height: f32, yaw: f32) -> Self {
+        Self {
+            position: Vector3::new(0.0, 0.0, -height),
+            orientation: UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, yaw)),
+        }
+    }
+
+    fn advance(&self, m: &Motion, dt: f32) -> Self {
+        Self {
+            position: self.position + m.velocity * dt,
+            orientation: self.orientation * UnitQuaternion::from_scaled_axis(m.rate * dt),
+        }
+    }
+
+    /// Ground point seen at normalized image point `n`.
+    fn ground(&self, n: [f32; 2]) -> Vector3<f32> {
+        let d = self
+            .orientation
+            .transform_vector(&Vector3::new(n[0], n[1], 1.0));
+        self.position + d * (-self.position.z / d.z)
+    }
+
+    /// Normalized image point of world point `g`.
+    fn image(&self, g: &Vector3<f32>) -> [f32; 2] {
+        let c = self
+            .orientation
+            .inverse_transform_vector(&(g - self.position));
+        [c.x / c.z, c.y / c.z]
+    }
+}
+
+/// The field a perfect flow source would give between `prev` and `cur`,
+/// on the 30×30 macroblock grid of a 480×480 frame.
+fn field(cam: &CameraModel, prev: &Pose, cur: &Pose) -> MotionField {
+    let mut f = MotionField::new(480, 480);
+    for row in 0..30 {
+        for col in 0..30 {
+            let px = cme::block_centre(col, row);
+            let g = cur.ground(cam.undistort(px));
+            let back = cam.project(prev.image(&g));
+            f.vectors
+                .push(FlowVector {
+                    cur: px,
+                    prev: back,
+                    cost: 100,
+                })
+                .unwrap();
+        }
+    }
+    f
+}
+
+/// Gyro at 800 Hz with a constant rate, covering `[0, t_end]`.
+fn gyro(rate: Vector3<f32>, t_end_us: u64) -> Vec<GyroSample> {
+    (0..=t_end_us / 1250 + 1)
+        .map(|i| GyroSample {
+            t_us: i * 1250,
+            rate: rate.into(),
+        })
+        .collect()
+}
+
+/// Runs `frames` intervals of constant motion; returns the estimates and
+/// the final true pose.
+fn run(
+    config: PipelineConfig,
+    start: Pose,
+    motion: Motion,
+    frames: usize,
+    corrupt: impl Fn(usize, &mut MotionField),
+) -> (Vec<piflow::odometry::Estimate>, Pose) {
+    let cam = config.camera;
+    let samples = gyro(motion.rate, DT_US * frames as u64 + DT_US);
+    let mut pipeline = Pipeline::new(config);
+    let mut pose = start;
+    let mut out = Vec::new();
+    for k in 0..frames {
+        let next = pose.advance(&motion, DT_US as f32 * 1e-6);
+        let mut f = field(&cam, &pose, &next);
+        corrupt(k, &mut f);
+        let t0 = k as u64 * DT_US;
+        // The sonar measures along the optical axis.
+        let axis = next.orientation.transform_vector(&Vector3::z());
+        let range = -next.position.z / axis.z;
+        out.push(pipeline.process(&f, t0, t0 + DT_US, &samples, Some(range)));
+        pose = next;
+    }
+    (out, pose)
+}
+
+fn config() -> PipelineConfig {
+    PipelineConfig {
+        camera: camera(),
+        ..PipelineConfig::default()
+    }
+}
+
+fn still(velocity: [f32; 3], rate: [f32; 3]) -> Motion {
+    Motion {
+        velocity: Vector3::from(velocity),
+        rate: Vector3::from(rate),
+    }
+}
+
+#[test]
+fn moving_along_plus_x_gives_plus_x_velocity() {
+    let (est, _) = run(
+        config(),
+        Pose::level(0.46, 0.0),
+        still([0.3, 0.0, 0.0], [0.0; 3]),
+        5,
+        |_, _| {},
+    );
+    for e in &est {
+        assert_eq!(e.status, FrameStatus::Ok);
+        assert!(e.quality > 200, "quality {}", e.quality);
+        assert!(
+            (e.velocity[0] - 0.3).abs() < 2e-3 && e.velocity[1].abs() < 2e-3,
+            "{:?}",
+            e.velocity
+        );
+        assert!(e.yaw_rate.abs() < 1e-3);
+        assert!((e.scale - 1.0).abs() < 1e-4);
+    }
+    let last = est.last().unwrap();
+    assert!((last.position[0] - 0.3 * 5.0 * DT_US as f32 * 1e-6).abs() < 1e-3);
+}
+
+#[test]
+fn moving_along_plus_y_gives_plus_y_velocity() {
+    let (est, _) = run(
+        config(),
+        Pose::level(1.5, 0.0),
+        still([0.0, -0.8, 0.0], [0.0; 3]),
+        3,
+        |_, _| {},
+    );
+    for e in &est {
+        assert!(
+            (e.velocity[1] + 0.8).abs() < 5e-3 && e.velocity[0].abs() < 5e-3,
+            "{:?}",
+            e.velocity
+        );
+        assert_eq!(e.distance_m, Some(1.5));
+    }
+}
+
+#[test]
+fn velocity_is_in_the_current_heading_frame() {
+    // Heading 90°: world +x is body −y.
+    let start = Pose::level(0.5, core::f32::consts::FRAC_PI_2);
+    let (est, _) = run(
+        config(),
+        start,
+        still([0.4, 0.0, 0.0], [0.0; 3]),
+        2,
+        |_, _| {},
+    );
+    let v = est[1].velocity;
+    assert!(v[0].abs() < 3e-3 && (v[1] + 0.4).abs() < 3e-3, "{v:?}");
+}
+
+#[test]
+fn yaw_rate_and_integrated_yaw_follow_rotation_about_the_optical_axis() {
+    let (est, pose) = run(
+        config(),
+        Pose::level(0.46, 0.0),
+        still([0.2, 0.1, 0.0], [0.0, 0.0, 0.6]),
+        30,
+        |_, _| {},
+    );
+    for e in &est {
+        assert!((e.yaw_rate - 0.6).abs() < 5e-3, "yaw rate {}", e.yaw_rate);
+    }
+    let yaw = est.last().unwrap().yaw;
+    assert!(
+        (yaw - 0.6 * 30.0 * DT_US as f32 * 1e-6).abs() < 5e-3,
+        "yaw {yaw}"
+    );
+    // Position integrated in the first frame's heading matches the truth.
+    let p = est.last().unwrap().position;
+    let err = (p[0] - pose.position.x).hypot(p[1] - pose.position.y);
+    assert!(err < 5e-3, "position {p:?} vs {:?}", pose.position);
+}
+
+#[test]
+fn roll_and_pitch_are_removed_and_reported_as_flow_angles() {
+    let motion = still([0.0; 3], [0.9, -0.6, 0.0]);
+    let (est, _) = run(config(), Pose::level(0.8, 0.0), motion, 6, |_, _| {});
+    for e in &est {
+        let g = e.gyro_rad.unwrap();
+        assert!(
+            e.velocity[0].abs() < 5e-3 && e.velocity[1].abs() < 5e-3,
+            "{:?}",
+            e.velocity
+        );
+        assert!(
+            (e.flow_rad[0] - g[0]).abs() < 1e-3,
+            "{:?} vs {g:?}",
+            e.flow_rad
+        );
+        assert!(
+            (e.flow_rad[1] - g[1]).abs() < 1e-3,
+            "{:?} vs {g:?}",
+            e.flow_rad
+        );
+        assert!(e.yaw_rate.abs() < 5e-3);
+    }
+}
+
+#[test]
+fn translation_with_wobble_is_measured_on_a_tilted_camera() {
+    let start = Pose {
+        position: Vector3::new(0.0, 0.0, -2.0),
+        orientation: UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, 0.0)),
+    };
+    let motion = still([1.2, 0.5, 0.0], [0.5, 0.3, 0.2]);
+    let (est, pose) = run(config(), start, motion, 10, |_, _| {});
+    // Truth: world velocity in the current level heading frame.
+    let (_, _, yaw) = pose.orientation.euler_angles();
+    let v = UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, yaw))
+        .inverse_transform_vector(&motion.velocity);
+    let e = est.last().unwrap();
+    let err = (e.velocity[0] - v.x).hypot(e.velocity[1] - v.y);
+    assert!(err < 0.02 * 1.3, "{:?} vs {v:?}", e.velocity);
+}
+
+#[test]
+fn outliers_do_not_move_the_estimate() {
+    let corrupt = |k: usize, f: &mut MotionField| {
+        for (i, v) in f.vectors.iter_mut().enumerate() {
+            if (i * 7 + k).is_multiple_of(5) {
+                v.prev[0] += 25.0 + (i % 13) as f32;
+                v.prev[1] -= 10.0 + (i % 7) as f32;
+            }
+        }
+    };
+    let (est, _) = run(
+        config(),
+        Pose::level(0.46, 0.0),
+        still([0.25, -0.15, 0.0], [0.0; 3]),
+        4,
+        corrupt,
+    );
+    for e in &est {
+        assert!((e.velocity[0] - 0.25).abs() < 2e-3 && (e.velocity[1] + 0.15).abs() < 2e-3);
+        assert!(
+            e.inliers >= 715 && e.inliers <= 725,
+            "inliers {}",
+            e.inliers
+        );
+        assert!(e.quality < 210 && e.quality > 190, "quality {}", e.quality);
+    }
+}
+
+#[test]
+fn hovering_is_valid_zero_motion() {
+    let (est, _) = run(
+        config(),
+        Pose::level(0.46, 0.0),
+        still([0.0; 3], [0.0; 3]),
+        3,
+        |_, _| {},
+    );
+    for e in &est {
+        assert_eq!(e.status, FrameStatus::Ok);
+        assert!(e.quality > 200);
+        assert!(e.velocity[0].abs() < 1e-4 && e.velocity[1].abs() < 1e-4);
+    }
+}
+
+#[test]
+fn failures_give_quality_zero_and_no_guess() {
+    let mut pipeline = Pipeline::new(config());
+    let samples = gyro(Vector3::zeros(), 200_000);
+    let empty = MotionField::new(480, 480);
+    let e = pipeline.process(&empty, 0, DT_US, &samples, Some(0.5));
+    assert_eq!((e.quality, e.status), (0, FrameStatus::NoMotionInfo));
+    assert_eq!(e.velocity, [0.0; 2]);
+    assert_eq!(e.position, [0.0; 2]);
+
+    let cam = camera();
+    let a = Pose::level(0.5, 0.0);
+    let b = a.advance(&still([0.3, 0.0, 0.0], [0.0; 3]), DT_US as f32 * 1e-6);
+    let good = field(&cam, &a, &b);
+    let e = pipeline.process(&good, DT_US, 2 * DT_US, &samples, None);
+    assert_eq!((e.quality, e.status), (0, FrameStatus::NoRange));
+    assert_eq!(e.velocity, [0.0; 2]);
+    assert_eq!(e.position, [0.0; 2]);
+    assert_eq!(e.distance_m, None);
+
+    let mut few = good.clone();
+    few.vectors.truncate(10);
+    let e = pipeline.process(&few, 2 * DT_US, 3 * DT_US, &samples, Some(0.5));
+    assert_eq!((e.quality, e.status), (0, FrameStatus::TooFewVectors));
+
+    let e = pipeline.process(&good, 3 * DT_US, 3 * DT_US, &samples, Some(0.5));
+    assert_eq!((e.quality, e.status), (0, FrameStatus::BadInterval));
+
+    let mut noise = good.clone();
+    for (i, v) in noise.vectors.iter_mut().enumerate() {
+        v.prev[0] += ((i * 37) % 61) as f32 - 30.0;
+        v.prev[1] += ((i * 53) % 47) as f32 - 23.0;
+    }
+    let e = pipeline.process(&noise, 4 * DT_US, 5 * DT_US, &samples, Some(0.5));
+    assert_eq!((e.quality, e.status), (0, FrameStatus::NoConsensus));
+}
+
+#[test]
+fn a_short_gap_is_bridged_with_the_last_velocity_and_a_long_one_is_not() {
+    let mut pipeline = Pipeline::new(config());
+    let samples = gyro(Vector3::zeros(), 2_000_000);
+    let cam = camera();
+    let a = Pose::level(0.5, 0.0);
+    let b = a.advance(&still([0.3, 0.0, 0.0], [0.0; 3]), DT_US as f32 * 1e-6);
+    let good = field(&cam, &a, &b);
+    let empty = MotionField::new(480, 480);
+    let first = pipeline.process(&good, 0, DT_US, &samples, Some(0.5));
+    let gap = pipeline.process(&empty, DT_US, 2 * DT_US, &samples, Some(0.5));
+    assert_eq!(gap.quality, 0);
+    assert!((gap.position[0] - 2.0 * first.position[0]).abs() < 1e-5);
+    // Far beyond the hold time the position stays.
+    let later = pipeline.process(&empty, 20 * DT_US, 21 * DT_US, &samples, Some(0.5));
+    let stays = pipeline.process(&empty, 21 * DT_US, 22 * DT_US, &samples, Some(0.5));
+    assert_eq!(later.position, stays.position);
+}
+
+#[test]
+fn cme_buffers_through_the_pipeline() {
+    // Quantize a perfect field like the encoder does (even pixels) and feed
+    // it through the CME parser and selection.
+    let cam = CameraModel::default();
+    let a = Pose::level(0.46, 0.0);
+    let motion = still([0.35, -0.2, 0.0], [0.0, 0.0, 0.3]);
+    let b = a.advance(&motion, DT_US as f32 * 1e-6);
+    let exact = field(&cam, &a, &b);
+    let (cols, rows) = cme::grid(480, 480);
+    let mut buf = vec![0u8; cme::frame_bytes(480, 480)];
+    for v in &exact.vectors {
+        let col = (v.cur[0] / 16.0) as usize;
+        let row = (v.cur[1] / 16.0) as usize;
+        let even = |d: f32| ((d / 2.0).round() * 2.0) as i8;
+        let at = (row * cols + col) * 4;
+        buf[at] = even(v.prev[0] - v.cur[0]) as u8;
+        buf[at + 1] = even(v.prev[1] - v.cur[1]) as u8;
+        buf[at + 2..at + 4].copy_from_slice(&300u16.to_le_bytes());
+    }
+    assert_eq!(rows, 30);
+    let frame = CmeFrame::parse(&buf, 480, 480).unwrap();
+    let mut f = MotionField::default();
+    cme::select(&frame, 1000, &mut f);
+    let mut pipeline = Pipeline::new(PipelineConfig::default());
+    let e = pipeline.process(&f, 0, DT_US, &gyro(motion.rate, 100_000), Some(0.46));
+    assert_eq!(e.status, FrameStatus::Ok);
+    // The scene moves ~10 px per frame; quantized vectors still average out
+    // to well within one pixel (0.026 m/s at 0.46 m and 30 fps).
+    assert!(
+        (e.velocity[0] - 0.35).abs() < 0.02 && (e.velocity[1] + 0.2).abs() < 0.02,
+        "{:?}",
+        e.velocity
+    );
+    assert!((e.yaw_rate - 0.3).abs() < 0.05, "{}", e.yaw_rate);
+}
+
+#[test]
+fn latest_range_respects_the_timeout() {
+    let readings = [
+        RangeSample {
+            t_us: 100_000,
+            distance_m: 0.5,
+        },
+        RangeSample {
+            t_us: 200_000,
+            distance_m: f32::NAN,
+        },
+        RangeSample {
+            t_us: 300_000,
+            distance_m: 0.7,
+        },
+    ];
+    assert_eq!(latest_range(&readings, 50_000, 500_000), None);
+    assert_eq!(latest_range(&readings, 250_000, 500_000), Some(0.5));
+    assert_eq!(latest_range(&readings, 300_000, 500_000), Some(0.7));
+    assert_eq!(latest_range(&readings, 900_000, 500_000), None);
+    assert_eq!(latest_range(&readings, 700_000, 500_000), Some(0.7));
+    assert_eq!(latest_range(&[], 700_000, 500_000), None);
+}

@@ -1,11 +1,33 @@
 //! `piflow`: the host tool (simulate, replay, evaluate, benchmark, parameters).
-use clap::Parser;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use piflow::tool;
 
 /// piflow host tool.
 #[derive(Parser)]
 #[command(version, about)]
-struct Cli {}
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
 
-fn main() {
-    let _cli = Cli::parse();
+#[derive(Subcommand)]
+enum Command {
+    /// Benchmark the per-frame estimation on synthetic fields.
+    Bench(tool::bench::BenchArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result: Result<(), Box<dyn std::error::Error>> = match cli.command {
+        Command::Bench(args) => tool::bench::run(&args).map_err(Into::into),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("piflow: {e}");
+            ExitCode::FAILURE
+        }
+    }
 }

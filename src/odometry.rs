@@ -6,10 +6,10 @@
 //! roll/pitch rotation measured by the gyro, fits a similarity previous →
 //! current with RANSAC and turns it into metric motion with the range.
 
-use heapless::Vec;
 use nalgebra::{UnitQuaternion, Vector3};
 
-use crate::flow::{MotionField, MAX_VECTORS};
+use crate::flow::MotionField;
+use crate::motion::camera::UndistortMap;
 use crate::motion::gyro::{self, Derotation, IntervalRotation};
 use crate::motion::{CameraModel, Fit, Ransac, RansacConfig};
 use crate::sensors::{GyroSample, RangeSample};
@@ -147,9 +147,8 @@ struct Motion {
 #[derive(Clone, Debug)]
 pub struct Pipeline {
     config: PipelineConfig,
+    undistort: UndistortMap,
     ransac: Ransac,
-    prev: Vec<[f32; 2], MAX_VECTORS>,
-    cur: Vec<[f32; 2], MAX_VECTORS>,
     /// Tilt of the camera from level as a rotation vector in body x/y (rad).
     tilt: [f32; 2],
     yaw: f32,
@@ -162,9 +161,8 @@ impl Pipeline {
     pub fn new(config: PipelineConfig) -> Self {
         Self {
             config,
+            undistort: UndistortMap::new(config.camera),
             ransac: Ransac::new(config.ransac),
-            prev: Vec::new(),
-            cur: Vec::new(),
             tilt: [0.0; 2],
             yaw: 0.0,
             position: [0.0; 2],
@@ -250,28 +248,24 @@ impl Pipeline {
         if field.vectors.is_empty() {
             return Err(FrameStatus::NoMotionInfo);
         }
-        let camera = self.config.camera;
-        let focal = camera.focal();
+        self.undistort.prepare(field.width, field.height);
+        let map = &self.undistort;
+        let focal = self.config.camera.focal();
         let scaled = |p: [f32; 2]| [p[0] * focal, p[1] * focal];
-        self.prev.clear();
-        self.cur.clear();
+        self.ransac.clear();
         for v in &field.vectors {
-            let prev = derotation.apply(camera.undistort(v.prev));
-            let cur = camera.undistort(v.cur);
+            let prev = derotation.apply(map.undistort(v.prev));
+            let cur = map.undistort(v.cur);
             if !(prev[0].is_finite() && prev[1].is_finite()) {
                 continue;
             }
-            // Both buffers have the field's capacity.
-            let _ = self.prev.push(scaled(prev));
-            let _ = self.cur.push(scaled(cur));
+            // The estimator holds as many pairs as a field.
+            self.ransac.push(scaled(prev), scaled(cur));
         }
-        if self.prev.len() < self.config.min_vectors.max(2) {
+        if self.ransac.len() < self.config.min_vectors.max(2) {
             return Err(FrameStatus::TooFewVectors);
         }
-        let fit = self
-            .ransac
-            .fit(&self.prev, &self.cur)
-            .ok_or(FrameStatus::NoConsensus)?;
+        let fit = self.ransac.fit_pushed().ok_or(FrameStatus::NoConsensus)?;
         if fit.inliers < self.config.min_inliers.max(2)
             || fit.inlier_ratio() < self.config.min_inlier_ratio
         {

@@ -116,6 +116,90 @@ impl CameraModel {
     }
 }
 
+/// Node spacing of the [`UndistortMap`] (px).
+pub const MAP_STEP: f32 = 8.0;
+/// Margin around the frame the map covers (px): matches of CME vectors may
+/// lie up to 64 px outside.
+pub const MAP_MARGIN: f32 = 64.0;
+/// Largest number of map nodes (1280×720 with margins at 8 px spacing).
+pub const MAP_CAPACITY: usize = 19_200;
+
+/// Precomputed undistortion on a regular pixel grid, interpolated
+/// bilinearly: a few multiplications per point instead of an iteration.
+/// With the lens distortion of small camera modules the interpolation error
+/// stays in the thousandths of a pixel. Points outside the grid fall back
+/// to [`CameraModel::undistort`].
+#[derive(Clone, Debug)]
+pub struct UndistortMap {
+    camera: CameraModel,
+    size: (u32, u32),
+    cols: usize,
+    rows: usize,
+    nodes: heapless::Vec<[f32; 2], MAP_CAPACITY>,
+}
+
+impl UndistortMap {
+    /// An empty map for `camera` (built on the first [`UndistortMap::prepare`]).
+    pub fn new(camera: CameraModel) -> Self {
+        Self {
+            camera,
+            size: (0, 0),
+            cols: 0,
+            rows: 0,
+            nodes: heapless::Vec::new(),
+        }
+    }
+
+    /// Builds the map for `width`×`height` frames unless it already has
+    /// that size. Frames too large for the capacity leave the map empty.
+    pub fn prepare(&mut self, width: u32, height: u32) {
+        if self.size == (width, height) {
+            return;
+        }
+        self.size = (width, height);
+        self.nodes.clear();
+        let span = |n: u32| ((n as f32 + 2.0 * MAP_MARGIN) / MAP_STEP) as usize + 2;
+        let (cols, rows) = (span(width), span(height));
+        if cols * rows > MAP_CAPACITY {
+            (self.cols, self.rows) = (0, 0);
+            return;
+        }
+        (self.cols, self.rows) = (cols, rows);
+        for r in 0..rows {
+            for c in 0..cols {
+                let pixel = [
+                    c as f32 * MAP_STEP - MAP_MARGIN,
+                    r as f32 * MAP_STEP - MAP_MARGIN,
+                ];
+                let _ = self.nodes.push(self.camera.undistort(pixel));
+            }
+        }
+    }
+
+    /// Raw pixel → normalized ideal coordinates.
+    pub fn undistort(&self, pixel: [f32; 2]) -> [f32; 2] {
+        let gx = (pixel[0] + MAP_MARGIN) * (1.0 / MAP_STEP);
+        let gy = (pixel[1] + MAP_MARGIN) * (1.0 / MAP_STEP);
+        let inside = gx >= 0.0
+            && gy >= 0.0
+            && gx < (self.cols as f32 - 1.0)
+            && gy < (self.rows as f32 - 1.0);
+        if !inside {
+            return self.camera.undistort(pixel);
+        }
+        let (c, r) = (gx as usize, gy as usize);
+        let (fx, fy) = (gx - c as f32, gy - r as f32);
+        let at = r * self.cols + c;
+        let (n00, n01) = (self.nodes[at], self.nodes[at + 1]);
+        let (n10, n11) = (self.nodes[at + self.cols], self.nodes[at + self.cols + 1]);
+        let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
+        [
+            lerp(lerp(n00[0], n01[0], fx), lerp(n10[0], n11[0], fx), fy),
+            lerp(lerp(n00[1], n01[1], fx), lerp(n10[1], n11[1], fx), fy),
+        ]
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -156,6 +240,33 @@ mod tests {
                 assert!(err < 2e-3, "pixel {pixel:?} came back as {back:?}");
             }
         }
+    }
+
+    #[test]
+    fn map_matches_the_exact_undistortion() {
+        for cam in [distorted(), CameraModel::default()] {
+            let mut map = UndistortMap::new(cam);
+            map.prepare(480, 480);
+            let f = cam.focal();
+            let mut worst = 0.0f32;
+            // Inside, in the margin (CME matches) and beyond it (fallback).
+            for i in -25..=70 {
+                for j in -25..=70 {
+                    let pixel = [i as f32 * 7.3 - 3.1, j as f32 * 7.1 + 0.4];
+                    let (a, b) = (map.undistort(pixel), cam.undistort(pixel));
+                    worst = worst.max((a[0] - b[0]).hypot(a[1] - b[1]) * f);
+                }
+            }
+            assert!(worst < 0.02, "worst map error {worst} px");
+        }
+    }
+
+    #[test]
+    fn map_too_large_falls_back_to_exact() {
+        let cam = distorted();
+        let mut map = UndistortMap::new(cam);
+        map.prepare(4000, 3000);
+        assert_eq!(map.undistort([100.0, 200.0]), cam.undistort([100.0, 200.0]));
     }
 
     #[test]

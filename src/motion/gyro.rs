@@ -1,6 +1,6 @@
 //! Gyro integration over a frame interval and derotation of image points.
 
-use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
 
 use crate::sensors::GyroSample;
 use crate::time::Micros;
@@ -103,38 +103,36 @@ pub fn swing_twist(q: &UnitQuaternion<f32>) -> (UnitQuaternion<f32>, UnitQuatern
 /// points, keeping the rotation about the optical axis (the yaw signal).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Derotation {
-    swing: UnitQuaternion<f32>,
+    /// Rotation matrix of the swing (roll/pitch part of the interval rotation).
+    swing: Matrix3<f32>,
 }
 
 impl Derotation {
     /// Derotation for the interval rotation `r`.
     pub fn new(r: &IntervalRotation) -> Self {
         Self {
-            swing: swing_twist(&r.rotation).0,
+            swing: *swing_twist(&r.rotation).0.to_rotation_matrix().matrix(),
         }
     }
 
     /// No derotation.
     pub fn identity() -> Self {
         Self {
-            swing: UnitQuaternion::identity(),
+            swing: Matrix3::identity(),
         }
     }
 
     /// Maps a previous-frame point (normalized coordinates) to where it
     /// would appear had the camera only turned about its optical axis.
     pub fn apply(&self, prev: [f32; 2]) -> [f32; 2] {
-        let ray = self
-            .swing
-            .inverse_transform_vector(&Vector3::new(prev[0], prev[1], 1.0));
-        [ray.x / ray.z, ray.y / ray.z]
+        let ray = self.swing.tr_mul(&Vector3::new(prev[0], prev[1], 1.0));
+        let inv_z = 1.0 / ray.z;
+        [ray.x * inv_z, ray.y * inv_z]
     }
 
     /// Inverse of [`Derotation::apply`].
     pub fn undo(&self, derotated: [f32; 2]) -> [f32; 2] {
-        let ray = self
-            .swing
-            .transform_vector(&Vector3::new(derotated[0], derotated[1], 1.0));
+        let ray = self.swing * Vector3::new(derotated[0], derotated[1], 1.0);
         [ray.x / ray.z, ray.y / ray.z]
     }
 }

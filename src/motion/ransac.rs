@@ -4,7 +4,7 @@
 
 use heapless::Vec;
 
-use super::similarity::Similarity;
+use super::similarity::{Similarity, MIN_SAMPLE_SEPARATION};
 use crate::flow::MAX_VECTORS;
 
 /// RANSAC settings.
@@ -105,11 +105,190 @@ impl Fit {
     }
 }
 
+/// Lanes of the inner loops (written so the compiler vectorizes them).
+const LANES: usize = 8;
+/// Offset of padding pairs from any model (ideal pixels): far beyond every
+/// threshold, small enough that squares stay finite in f32.
+const PADDING_OFFSET: f32 = 1e12;
+
+/// Point pairs in structure-of-arrays layout, padded to whole lanes.
+#[derive(Clone, Debug, Default)]
+struct Pairs {
+    px: Vec<f32, MAX_VECTORS>,
+    py: Vec<f32, MAX_VECTORS>,
+    qx: Vec<f32, MAX_VECTORS>,
+    qy: Vec<f32, MAX_VECTORS>,
+    /// 1 for inliers of the current model, 0 otherwise (and for padding).
+    weight: Vec<f32, MAX_VECTORS>,
+    /// Number of real pairs (the rest is padding).
+    len: usize,
+}
+
+impl Pairs {
+    /// Removes all pairs.
+    fn clear(&mut self) {
+        for v in [
+            &mut self.px,
+            &mut self.py,
+            &mut self.qx,
+            &mut self.qy,
+            &mut self.weight,
+        ] {
+            v.clear();
+        }
+        self.len = 0;
+    }
+
+    /// Adds a pair; `false` when full.
+    fn push(&mut self, p: [f32; 2], q: [f32; 2]) -> bool {
+        if self.len >= MAX_VECTORS {
+            return false;
+        }
+        self.truncate_padding();
+        let _ = self.px.push(p[0]);
+        let _ = self.py.push(p[1]);
+        let _ = self.qx.push(q[0]);
+        let _ = self.qy.push(q[1]);
+        let _ = self.weight.push(0.0);
+        self.len += 1;
+        true
+    }
+
+    /// Drops padding added by [`Pairs::pad`].
+    fn truncate_padding(&mut self) {
+        if self.px.len() > self.len {
+            for v in [
+                &mut self.px,
+                &mut self.py,
+                &mut self.qx,
+                &mut self.qy,
+                &mut self.weight,
+            ] {
+                v.truncate(self.len);
+            }
+        }
+    }
+
+    /// Pads to whole lanes with pairs so far away that no model takes them
+    /// for inliers (their weight stays 0, so they drop out of every sum).
+    fn pad(&mut self) {
+        let padded = (self.len.div_ceil(LANES) * LANES).min(MAX_VECTORS);
+        for v in [&mut self.px, &mut self.py, &mut self.qx] {
+            let _ = v.resize(padded, 0.0);
+        }
+        let _ = self.qy.resize(padded, PADDING_OFFSET);
+        let _ = self.weight.resize(padded, 0.0);
+    }
+
+    /// The lane blocks of all columns.
+    fn blocks(&self) -> impl Iterator<Item = ([&[f32]; 4], &[f32])> {
+        self.px
+            .chunks_exact(LANES)
+            .zip(self.py.chunks_exact(LANES))
+            .zip(self.qx.chunks_exact(LANES).zip(self.qy.chunks_exact(LANES)))
+            .zip(self.weight.chunks_exact(LANES))
+            .map(|(((px, py), (qx, qy)), w)| ([px, py, qx, qy], w))
+    }
+
+    fn point(&self, i: usize) -> ([f32; 2], [f32; 2]) {
+        ([self.px[i], self.py[i]], [self.qx[i], self.qy[i]])
+    }
+
+    /// MSAC cost (residuals truncated at `th2`) and inlier count of `m`
+    /// over the real pairs; stops early once the cost exceeds `bound`.
+    fn score(&self, m: &Similarity, th2: f32, bound: f32) -> (f32, usize) {
+        let mut cost = [0.0f32; LANES];
+        let mut count = [0.0f32; LANES];
+        for (k, ([px, py, qx, qy], _)) in self.blocks().enumerate() {
+            for l in 0..LANES {
+                let ex = m.a * px[l] - m.b * py[l] + m.tx - qx[l];
+                let ey = m.b * px[l] + m.a * py[l] + m.ty - qy[l];
+                let r2 = ex * ex + ey * ey;
+                cost[l] += r2.min(th2);
+                count[l] += if r2 < th2 { 1.0 } else { 0.0 };
+            }
+            if k % 16 == 15 && cost.iter().sum::<f32>() > bound {
+                return (f32::INFINITY, 0);
+            }
+        }
+        // Padding pairs are outliers of every model: each added `th2`.
+        let padding = (self.weight.len() - self.len) as f32;
+        (
+            cost.iter().sum::<f32>() - padding * th2,
+            count.iter().sum::<f32>() as usize,
+        )
+    }
+
+    /// Sets the weights to the inliers of `m`; returns their count and the
+    /// sum of their squared residuals.
+    fn mark(&mut self, m: &Similarity, th2: f32) -> (usize, f32) {
+        let mut ss = [0.0f32; LANES];
+        let mut count = [0.0f32; LANES];
+        let columns = self
+            .px
+            .chunks_exact(LANES)
+            .zip(self.py.chunks_exact(LANES))
+            .zip(self.qx.chunks_exact(LANES).zip(self.qy.chunks_exact(LANES)));
+        for (((px, py), (qx, qy)), w) in columns.zip(self.weight.chunks_exact_mut(LANES)) {
+            for l in 0..LANES {
+                let ex = m.a * px[l] - m.b * py[l] + m.tx - qx[l];
+                let ey = m.b * px[l] + m.a * py[l] + m.ty - qy[l];
+                let r2 = ex * ex + ey * ey;
+                w[l] = if r2 < th2 { 1.0 } else { 0.0 };
+                count[l] += w[l];
+                ss[l] += w[l] * r2;
+            }
+        }
+        (count.iter().sum::<f32>() as usize, ss.iter().sum())
+    }
+
+    /// Weighted least-squares similarity (two passes: centroids, then the
+    /// centred cross terms). `None` for fewer than two distinct points.
+    fn refit(&self) -> Option<Similarity> {
+        let mut sums = [[0.0f32; LANES]; 5];
+        for ([px, py, qx, qy], w) in self.blocks() {
+            for l in 0..LANES {
+                sums[0][l] += w[l];
+                sums[1][l] += w[l] * px[l];
+                sums[2][l] += w[l] * py[l];
+                sums[3][l] += w[l] * qx[l];
+                sums[4][l] += w[l] * qy[l];
+            }
+        }
+        let [sw, spx, spy, sqx, sqy] = sums.map(|s| s.iter().sum::<f32>());
+        if sw < 2.0 {
+            return None;
+        }
+        let (mpx, mpy, mqx, mqy) = (spx / sw, spy / sw, sqx / sw, sqy / sw);
+        let mut cross = [[0.0f32; LANES]; 3];
+        for ([px, py, qx, qy], w) in self.blocks() {
+            for l in 0..LANES {
+                let (x, y) = (px[l] - mpx, py[l] - mpy);
+                let (u, v) = (qx[l] - mqx, qy[l] - mqy);
+                cross[0][l] += w[l] * (u * x + v * y);
+                cross[1][l] += w[l] * (v * x - u * y);
+                cross[2][l] += w[l] * (x * x + y * y);
+            }
+        }
+        let [re, im, pp] = cross.map(|s| s.iter().sum::<f32>());
+        if pp <= MIN_SAMPLE_SEPARATION * MIN_SAMPLE_SEPARATION {
+            return None;
+        }
+        let (a, b) = (re / pp, im / pp);
+        Some(Similarity {
+            a,
+            b,
+            tx: mqx - (a * mpx - b * mpy),
+            ty: mqy - (b * mpx + a * mpy),
+        })
+    }
+}
+
 /// The robust estimator with its scratch space (create once, reuse).
 #[derive(Clone, Debug)]
 pub struct Ransac {
     config: RansacConfig,
-    mask: Vec<bool, MAX_VECTORS>,
+    pairs: Pairs,
 }
 
 impl Ransac {
@@ -117,7 +296,7 @@ impl Ransac {
     pub fn new(config: RansacConfig) -> Self {
         Self {
             config,
-            mask: Vec::new(),
+            pairs: Pairs::default(),
         }
     }
 
@@ -126,44 +305,70 @@ impl Ransac {
         &self.config
     }
 
-    /// Inlier flags of the last successful fit, one per pair.
-    pub fn inlier_mask(&self) -> &[bool] {
-        &self.mask
+    /// Whether pair `i` is an inlier of the last successful fit.
+    pub fn is_inlier(&self, i: usize) -> bool {
+        i < self.pairs.len && self.pairs.weight[i] > 0.0
     }
 
     /// Fits `q ≈ s·R·p + t` robustly. `None` with fewer than two pairs, when
     /// no sample gives a model, or when the refit degenerates. Pairs beyond
     /// [`MAX_VECTORS`] are ignored.
     pub fn fit(&mut self, p: &[[f32; 2]], q: &[[f32; 2]]) -> Option<Fit> {
-        let n = p.len().min(q.len()).min(MAX_VECTORS);
-        let (p, q) = (&p[..n], &q[..n]);
+        self.clear();
+        for (a, b) in p.iter().zip(q) {
+            if !self.push(*a, *b) {
+                break;
+            }
+        }
+        self.fit_pushed()
+    }
+
+    /// Removes the pairs pushed so far.
+    pub fn clear(&mut self) {
+        self.pairs.clear();
+    }
+
+    /// Adds a pair `p → q` for [`Ransac::fit_pushed`]; `false` when full.
+    pub fn push(&mut self, p: [f32; 2], q: [f32; 2]) -> bool {
+        self.pairs.push(p, q)
+    }
+
+    /// Number of pairs pushed.
+    pub fn len(&self) -> usize {
+        self.pairs.len
+    }
+
+    /// Whether no pair was pushed.
+    pub fn is_empty(&self) -> bool {
+        self.pairs.len == 0
+    }
+
+    /// [`Ransac::fit`] on the pairs pushed since the last [`Ransac::clear`].
+    pub fn fit_pushed(&mut self) -> Option<Fit> {
+        let n = self.pairs.len;
         if n < 2 {
             return None;
         }
+        self.pairs.pad();
         let th2 = self.config.threshold * self.config.threshold;
-        let (best, iterations) = self.search(p, q, th2)?;
-        let mut model = best;
-        let mut inliers = self.mark_inliers(&model, p, q, th2);
+        let (mut model, iterations) = self.search(th2)?;
+        let (mut inliers, mut ss) = self.pairs.mark(&model, th2);
         for _ in 0..self.config.refinements {
-            let Some(refit) = Similarity::fit_least_squares(p, q, Some(&self.mask)) else {
+            let Some(refit) = self.pairs.refit() else {
                 break;
             };
-            let count = self.mark_inliers(&refit, p, q, th2);
+            let (count, refit_ss) = self.pairs.mark(&refit, th2);
             if count < 2 {
+                // Keep the previous model's inliers.
+                self.pairs.mark(&model, th2);
                 break;
             }
-            let converged = count == inliers && refit == model;
-            model = refit;
-            inliers = count;
+            let converged = count == inliers;
+            (model, inliers, ss) = (refit, count, refit_ss);
             if converged {
                 break;
             }
         }
-        let inliers = self.mark_inliers(&model, p, q, th2);
-        let ss: f32 = (0..n)
-            .filter(|&i| self.mask[i])
-            .map(|i| model.residual2(p[i], q[i]))
-            .sum();
         Some(Fit {
             model,
             inliers,
@@ -175,69 +380,35 @@ impl Ransac {
 
     /// Hypothesis search; returns the best minimal model by truncated
     /// quadratic cost (MSAC) and the number of samples drawn.
-    fn search(&self, p: &[[f32; 2]], q: &[[f32; 2]], th2: f32) -> Option<(Similarity, u32)> {
-        let n = p.len();
+    fn search(&self, th2: f32) -> Option<(Similarity, u32)> {
+        let n = self.pairs.len;
         let mut rng = SplitMix64::new(self.config.seed);
         let min_sep2 = self.config.min_separation * self.config.min_separation;
+        let cap = self.config.max_iterations.max(1);
         let mut best: Option<(Similarity, f32)> = None;
-        let mut needed = self.config.max_iterations.max(1);
+        let mut needed = cap;
         let mut drawn = 0;
         while drawn < needed {
             drawn += 1;
-            let i = rng.below(n);
-            let j = rng.below(n);
-            let (dx, dy) = (p[i][0] - p[j][0], p[i][1] - p[j][1]);
+            let (i, j) = (rng.below(n), rng.below(n));
+            let ((p1, q1), (p2, q2)) = (self.pairs.point(i), self.pairs.point(j));
+            let (dx, dy) = (p1[0] - p2[0], p1[1] - p2[1]);
             if i == j || dx * dx + dy * dy < min_sep2 {
                 continue;
             }
-            let Some(model) = Similarity::from_two_points(p[i], p[j], q[i], q[j]) else {
+            let Some(model) = Similarity::from_two_points(p1, p2, q1, q2) else {
                 continue;
             };
-            let (cost, inliers) = score(&model, p, q, th2);
-            if best.is_none_or(|(_, c)| cost < c) {
+            let bound = best.map_or(f32::INFINITY, |(_, c)| c);
+            let (cost, inliers) = self.pairs.score(&model, th2, bound);
+            if cost < bound {
                 best = Some((model, cost));
                 let ratio = inliers as f32 / n as f32;
-                let cap = self.config.max_iterations.max(1);
                 needed = required_iterations(self.config.confidence, ratio, cap);
             }
         }
         best.map(|(m, _)| (m, drawn))
     }
-
-    /// Sets the mask to the pairs within the threshold; returns their count.
-    fn mark_inliers(
-        &mut self,
-        model: &Similarity,
-        p: &[[f32; 2]],
-        q: &[[f32; 2]],
-        th2: f32,
-    ) -> usize {
-        self.mask.clear();
-        let mut count = 0;
-        for (a, b) in p.iter().zip(q) {
-            let inlier = model.residual2(*a, *b) < th2;
-            count += usize::from(inlier);
-            // Capacity is MAX_VECTORS and `p` was truncated to it.
-            let _ = self.mask.push(inlier);
-        }
-        count
-    }
-}
-
-/// MSAC cost (sum of residuals truncated at the threshold) and inlier count.
-fn score(model: &Similarity, p: &[[f32; 2]], q: &[[f32; 2]], th2: f32) -> (f32, usize) {
-    let mut cost = 0.0;
-    let mut inliers = 0;
-    for (a, b) in p.iter().zip(q) {
-        let r2 = model.residual2(*a, *b);
-        if r2 < th2 {
-            cost += r2;
-            inliers += 1;
-        } else {
-            cost += th2;
-        }
-    }
-    (cost, inliers)
 }
 
 #[cfg(test)]
@@ -294,14 +465,10 @@ mod tests {
         assert!((fit.model.tx - truth.tx).abs() < 1e-3 && (fit.model.ty - truth.ty).abs() < 1e-3);
         assert!((fit.model.angle() - 0.03).abs() < 1e-5);
         assert!(fit.inliers >= 720 && fit.inliers <= 725, "{}", fit.inliers);
-        assert!(
-            ransac
-                .inlier_mask()
-                .iter()
-                .step_by(5)
-                .filter(|&&m| m)
-                .count()
-                < 5
+        assert!((0..900).step_by(5).filter(|&i| ransac.is_inlier(i)).count() < 5);
+        assert_eq!(
+            (0..900).filter(|&i| ransac.is_inlier(i)).count(),
+            fit.inliers
         );
     }
 

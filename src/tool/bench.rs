@@ -23,11 +23,12 @@ pub const FIELD_FILE_MAGIC: &[u8; 8] = b"PFBENCH1";
 /// Command-line options of `piflow bench`.
 #[derive(clap::Args, Debug)]
 pub struct BenchArgs {
-    /// Number of distinct fields.
-    #[arg(long, default_value_t = 500)]
+    /// Number of distinct fields (the default keeps them in cache, as a
+    /// field is when its source has just produced it).
+    #[arg(long, default_value_t = 50)]
     pub fields: usize,
     /// Passes over all fields for timing.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 200)]
     pub passes: usize,
     /// Fraction of outliers per field.
     #[arg(long, default_value_t = 0.2)]

@@ -1,1 +1,548 @@
-//! Recorded datasets (simulator output or flight logs): `vectors.imv`, `meta.json`, CSV files.
+//! Recorded datasets (simulator output or flight logs): `vectors.imv`,
+//! `meta.json`, CSV files.
+//!
+//! Layout of a dataset directory:
+//! - `vectors.imv`: the CME buffers of every frame concatenated, no header
+//!   (the first frame included, all zeros);
+//! - `meta.json`: [`Meta`];
+//! - `frames.csv`: `frame,t_us`;
+//! - `gyro.csv`: `t_us,wx,wy,wz` (rad/s, sensor frame);
+//! - `range.csv`: `t_us,distance_m` (as the sonar reported them);
+//! - `truth.csv` (optional, simulator only): [`TruthRow`] per frame;
+//! - `frames/NNNNNN.pgm` (optional): the raw gray frames.
+
+use crate::sensors::{GyroSample, RangeSample};
+use crate::sim::cme_frame_bytes;
+use crate::time::Micros;
+use serde::{Deserialize, Serialize};
+use std::fs::File;
+use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+/// Version of the dataset layout written by this code.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// Ground truth at one frame time.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct TruthRow {
+    /// Frame number.
+    pub frame: u32,
+    /// Frame timestamp, µs.
+    pub t_us: Micros,
+    /// Position along the sensor x axis at the first frame (local level
+    /// frame fixed at the first frame's heading), m.
+    pub x: f64,
+    /// Position along the sensor y axis at the first frame, m.
+    pub y: f64,
+    /// Height of the camera above the ground, m.
+    pub altitude: f64,
+    /// Roll (about sensor x), rad.
+    pub roll: f64,
+    /// Pitch (about sensor y), rad.
+    pub pitch: f64,
+    /// Heading change since the first frame, rad, right-hand about +z
+    /// (pointing to the ground), unwrapped.
+    pub yaw: f64,
+    /// Horizontal velocity along the current heading's sensor x axis, m/s.
+    pub vx: f64,
+    /// Horizontal velocity along the current heading's sensor y axis, m/s.
+    pub vy: f64,
+    /// Rate of change of `yaw`, rad/s.
+    pub yaw_rate: f64,
+}
+
+/// Pinhole intrinsics in pixels.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Intrinsics {
+    /// Focal length along x.
+    pub fx: f64,
+    /// Focal length along y.
+    pub fy: f64,
+    /// Principal point x.
+    pub cx: f64,
+    /// Principal point y.
+    pub cy: f64,
+}
+
+/// The simulator scenario a dataset was generated from.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ScenarioMeta {
+    /// Trajectory name.
+    pub trajectory: String,
+    /// Texture name, path or `procedural`.
+    pub texture: String,
+    /// Nominal altitude used, m.
+    pub altitude_m: f32,
+    /// Noise level name.
+    pub noise: String,
+    /// Seed.
+    pub seed: u64,
+    /// Requested duration, s.
+    pub duration_s: f32,
+}
+
+/// `meta.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Meta {
+    /// Layout version ([`FORMAT_VERSION`]).
+    pub format_version: u32,
+    /// Frame width, pixels.
+    pub width: u32,
+    /// Frame height, pixels.
+    pub height: u32,
+    /// Nominal frame rate, Hz.
+    pub fps: f32,
+    /// Number of frames.
+    pub frames: u32,
+    /// Camera intrinsics at this frame size.
+    pub intrinsics: Intrinsics,
+    /// OpenCV distortion `[k1, k2, p1, p2, k3]`.
+    pub distortion: [f64; 5],
+    /// Simulator scenario (absent for recorded flights).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scenario: Option<ScenarioMeta>,
+}
+
+impl Meta {
+    /// The metadata of a dataset recorded from `rig` (frame count from its scenario).
+    pub fn from_rig(rig: &crate::sim::Rig) -> Meta {
+        let s = rig.scenario();
+        let camera = rig.intrinsics();
+        Meta {
+            format_version: FORMAT_VERSION,
+            width: s.width,
+            height: s.height,
+            fps: s.fps,
+            frames: s.frames(),
+            intrinsics: Intrinsics {
+                fx: camera.fx,
+                fy: camera.fy,
+                cx: camera.cx,
+                cy: camera.cy,
+            },
+            distortion: camera.distortion,
+            scenario: Some(ScenarioMeta {
+                trajectory: s.trajectory.name().to_string(),
+                texture: s.texture.to_string(),
+                altitude_m: s
+                    .altitude_m
+                    .unwrap_or(s.trajectory.nominal_altitude() as f32),
+                noise: s.noise.name().to_string(),
+                seed: s.seed,
+                duration_s: s.duration_s,
+            }),
+        }
+    }
+
+    /// Size of one frame's CME buffer in `vectors.imv`.
+    pub fn cme_frame_bytes(&self) -> usize {
+        cme_frame_bytes(self.width, self.height)
+    }
+}
+
+/// A dataset loaded in memory.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Dataset {
+    /// `meta.json`.
+    pub meta: Meta,
+    /// Frame timestamps, µs (`frames.csv`).
+    pub frame_times: Vec<Micros>,
+    /// `vectors.imv`: `meta.frames` CME buffers back to back.
+    pub imv: Vec<u8>,
+    /// Gyro samples, time order.
+    pub gyro: Vec<GyroSample>,
+    /// Sonar readings, time order.
+    pub range: Vec<RangeSample>,
+    /// Ground truth per frame (empty if the dataset has none).
+    pub truth: Vec<TruthRow>,
+}
+
+/// What is wrong with a dataset file, and where.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DatasetError {
+    /// The file concerned.
+    pub file: PathBuf,
+    /// 1-based line number, if the problem is on one line.
+    pub line: Option<usize>,
+    /// What is wrong.
+    pub message: String,
+}
+
+impl std::fmt::Display for DatasetError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.line {
+            Some(line) => write!(f, "{}:{line}: {}", self.file.display(), self.message),
+            None => write!(f, "{}: {}", self.file.display(), self.message),
+        }
+    }
+}
+
+impl std::error::Error for DatasetError {}
+
+fn error(file: &Path, line: Option<usize>, message: impl Into<String>) -> DatasetError {
+    DatasetError {
+        file: file.to_path_buf(),
+        line,
+        message: message.into(),
+    }
+}
+
+const FRAMES_HEADER: [&str; 2] = ["frame", "t_us"];
+const GYRO_HEADER: [&str; 4] = ["t_us", "wx", "wy", "wz"];
+const RANGE_HEADER: [&str; 2] = ["t_us", "distance_m"];
+const TRUTH_HEADER: [&str; 11] = [
+    "frame", "t_us", "x", "y", "altitude", "roll", "pitch", "yaw", "vx", "vy", "yaw_rate",
+];
+
+impl Dataset {
+    /// Reads and cross-checks every file of the dataset in `dir`.
+    pub fn load(dir: &Path) -> Result<Dataset, DatasetError> {
+        let meta = load_meta(&dir.join("meta.json"))?;
+        let imv_path = dir.join("vectors.imv");
+        let imv = std::fs::read(&imv_path).map_err(|e| error(&imv_path, None, e.to_string()))?;
+        let frame_bytes = meta.cme_frame_bytes();
+        if imv.len() % frame_bytes != 0 || imv.len() / frame_bytes != meta.frames as usize {
+            return Err(error(
+                &imv_path,
+                None,
+                format!(
+                    "size {} bytes, expected {} frames × {frame_bytes} bytes = {} (from meta.json {}×{})",
+                    imv.len(),
+                    meta.frames,
+                    meta.frames as usize * frame_bytes,
+                    meta.width,
+                    meta.height
+                ),
+            ));
+        }
+        let frame_times = load_frames(&dir.join("frames.csv"), meta.frames)?;
+        let gyro = read_csv(&dir.join("gyro.csv"), &GYRO_HEADER, |r| {
+            Ok(GyroSample {
+                t_us: r.u64(0)?,
+                rate: [r.f32(1)?, r.f32(2)?, r.f32(3)?],
+            })
+        })?;
+        check_time_order(&dir.join("gyro.csv"), gyro.iter().map(|g| g.t_us))?;
+        let range = read_csv(&dir.join("range.csv"), &RANGE_HEADER, |r| {
+            Ok(RangeSample {
+                t_us: r.u64(0)?,
+                distance_m: r.f32(1)?,
+            })
+        })?;
+        check_time_order(&dir.join("range.csv"), range.iter().map(|g| g.t_us))?;
+        let truth_path = dir.join("truth.csv");
+        let truth = if truth_path.exists() {
+            load_truth(&truth_path, &frame_times)?
+        } else {
+            Vec::new()
+        };
+        Ok(Dataset {
+            meta,
+            frame_times,
+            imv,
+            gyro,
+            range,
+            truth,
+        })
+    }
+
+    /// The CME buffer of frame `index`, if it exists.
+    pub fn cme_frame(&self, index: usize) -> Option<&[u8]> {
+        let n = self.meta.cme_frame_bytes();
+        self.imv.get(index * n..(index + 1) * n)
+    }
+}
+
+fn load_meta(path: &Path) -> Result<Meta, DatasetError> {
+    let text = std::fs::read_to_string(path).map_err(|e| error(path, None, e.to_string()))?;
+    let meta: Meta =
+        serde_json::from_str(&text).map_err(|e| error(path, Some(e.line()), e.to_string()))?;
+    if meta.format_version != FORMAT_VERSION {
+        return Err(error(
+            path,
+            None,
+            format!(
+                "format_version {} not supported (expected {FORMAT_VERSION})",
+                meta.format_version
+            ),
+        ));
+    }
+    if meta.width == 0 || meta.height == 0 || !meta.fps.is_finite() || meta.fps <= 0.0 {
+        return Err(error(
+            path,
+            None,
+            format!("bad size/fps {}×{} @ {}", meta.width, meta.height, meta.fps),
+        ));
+    }
+    Ok(meta)
+}
+
+fn load_frames(path: &Path, frames: u32) -> Result<Vec<Micros>, DatasetError> {
+    let rows = read_csv(path, &FRAMES_HEADER, |r| Ok((r.u64(0)?, r.u64(1)?, r.line)))?;
+    if rows.len() != frames as usize {
+        return Err(error(
+            path,
+            None,
+            format!("{} rows, meta.json says {frames} frames", rows.len()),
+        ));
+    }
+    for (i, &(frame, _, line)) in rows.iter().enumerate() {
+        if frame != i as u64 {
+            return Err(error(
+                path,
+                Some(line),
+                format!("frame {frame}, expected {i}"),
+            ));
+        }
+    }
+    let times: Vec<Micros> = rows.iter().map(|r| r.1).collect();
+    check_time_order(path, times.iter().copied())?;
+    Ok(times)
+}
+
+fn load_truth(path: &Path, frame_times: &[Micros]) -> Result<Vec<TruthRow>, DatasetError> {
+    let rows = read_csv(path, &TRUTH_HEADER, |r| {
+        Ok((
+            TruthRow {
+                frame: r.u32(0)?,
+                t_us: r.u64(1)?,
+                x: r.f64(2)?,
+                y: r.f64(3)?,
+                altitude: r.f64(4)?,
+                roll: r.f64(5)?,
+                pitch: r.f64(6)?,
+                yaw: r.f64(7)?,
+                vx: r.f64(8)?,
+                vy: r.f64(9)?,
+                yaw_rate: r.f64(10)?,
+            },
+            r.line,
+        ))
+    })?;
+    if rows.len() != frame_times.len() {
+        return Err(error(
+            path,
+            None,
+            format!(
+                "{} rows, expected one per frame ({})",
+                rows.len(),
+                frame_times.len()
+            ),
+        ));
+    }
+    for (i, (row, line)) in rows.iter().enumerate() {
+        if row.frame as usize != i || row.t_us != frame_times[i] {
+            return Err(error(
+                path,
+                Some(*line),
+                format!(
+                    "frame {} at {} µs, expected frame {i} at {} µs (frames.csv)",
+                    row.frame, row.t_us, frame_times[i]
+                ),
+            ));
+        }
+    }
+    Ok(rows.into_iter().map(|(row, _)| row).collect())
+}
+
+fn check_time_order(path: &Path, times: impl Iterator<Item = Micros>) -> Result<(), DatasetError> {
+    let mut last = None;
+    for (i, t) in times.enumerate() {
+        if last.is_some_and(|l| t <= l) {
+            // Line numbers: 1 header + 1-based rows.
+            return Err(error(
+                path,
+                Some(i + 2),
+                format!("t_us {t} not after the previous row"),
+            ));
+        }
+        last = Some(t);
+    }
+    Ok(())
+}
+
+/// One data row of a CSV file, with its columns already mapped to the
+/// required header order.
+struct Row<'a> {
+    path: &'a Path,
+    line: usize,
+    fields: Vec<&'a str>,
+    names: &'a [&'a str],
+}
+
+impl Row<'_> {
+    fn parse<T: std::str::FromStr>(&self, column: usize, kind: &str) -> Result<T, DatasetError> {
+        let text = self.fields[column];
+        text.trim().parse().map_err(|_| {
+            error(
+                self.path,
+                Some(self.line),
+                format!("column {}: '{text}' is not {kind}", self.names[column]),
+            )
+        })
+    }
+    fn u64(&self, column: usize) -> Result<u64, DatasetError> {
+        self.parse(column, "an unsigned integer")
+    }
+    fn u32(&self, column: usize) -> Result<u32, DatasetError> {
+        self.parse(column, "an unsigned integer")
+    }
+    fn f64(&self, column: usize) -> Result<f64, DatasetError> {
+        self.parse(column, "a number")
+    }
+    fn f32(&self, column: usize) -> Result<f32, DatasetError> {
+        self.parse(column, "a number")
+    }
+}
+
+/// Reads a CSV file with a header containing at least `required` (any
+/// order, extra columns ignored) and maps each data row through `parse`.
+fn read_csv<T>(
+    path: &Path,
+    required: &[&str],
+    mut parse: impl FnMut(&Row) -> Result<T, DatasetError>,
+) -> Result<Vec<T>, DatasetError> {
+    let file = File::open(path).map_err(|e| error(path, None, e.to_string()))?;
+    let mut lines = BufReader::new(file).lines();
+    let header = match lines.next() {
+        Some(line) => line.map_err(|e| error(path, Some(1), e.to_string()))?,
+        None => return Err(error(path, None, "empty file (no header)")),
+    };
+    let columns: Vec<&str> = header.split(',').map(str::trim).collect();
+    let mut index = Vec::with_capacity(required.len());
+    for name in required {
+        let position = columns.iter().position(|c| c == name).ok_or_else(|| {
+            error(
+                path,
+                Some(1),
+                format!("missing column '{name}' (header: {header})"),
+            )
+        })?;
+        index.push(position);
+    }
+    let mut out = Vec::new();
+    for (i, line) in lines.enumerate() {
+        let line_no = i + 2;
+        let line = line.map_err(|e| error(path, Some(line_no), e.to_string()))?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let all: Vec<&str> = line.split(',').collect();
+        if all.len() != columns.len() {
+            return Err(error(
+                path,
+                Some(line_no),
+                format!("{} fields, header has {}", all.len(), columns.len()),
+            ));
+        }
+        let row = Row {
+            path,
+            line: line_no,
+            fields: index.iter().map(|&c| all[c]).collect(),
+            names: required,
+        };
+        out.push(parse(&row)?);
+    }
+    Ok(out)
+}
+
+/// Writes a dataset directory step by step.
+pub struct DatasetWriter {
+    dir: PathBuf,
+    meta: Meta,
+    write_frames: bool,
+    frames_written: u32,
+    imv: BufWriter<File>,
+    frames_csv: BufWriter<File>,
+    gyro_csv: BufWriter<File>,
+    range_csv: BufWriter<File>,
+    truth_csv: BufWriter<File>,
+}
+
+impl DatasetWriter {
+    /// Creates `dir` (and `dir/frames` with `write_frames`) and the files
+    /// with their headers. `meta.frames` is set by [`finish`](Self::finish).
+    pub fn create(dir: &Path, meta: Meta, write_frames: bool) -> Result<Self, DatasetError> {
+        let io = |p: &Path, e: std::io::Error| error(p, None, e.to_string());
+        std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
+        if write_frames {
+            let frames_dir = dir.join("frames");
+            std::fs::create_dir_all(&frames_dir).map_err(|e| io(&frames_dir, e))?;
+        }
+        let open = |name: &str, header: &[&str]| -> Result<BufWriter<File>, DatasetError> {
+            let path = dir.join(name);
+            let mut w = BufWriter::new(File::create(&path).map_err(|e| io(&path, e))?);
+            if !header.is_empty() {
+                writeln!(w, "{}", header.join(",")).map_err(|e| io(&path, e))?;
+            }
+            Ok(w)
+        };
+        Ok(Self {
+            imv: open("vectors.imv", &[])?,
+            frames_csv: open("frames.csv", &FRAMES_HEADER)?,
+            gyro_csv: open("gyro.csv", &GYRO_HEADER)?,
+            range_csv: open("range.csv", &RANGE_HEADER)?,
+            truth_csv: open("truth.csv", &TRUTH_HEADER)?,
+            dir: dir.to_path_buf(),
+            meta,
+            write_frames,
+            frames_written: 0,
+        })
+    }
+
+    /// Appends one simulator step.
+    pub fn write_step(&mut self, step: &crate::sim::SimStep<'_>) -> Result<(), DatasetError> {
+        let io = |name: &str, e: std::io::Error| error(&self.dir.join(name), None, e.to_string());
+        self.imv
+            .write_all(step.cme)
+            .map_err(|e| io("vectors.imv", e))?;
+        writeln!(self.frames_csv, "{},{}", step.index, step.t_us)
+            .map_err(|e| io("frames.csv", e))?;
+        for g in step.gyro {
+            writeln!(
+                self.gyro_csv,
+                "{},{},{},{}",
+                g.t_us, g.rate[0], g.rate[1], g.rate[2]
+            )
+            .map_err(|e| io("gyro.csv", e))?;
+        }
+        for r in step.range {
+            writeln!(self.range_csv, "{},{}", r.t_us, r.distance_m)
+                .map_err(|e| io("range.csv", e))?;
+        }
+        let t = &step.truth;
+        writeln!(
+            self.truth_csv,
+            "{},{},{},{},{},{},{},{},{},{},{}",
+            t.frame, t.t_us, t.x, t.y, t.altitude, t.roll, t.pitch, t.yaw, t.vx, t.vy, t.yaw_rate
+        )
+        .map_err(|e| io("truth.csv", e))?;
+        if self.write_frames {
+            let name = format!("frames/{:06}.pgm", step.index);
+            let path = self.dir.join(&name);
+            let mut pgm = Vec::with_capacity(step.frame.len() + 20);
+            pgm.extend_from_slice(
+                format!("P5\n{} {}\n255\n", self.meta.width, self.meta.height).as_bytes(),
+            );
+            pgm.extend_from_slice(step.frame);
+            std::fs::write(&path, pgm).map_err(|e| io(&name, e))?;
+        }
+        self.frames_written += 1;
+        Ok(())
+    }
+
+    /// Flushes every file and writes `meta.json` with the frame count.
+    pub fn finish(mut self) -> Result<Meta, DatasetError> {
+        let io = |name: &str, e: std::io::Error| error(&self.dir.join(name), None, e.to_string());
+        self.imv.flush().map_err(|e| io("vectors.imv", e))?;
+        self.frames_csv.flush().map_err(|e| io("frames.csv", e))?;
+        self.gyro_csv.flush().map_err(|e| io("gyro.csv", e))?;
+        self.range_csv.flush().map_err(|e| io("range.csv", e))?;
+        self.truth_csv.flush().map_err(|e| io("truth.csv", e))?;
+        self.meta.frames = self.frames_written;
+        let json = serde_json::to_string_pretty(&self.meta)
+            .map_err(|e| error(&self.dir.join("meta.json"), None, e.to_string()))?;
+        std::fs::write(self.dir.join("meta.json"), json + "\n").map_err(|e| io("meta.json", e))?;
+        Ok(self.meta)
+    }
+}

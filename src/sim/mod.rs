@@ -1,1 +1,396 @@
-//! The simulated rig: textured ground, trajectories, sensor models, CME emulator, ground truth.
+//! The simulated rig: textured ground, trajectories, camera/gyro/sonar
+//! models, CME emulator, ground truth.
+//!
+//! A [`Scenario`] names what to simulate; a [`Rig`] steps through it one
+//! camera frame at a time, producing the frame, its VideoCore CME buffer,
+//! the gyro and sonar samples since the previous frame, and the ground
+//! truth — deterministically for a seed. Every frame is produced without
+//! allocation, so the daemon can run a rig in real time.
+
+pub mod camera;
+pub mod cme;
+pub mod ground;
+pub mod render;
+pub mod rng;
+pub mod sensors;
+pub mod texture;
+pub mod trajectory;
+
+pub use crate::dataset::TruthRow;
+pub use camera::CameraModel;
+pub use cme::{cme_frame_bytes, CmeEmulator};
+pub use sensors::{NoiseLevel, NoiseParams};
+pub use texture::TextureSpec;
+pub use trajectory::{Pose, Trajectory};
+
+use crate::sensors::{GyroSample, RangeSample};
+use crate::time::Micros;
+use ground::Ground;
+use render::Renderer;
+use rng::Rng;
+use sensors::{GyroModel, SonarModel, GYRO_PERIOD_US, SONAR_PERIOD_US};
+use texture::Texture;
+use trajectory::{body_rate, Path};
+
+/// Timestamp of the first frame, µs.
+pub const FIRST_FRAME_US: Micros = 1_000_000;
+/// Ground scale of the textures: metres per texel (1 mm: at 0.46 m one
+/// image pixel covers ~0.9 texel).
+pub const TEXEL_M: f64 = 0.001;
+
+/// What to simulate.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scenario {
+    /// The motion of the rig.
+    pub trajectory: Trajectory,
+    /// The ground texture.
+    pub texture: TextureSpec,
+    /// Overrides the trajectory's nominal altitude, m.
+    pub altitude_m: Option<f32>,
+    /// Frame rate, Hz.
+    pub fps: f32,
+    /// Length of the run, s.
+    pub duration_s: f32,
+    /// Sensor imperfection.
+    pub noise: NoiseLevel,
+    /// Seed of every random choice.
+    pub seed: u64,
+    /// Frame width, pixels.
+    pub width: u32,
+    /// Frame height, pixels.
+    pub height: u32,
+}
+
+impl Default for Scenario {
+    /// Squares on grass, 480×480 at 30 fps for 60 s, nominal noise, seed 1.
+    fn default() -> Self {
+        Self {
+            trajectory: Trajectory::Squares,
+            texture: TextureSpec::Name("grass".into()),
+            altitude_m: None,
+            fps: 30.0,
+            duration_s: 60.0,
+            noise: NoiseLevel::Nominal,
+            seed: 1,
+            width: 480,
+            height: 480,
+        }
+    }
+}
+
+impl Scenario {
+    /// Number of frames the run produces.
+    pub fn frames(&self) -> u32 {
+        ((self.duration_s as f64 * self.fps as f64).round() as u32).max(1)
+    }
+
+    /// Timestamp of frame `index`, µs.
+    pub fn frame_time(&self, index: u32) -> Micros {
+        FIRST_FRAME_US + (index as f64 * 1e6 / self.fps as f64).round() as Micros
+    }
+
+    fn validate(&self) -> Result<(), SimError> {
+        let bad = |what: String| Err(SimError::Scenario(what));
+        if !(32..=1920).contains(&self.width) || !(32..=1088).contains(&self.height) {
+            return bad(format!(
+                "frame size {}×{} outside 32×32..1920×1088",
+                self.width, self.height
+            ));
+        }
+        if !(self.fps.is_finite() && self.fps >= 1.0 && self.fps <= 240.0) {
+            return bad(format!("fps {} outside 1..240", self.fps));
+        }
+        if !(self.duration_s.is_finite() && self.duration_s > 0.0 && self.duration_s <= 86_400.0) {
+            return bad(format!("duration {} s outside (0, 86400]", self.duration_s));
+        }
+        if let Some(a) = self.altitude_m {
+            if !(a.is_finite() && (0.05..=50.0).contains(&a)) {
+                return bad(format!("altitude {a} m outside 0.05..50"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Why a rig could not be built.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SimError {
+    /// The texture could not be found or read.
+    Texture(String),
+    /// A scenario parameter is out of range.
+    Scenario(String),
+}
+
+impl std::fmt::Display for SimError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Texture(m) => write!(f, "texture: {m}"),
+            Self::Scenario(m) => write!(f, "scenario: {m}"),
+        }
+    }
+}
+
+impl std::error::Error for SimError {}
+
+/// Everything the rig produced for one camera frame.
+#[derive(Debug)]
+pub struct SimStep<'a> {
+    /// Frame number, from 0.
+    pub index: u32,
+    /// Frame timestamp (centre of the exposure), µs.
+    pub t_us: Micros,
+    /// This frame's VideoCore CME buffer (all zeros for the first frame).
+    pub cme: &'a [u8],
+    /// Gyro samples with t in (previous frame time, this frame time].
+    pub gyro: &'a [GyroSample],
+    /// Sonar readings since the previous step.
+    pub range: &'a [RangeSample],
+    /// Ground truth at the frame time.
+    pub truth: TruthRow,
+    /// The rendered frame, 8-bit gray, `width*height`, row-major.
+    pub frame: &'a [u8],
+}
+
+/// The simulated sensor rig, stepping through a [`Scenario`] frame by frame.
+#[derive(Debug)]
+pub struct Rig {
+    scenario: Scenario,
+    params: NoiseParams,
+    path: Path,
+    renderer: Renderer,
+    cme: CmeEmulator,
+    gyro: GyroModel,
+    sonar: SonarModel,
+    image_rng: Rng,
+    start: Pose,
+    index: u32,
+    next_gyro_us: Micros,
+    next_sonar_us: Micros,
+    accumulator: Vec<f32>,
+    sharp: Vec<f32>,
+    frame: Vec<u8>,
+    cme_buffer: Vec<u8>,
+    gyro_buffer: Vec<GyroSample>,
+    range_buffer: Vec<RangeSample>,
+    timing: StepTiming,
+}
+
+/// Cumulative CPU time (of the stepping thread) per stage.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepTiming {
+    /// Frames produced.
+    pub frames: u32,
+    /// Rendering (ray casting, blur, noise), s.
+    pub render_s: f64,
+    /// CME emulation, s.
+    pub cme_s: f64,
+}
+
+/// CPU time of the calling thread, s (0 where the clock is unavailable).
+fn thread_cpu_seconds() -> f64 {
+    use nix::time::{clock_gettime, ClockId};
+    clock_gettime(ClockId::CLOCK_THREAD_CPUTIME_ID)
+        .map(|t| t.tv_sec() as f64 + t.tv_nsec() as f64 * 1e-9)
+        .unwrap_or(0.0)
+}
+
+/// Most sub-frame poses averaged for motion blur.
+const MAX_SUBFRAMES: usize = 8;
+
+/// Half-step of the central differences for velocities and rates, s.
+const DIFF_STEP_S: f64 = 2.5e-4;
+
+impl Rig {
+    /// Loads the texture, draws the trajectory and sensor errors from the
+    /// seed and allocates every buffer.
+    pub fn new(scenario: &Scenario) -> Result<Rig, SimError> {
+        scenario.validate()?;
+        let (w, h) = (scenario.width, scenario.height);
+        let texture = Texture::load(&scenario.texture, scenario.seed)?;
+        let ground = Ground::new(texture, TEXEL_M, rng::hash3(scenario.seed, 4, 0));
+        let renderer = Renderer::new(CameraModel::camera_v2(w, h), w, h, ground);
+        let params = scenario.noise.params();
+        let path = Path::new(
+            scenario.trajectory,
+            scenario.altitude_m.map(f64::from),
+            scenario.seed,
+            scenario.duration_s as f64,
+        );
+        let mut phase = Rng::substream(scenario.seed, 5);
+        let gyro_phase = (phase.uniform() * GYRO_PERIOD_US as f64) as Micros;
+        let sonar_phase = (phase.uniform() * SONAR_PERIOD_US as f64) as Micros;
+        let pixels = (w * h) as usize;
+        // Capacities cover the longest frame interval, so stepping never allocates.
+        let interval_us = 1e6 / scenario.fps as f64 + 1.0;
+        let gyro_per_frame = (interval_us / GYRO_PERIOD_US as f64).ceil() as usize + 9;
+        let range_per_frame = (interval_us / SONAR_PERIOD_US as f64).ceil() as usize + 2;
+        let cme = CmeEmulator::new(w, h);
+        Ok(Rig {
+            params,
+            start: path.pose(0.0),
+            path,
+            renderer,
+            cme_buffer: vec![0; cme.frame_bytes()],
+            cme,
+            gyro: GyroModel::new(&params, scenario.seed),
+            sonar: SonarModel::new(&params, scenario.seed),
+            image_rng: Rng::substream(scenario.seed, 6),
+            index: 0,
+            next_gyro_us: FIRST_FRAME_US - 8 * GYRO_PERIOD_US + gyro_phase,
+            next_sonar_us: FIRST_FRAME_US - SONAR_PERIOD_US + sonar_phase,
+            accumulator: vec![0.0; pixels],
+            sharp: vec![0.0; pixels],
+            frame: vec![0; pixels],
+            gyro_buffer: Vec::with_capacity(gyro_per_frame),
+            range_buffer: Vec::with_capacity(range_per_frame),
+            timing: StepTiming::default(),
+            scenario: scenario.clone(),
+        })
+    }
+
+    /// The camera model the frames are rendered with.
+    pub fn intrinsics(&self) -> CameraModel {
+        *self.renderer.camera()
+    }
+
+    /// The scenario this rig runs.
+    pub fn scenario(&self) -> &Scenario {
+        &self.scenario
+    }
+
+    /// The constant gyro bias of this run, rad/s (sensor frame).
+    pub fn gyro_bias(&self) -> [f64; 3] {
+        self.gyro.bias()
+    }
+
+    /// CPU time spent so far rendering frames and emulating the CME.
+    pub fn timing(&self) -> StepTiming {
+        self.timing
+    }
+
+    /// The true pose at `t_us`.
+    pub fn pose_at(&self, t_us: Micros) -> Pose {
+        self.path.pose(sim_seconds(t_us))
+    }
+
+    /// The true body rate (sensor frame, rad/s) at `t_us`.
+    pub fn body_rate_at(&self, t_us: Micros) -> [f64; 3] {
+        let t = sim_seconds(t_us);
+        body_rate(
+            &self.path.pose(t - DIFF_STEP_S),
+            &self.path.pose(t + DIFF_STEP_S),
+            2.0 * DIFF_STEP_S,
+        )
+    }
+
+    /// Produces the next frame, or `None` after the scenario's duration.
+    pub fn step(&mut self) -> Option<SimStep<'_>> {
+        if self.index >= self.scenario.frames() {
+            return None;
+        }
+        let index = self.index;
+        let t_us = self.scenario.frame_time(index);
+        self.collect_gyro(t_us);
+        self.collect_range(t_us);
+        let before_render = thread_cpu_seconds();
+        self.render_frame(sim_seconds(t_us));
+        let before_cme = thread_cpu_seconds();
+        self.cme.process(&self.frame, &mut self.cme_buffer);
+        let after_cme = thread_cpu_seconds();
+        self.timing.frames += 1;
+        self.timing.render_s += before_cme - before_render;
+        self.timing.cme_s += after_cme - before_cme;
+        let truth = self.truth(index, t_us);
+        self.index += 1;
+        Some(SimStep {
+            index,
+            t_us,
+            cme: &self.cme_buffer,
+            gyro: &self.gyro_buffer,
+            range: &self.range_buffer,
+            truth,
+            frame: &self.frame,
+        })
+    }
+
+    fn collect_gyro(&mut self, until_us: Micros) {
+        self.gyro_buffer.clear();
+        while self.next_gyro_us <= until_us {
+            let rate = self.body_rate_at(self.next_gyro_us);
+            let sample = self.gyro.sample(self.next_gyro_us, rate);
+            self.gyro_buffer.push(sample);
+            self.next_gyro_us += GYRO_PERIOD_US;
+        }
+    }
+
+    fn collect_range(&mut self, until_us: Micros) {
+        self.range_buffer.clear();
+        while self.next_sonar_us <= until_us {
+            let pose = self.pose_at(self.next_sonar_us);
+            if let Some(reading) = self.sonar.sample(self.next_sonar_us, &pose) {
+                self.range_buffer.push(reading);
+            }
+            self.next_sonar_us += SONAR_PERIOD_US;
+        }
+    }
+
+    /// Renders the frame at `t` s: sub-frame poses over the exposure (motion
+    /// blur), global gain (flicker), per-pixel noise, 8-bit quantisation.
+    fn render_frame(&mut self, t: f64) {
+        let p = self.params;
+        let n = (p.blur_subframes as usize).clamp(1, MAX_SUBFRAMES);
+        let mut poses = [Pose::default(); MAX_SUBFRAMES];
+        for (k, pose) in poses[..n].iter_mut().enumerate() {
+            let offset = if n == 1 {
+                0.0
+            } else {
+                (k as f64 / (n - 1) as f64 - 0.5) * p.exposure_s
+            };
+            *pose = self.path.pose(t + offset);
+        }
+        let centre = self.path.pose(t);
+        self.renderer
+            .render_blurred(&centre, &poses[..n], &mut self.sharp, &mut self.accumulator);
+        let gain = (1.0 + p.flicker_sigma * self.image_rng.gaussian()) as f32;
+        let sigma = p.image_sigma;
+        for (out, &value) in self.frame.iter_mut().zip(&self.accumulator) {
+            let noise = if sigma > 0.0 {
+                sigma * self.image_rng.fast_gaussian()
+            } else {
+                0.0
+            };
+            *out = (gain * value + noise).round().clamp(0.0, 255.0) as u8;
+        }
+    }
+
+    /// Ground truth of frame `index` at `t_us` (see [`TruthRow`]).
+    fn truth(&self, index: u32, t_us: Micros) -> TruthRow {
+        let t = sim_seconds(t_us);
+        let pose = self.path.pose(t);
+        let before = self.path.pose(t - DIFF_STEP_S);
+        let after = self.path.pose(t + DIFF_STEP_S);
+        let dt = 2.0 * DIFF_STEP_S;
+        let (vwx, vwy) = ((after.x - before.x) / dt, (after.y - before.y) / dt);
+        let (s0, c0) = self.start.yaw.sin_cos();
+        let (dx, dy) = (pose.x - self.start.x, pose.y - self.start.y);
+        let (s, c) = pose.yaw.sin_cos();
+        TruthRow {
+            frame: index,
+            t_us,
+            x: c0 * dx + s0 * dy,
+            y: -s0 * dx + c0 * dy,
+            altitude: pose.altitude,
+            roll: pose.roll,
+            pitch: pose.pitch,
+            yaw: pose.yaw - self.start.yaw,
+            vx: c * vwx + s * vwy,
+            vy: -s * vwx + c * vwy,
+            yaw_rate: (after.yaw - before.yaw) / dt,
+        }
+    }
+}
+
+/// Simulation time (s since the first frame) of a timestamp.
+fn sim_seconds(t_us: Micros) -> f64 {
+    (t_us as f64 - FIRST_FRAME_US as f64) * 1e-6
+}

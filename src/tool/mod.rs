@@ -1,1 +1,3 @@
 //! Subcommands of the host tool `piflow`.
+
+pub mod sim;

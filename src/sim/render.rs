@@ -1,0 +1,221 @@
+//! Rendering: one ray per output pixel through the distorted pinhole camera,
+//! intersected with the ground plane, sampled with mip-mapped bilinear
+//! filtering.
+
+use super::camera::CameraModel;
+use super::ground::{CellCache, Ground};
+use super::trajectory::Pose;
+
+/// Renders views of a [`Ground`] through a [`CameraModel`].
+#[derive(Clone, Debug)]
+pub struct Renderer {
+    camera: CameraModel,
+    width: u32,
+    height: u32,
+    rays: Vec<f32>,
+    ground: Ground,
+    cells: CellCache,
+}
+
+/// Smallest z component (in the world) of a ray that still meets the ground;
+/// flatter rays show the texture mean (never reached by the trajectories).
+const MIN_RAY_Z: f32 = 0.05;
+
+impl Renderer {
+    /// Precomputes the undistorted ray of every pixel.
+    pub fn new(camera: CameraModel, width: u32, height: u32, ground: Ground) -> Self {
+        let rays = camera.ray_table(width, height);
+        Self {
+            camera,
+            width,
+            height,
+            rays,
+            ground,
+            cells: CellCache::default(),
+        }
+    }
+
+    /// The camera model.
+    pub fn camera(&self) -> &CameraModel {
+        &self.camera
+    }
+
+    /// The ground.
+    pub fn ground(&self) -> &Ground {
+        &self.ground
+    }
+
+    /// Adds `weight` × the view from `pose` to `acc` (`width*height`, row-major).
+    pub fn accumulate(&mut self, pose: &Pose, weight: f32, acc: &mut [f32]) {
+        let r = pose.rotation().map(|row| row.map(|v| v as f32));
+        self.prepare_cells(pose, &r);
+        // Footprint of one pixel on the ground, in texels, along the optical axis.
+        let range = pose.altitude / (r[2][2] as f64).max(MIN_RAY_Z as f64);
+        let blend = self
+            .ground
+            .level_blend(range / (self.camera.fx * self.ground.texel_m()));
+        let (px, py, alt) = (pose.x as f32, pose.y as f32, pose.altitude as f32);
+        let mean = self.ground.mean();
+        for (out, ray) in acc.iter_mut().zip(self.rays.chunks_exact(2)) {
+            let (xn, yn) = (ray[0], ray[1]);
+            let dz = r[2][0] * xn + r[2][1] * yn + r[2][2];
+            let value = if dz < MIN_RAY_Z {
+                mean
+            } else {
+                let t = alt / dz;
+                let gx = px + t * (r[0][0] * xn + r[0][1] * yn + r[0][2]);
+                let gy = py + t * (r[1][0] * xn + r[1][1] * yn + r[1][2]);
+                self.ground.sample(&self.cells, gx, gy, blend)
+            };
+            *out += weight * value;
+        }
+    }
+
+    /// Renders the view from `pose` into `frame` (8-bit gray), using `acc`
+    /// as scratch (both `width*height`).
+    pub fn render(&mut self, pose: &Pose, acc: &mut [f32], frame: &mut [u8]) {
+        acc.fill(0.0);
+        self.accumulate(pose, 1.0, acc);
+        for (f, a) in frame.iter_mut().zip(acc.iter()) {
+            *f = a.round().clamp(0.0, 255.0) as u8;
+        }
+    }
+
+    /// Renders a motion-blurred view: the exposure's central pose `centre`
+    /// is ray-cast into `sharp`, and `out` is the average of that image as
+    /// seen from each of `poses` (the sub-frame poses over the exposure),
+    /// each obtained by warping `sharp` with the affine map that takes the
+    /// sub-frame view to the central one. The sub-frame motion is a few
+    /// pixels, so the affine approximation of the plane-induced warp is
+    /// exact to well under a pixel, at a fraction of the ray-casting cost.
+    pub fn render_blurred(
+        &mut self,
+        centre: &Pose,
+        poses: &[Pose],
+        sharp: &mut [f32],
+        out: &mut [f32],
+    ) {
+        sharp.fill(0.0);
+        self.accumulate(centre, 1.0, sharp);
+        if poses.len() <= 1 {
+            out.copy_from_slice(sharp);
+            return;
+        }
+        out.fill(0.0);
+        let weight = 1.0 / poses.len() as f32;
+        let (w, h) = (self.width as usize, self.height as usize);
+        for pose in poses {
+            let [a, b, c, d, e, f] = self.subframe_warp(centre, pose);
+            for (v, row) in out.chunks_exact_mut(w).enumerate() {
+                let (mut u_src, mut v_src) = (b * v as f32 + c, e * v as f32 + f);
+                for (u, o) in row.iter_mut().enumerate() {
+                    if u > 0 {
+                        u_src += a;
+                        v_src += d;
+                    }
+                    *o += weight * bilinear(sharp, w, h, u_src, v_src);
+                }
+            }
+        }
+    }
+
+    /// Affine map `[a, b, c, d, e, f]` with (u', v') = (a u + b v + c, d u +
+    /// e v + f): where the ground seen at pixel (u, v) from `other` appears
+    /// in the view from `centre`. Fitted on three pixels.
+    fn subframe_warp(&self, centre: &Pose, other: &Pose) -> [f32; 6] {
+        let cam = &self.camera;
+        let step = self.width as f64 / 4.0;
+        let pixels = [
+            (cam.cx, cam.cy),
+            (cam.cx + step, cam.cy),
+            (cam.cx, cam.cy + step),
+        ];
+        let mapped = pixels.map(|(u, v)| {
+            let (xn, yn) = cam.undistort_pixel(u, v);
+            let g = ground_point(other, xn, yn);
+            view_pixel(cam, centre, g).unwrap_or((u, v))
+        });
+        let (p0, p1, p2) = (mapped[0], mapped[1], mapped[2]);
+        let a = (p1.0 - p0.0) / step;
+        let d = (p1.1 - p0.1) / step;
+        let b = (p2.0 - p0.0) / step;
+        let e = (p2.1 - p0.1) / step;
+        let c = p0.0 - a * pixels[0].0 - b * pixels[0].1;
+        let f = p0.1 - d * pixels[0].0 - e * pixels[0].1;
+        [a, b, c, d, e, f].map(|v| v as f32)
+    }
+
+    /// Caches the cell mappings of the ground area inside the view: the
+    /// bounding box of the rays through the image border.
+    fn prepare_cells(&mut self, pose: &Pose, r: &[[f32; 3]; 3]) {
+        let (w, h) = (self.width as usize, self.height as usize);
+        let (px, py, alt) = (pose.x as f32, pose.y as f32, pose.altitude as f32);
+        // Rays that miss the ground are limited to 20 altitudes away.
+        let reach = 20.0 * alt;
+        let (mut x0, mut y0, mut x1, mut y1) = (px, py, px, py);
+        let border = (0..w)
+            .step_by(8)
+            .flat_map(|u| [u, (h - 1) * w + u])
+            .chain((0..h).step_by(8).flat_map(|v| [v * w, v * w + w - 1]));
+        for pixel in border {
+            let (xn, yn) = (self.rays[2 * pixel], self.rays[2 * pixel + 1]);
+            let dz = (r[2][0] * xn + r[2][1] * yn + r[2][2]).max(alt / reach);
+            let t = alt / dz;
+            let gx = px + t * (r[0][0] * xn + r[0][1] * yn + r[0][2]);
+            let gy = py + t * (r[1][0] * xn + r[1][1] * yn + r[1][2]);
+            (x0, x1, y0, y1) = (x0.min(gx), x1.max(gx), y0.min(gy), y1.max(gy));
+        }
+        self.ground.prepare(x0, y0, x1, y1, &mut self.cells);
+    }
+
+    /// Frame width in pixels.
+    pub fn width(&self) -> u32 {
+        self.width
+    }
+
+    /// Frame height in pixels.
+    pub fn height(&self) -> u32 {
+        self.height
+    }
+}
+
+/// Where the ray of ideal normalised coordinates (xn, yn) from `pose` meets
+/// the ground (world x, y), or the camera's nadir if it does not.
+pub fn ground_point(pose: &Pose, xn: f64, yn: f64) -> [f64; 2] {
+    let r = pose.rotation();
+    let dz = r[2][0] * xn + r[2][1] * yn + r[2][2];
+    if dz < MIN_RAY_Z as f64 {
+        return [pose.x, pose.y];
+    }
+    let t = pose.altitude / dz;
+    [
+        pose.x + t * (r[0][0] * xn + r[0][1] * yn + r[0][2]),
+        pose.y + t * (r[1][0] * xn + r[1][1] * yn + r[1][2]),
+    ]
+}
+
+/// The raw (distorted) pixel at which the ground point `g` appears from
+/// `pose`, or `None` if it is behind the camera.
+pub fn view_pixel(camera: &CameraModel, pose: &Pose, g: [f64; 2]) -> Option<(f64, f64)> {
+    let r = pose.rotation();
+    let d = [g[0] - pose.x, g[1] - pose.y, pose.altitude];
+    // Sensor coordinates: R^T d.
+    let p: [f64; 3] = [0, 1, 2].map(|i| r[0][i] * d[0] + r[1][i] * d[1] + r[2][i] * d[2]);
+    if p[2] <= 1e-6 {
+        return None;
+    }
+    Some(camera.project(p[0] / p[2], p[1] / p[2]))
+}
+
+/// Bilinear sample of a `w`×`h` image at (u, v), clamped to the edges.
+#[inline]
+fn bilinear(image: &[f32], w: usize, h: usize, u: f32, v: f32) -> f32 {
+    let u = u.clamp(0.0, (w - 1) as f32);
+    let v = v.clamp(0.0, (h - 1) as f32);
+    let (u0, v0) = (u as usize, v as usize);
+    let (u1, v1) = ((u0 + 1).min(w - 1), (v0 + 1).min(h - 1));
+    let (fu, fv) = (u - u0 as f32, v - v0 as f32);
+    let top = image[v0 * w + u0] + (image[v0 * w + u1] - image[v0 * w + u0]) * fu;
+    let bottom = image[v1 * w + u0] + (image[v1 * w + u1] - image[v1 * w + u0]) * fu;
+    top + (bottom - top) * fv
+}

@@ -1,0 +1,249 @@
+//! The CME emulator against ground truth: buffer format, pure translation,
+//! rotation about the optical axis.
+
+use piflow::sim::camera::CameraModel;
+use piflow::sim::cme::{cme_grid, CmeEmulator};
+use piflow::sim::ground::Ground;
+use piflow::sim::render::{ground_point, view_pixel, Renderer};
+use piflow::sim::texture::{Texture, TextureSpec};
+use piflow::sim::{cme_frame_bytes, NoiseLevel, Pose, Rig, Scenario, Trajectory, TEXEL_M};
+
+fn renderer(spec: &TextureSpec, width: u32, height: u32) -> Renderer {
+    let texture = Texture::load(spec, 7).expect("texture loads");
+    let ground = Ground::new(texture, TEXEL_M, 11);
+    Renderer::new(CameraModel::camera_v2(width, height), width, height, ground)
+}
+
+fn render(r: &mut Renderer, pose: &Pose) -> Vec<u8> {
+    let n = (r.width() * r.height()) as usize;
+    let (mut acc, mut frame) = (vec![0.0; n], vec![0; n]);
+    r.render(pose, &mut acc, &mut frame);
+    frame
+}
+
+/// Decoded entries `(x, y, sad)` of one buffer, row-major, padding included.
+fn entries(buffer: &[u8]) -> Vec<(i8, i8, u16)> {
+    buffer
+        .chunks_exact(4)
+        .map(|e| (e[0] as i8, e[1] as i8, u16::from_le_bytes([e[2], e[3]])))
+        .collect()
+}
+
+/// CME vectors of `cur` against `prev`.
+fn vectors(width: u32, height: u32, prev: &[u8], cur: &[u8]) -> Vec<(i8, i8, u16)> {
+    let mut cme = CmeEmulator::new(width, height);
+    let mut out = vec![0; cme.frame_bytes()];
+    cme.process(prev, &mut out);
+    cme.process(cur, &mut out);
+    entries(&out)
+}
+
+/// True vector (prev − cur) of every macroblock centre, from the exact
+/// projection of the ground point it sees; `None` near the border.
+fn true_vectors(
+    camera: &CameraModel,
+    width: u32,
+    height: u32,
+    prev: &Pose,
+    cur: &Pose,
+) -> Vec<Option<(f64, f64)>> {
+    let (cols, rows) = cme_grid(width, height);
+    let mut out = Vec::new();
+    for by in 0..rows {
+        for bx in 0..cols {
+            let (u, v) = (bx as f64 * 16.0 + 7.5, by as f64 * 16.0 + 7.5);
+            let (xn, yn) = camera.undistort_pixel(u, v);
+            let g = ground_point(cur, xn, yn);
+            let inside = |p: (f64, f64)| {
+                p.0 >= 8.0 && p.1 >= 8.0 && p.0 <= width as f64 - 9.0 && p.1 <= height as f64 - 9.0
+            };
+            let truth = view_pixel(camera, prev, g)
+                .filter(|&p| bx + 1 < cols && inside(p))
+                .map(|p| (p.0 - u, p.1 - v));
+            out.push(truth);
+        }
+    }
+    out
+}
+
+fn median(mut v: Vec<i32>) -> i32 {
+    v.sort_unstable();
+    v[v.len() / 2]
+}
+
+fn round_to_even(x: f64) -> i32 {
+    2 * (x / 2.0).round() as i32
+}
+
+#[test]
+fn buffer_format_on_a_noisy_flight() {
+    // 200×136 is not a multiple of 16: 13 block columns + padding, 9 rows.
+    let scenario = Scenario {
+        trajectory: Trajectory::Flight,
+        texture: TextureSpec::Procedural,
+        duration_s: 1.0,
+        noise: NoiseLevel::Harsh,
+        width: 200,
+        height: 136,
+        ..Scenario::default()
+    };
+    assert_eq!(cme_grid(200, 136), (14, 9));
+    assert_eq!(cme_frame_bytes(200, 136), 14 * 9 * 4);
+    assert_eq!(cme_frame_bytes(480, 480), 31 * 30 * 4);
+    let mut rig = Rig::new(&scenario).expect("rig");
+    let mut nonzero = 0;
+    while let Some(step) = rig.step() {
+        assert_eq!(step.cme.len(), 14 * 9 * 4);
+        let e = entries(step.cme);
+        if step.index == 0 {
+            assert!(
+                step.cme.iter().all(|&b| b == 0),
+                "first frame carries no vectors"
+            );
+        }
+        for (i, &(x, y, sad)) in e.iter().enumerate() {
+            if i % 14 == 13 {
+                assert_eq!((x, y, sad), (0, 0, 0), "padding column must be zero");
+            } else {
+                assert!(x % 2 == 0 && y % 2 == 0, "odd vector ({x},{y})");
+                assert!(x.abs() <= 64 && y.abs() <= 64);
+                nonzero += (x != 0 || y != 0) as usize;
+            }
+        }
+    }
+    assert!(nonzero > 0, "a moving camera yields vectors");
+}
+
+#[test]
+fn pure_translation_gives_truth_rounded_to_even() {
+    let (w, h) = (480, 480);
+    let mut r = renderer(&TextureSpec::Name("gravel".into()), w, h);
+    let camera = *r.camera();
+    let altitude = 0.46;
+    // Image displacements 6.3 px in x and −10.4 px in y at the principal point.
+    let (du, dv) = (6.3, -10.4);
+    let prev = Pose {
+        x: 0.3,
+        y: -0.2,
+        altitude,
+        ..Pose::default()
+    };
+    // prev = cur + v: the camera moved by +v·Z/f between the frames.
+    let cur = Pose {
+        x: prev.x + du * altitude / camera.fx,
+        y: prev.y + dv * altitude / camera.fy,
+        ..prev
+    };
+    let v = vectors(w, h, &render(&mut r, &prev), &render(&mut r, &cur));
+    let blocks: Vec<_> = v
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| i % 31 != 30)
+        .map(|(_, e)| *e)
+        .collect();
+    assert_eq!(
+        median(blocks.iter().map(|e| e.0 as i32).collect()),
+        round_to_even(du)
+    );
+    assert_eq!(
+        median(blocks.iter().map(|e| e.1 as i32).collect()),
+        round_to_even(dv)
+    );
+    // Block by block against the exact (distorted) field.
+    let truth = true_vectors(&camera, w, h, &prev, &cur);
+    let (mut good, mut total) = (0, 0);
+    for (e, t) in v.iter().zip(&truth) {
+        if let Some((tx, ty)) = t {
+            total += 1;
+            good += ((e.0 as f64 - tx).abs() <= 1.5 && (e.1 as f64 - ty).abs() <= 1.5) as usize;
+        }
+    }
+    assert!(
+        good * 100 >= total * 95,
+        "{good}/{total} blocks within 1.5 px of the truth"
+    );
+}
+
+#[test]
+fn rotation_about_the_optical_axis_follows_the_rotation_field() {
+    let (w, h) = (480, 480);
+    let mut r = renderer(&TextureSpec::Name("grass".into()), w, h);
+    let camera = *r.camera();
+    let prev = Pose {
+        x: 1.0,
+        y: 2.0,
+        altitude: 0.8,
+        yaw: 0.4,
+        ..Pose::default()
+    };
+    // 4° per frame: up to ~24 px at the image corners.
+    let cur = Pose {
+        yaw: prev.yaw + 4f64.to_radians(),
+        ..prev
+    };
+    let v = vectors(w, h, &render(&mut r, &prev), &render(&mut r, &cur));
+    let truth = true_vectors(&camera, w, h, &prev, &cur);
+    let (mut good, mut total, mut largest) = (0, 0, 0.0f64);
+    for (e, t) in v.iter().zip(&truth) {
+        if let Some((tx, ty)) = t {
+            total += 1;
+            largest = largest.max(tx.hypot(*ty));
+            good += ((e.0 as f64 - tx).abs() <= 1.5 && (e.1 as f64 - ty).abs() <= 1.5) as usize;
+        }
+    }
+    assert!(
+        largest > 20.0,
+        "the field must exercise large vectors ({largest})"
+    );
+    assert!(
+        good * 100 >= total * 90,
+        "{good}/{total} blocks within 1.5 px of the rotation field"
+    );
+}
+
+#[test]
+fn large_translation_near_the_search_limit() {
+    let (w, h) = (320, 240);
+    let mut r = renderer(&TextureSpec::Procedural, w, h);
+    let camera = *r.camera();
+    let altitude = 1.0;
+    let (du, dv) = (-50.2, 37.9);
+    let prev = Pose {
+        altitude,
+        ..Pose::default()
+    };
+    let cur = Pose {
+        x: du * altitude / camera.fx,
+        y: dv * altitude / camera.fy,
+        ..prev
+    };
+    let v = vectors(w, h, &render(&mut r, &prev), &render(&mut r, &cur));
+    let truth = true_vectors(&camera, w, h, &prev, &cur);
+    let (mut good, mut total) = (0, 0);
+    for (e, t) in v.iter().zip(&truth) {
+        if let Some((tx, ty)) = t {
+            total += 1;
+            good += ((e.0 as f64 - tx).abs() <= 1.5 && (e.1 as f64 - ty).abs() <= 1.5) as usize;
+        }
+    }
+    assert!(total > 50);
+    assert!(
+        good * 100 >= total * 90,
+        "{good}/{total} blocks within 1.5 px"
+    );
+}
+
+#[test]
+fn identical_frames_give_zero_vectors_and_sad() {
+    let (w, h) = (160, 128);
+    let mut r = renderer(&TextureSpec::Procedural, w, h);
+    let frame = render(
+        &mut r,
+        &Pose {
+            altitude: 0.5,
+            ..Pose::default()
+        },
+    );
+    let v = vectors(w, h, &frame, &frame);
+    assert!(v.iter().all(|&e| e == (0, 0, 0)));
+}

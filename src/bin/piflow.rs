@@ -16,12 +16,15 @@ struct Cli {
 enum Command {
     /// Benchmark the per-frame estimation on synthetic fields.
     Bench(tool::bench::BenchArgs),
+    /// Simulate a sensor rig and write a dataset.
+    Sim(tool::sim::SimArgs),
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result: Result<(), Box<dyn std::error::Error>> = match cli.command {
         Command::Bench(args) => tool::bench::run(&args).map_err(Into::into),
+        Command::Sim(args) => tool::sim::run(&args).map_err(Into::into),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,3 +1,4 @@
 //! Subcommands of the host tool `piflow`.
 
 pub mod bench;
+pub mod sim;

@@ -18,6 +18,8 @@ enum Command {
     Bench(tool::bench::BenchArgs),
     /// Simulate a sensor rig and write a dataset.
     Sim(tool::sim::SimArgs),
+    /// Describe, list, get or set the sensor's parameters.
+    Param(tool::param::ParamArgs),
 }
 
 fn main() -> ExitCode {
@@ -25,6 +27,7 @@ fn main() -> ExitCode {
     let result: Result<(), Box<dyn std::error::Error>> = match cli.command {
         Command::Bench(args) => tool::bench::run(&args).map_err(Into::into),
         Command::Sim(args) => tool::sim::run(&args).map_err(Into::into),
+        Command::Param(args) => tool::param::run(&args).map_err(Into::into),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,256 @@
+//! Daemon configuration: built-in defaults < TOML config file < persisted
+//! parameters < command-line overrides.
+//!
+//! The config file (e.g. `piflow.toml` on the boot partition):
+//!
+//! ```toml
+//! source = "replay:/data/dataset"
+//! links = ["serial:/dev/ttySC0:115200"]
+//! data_dir = "/data"
+//!
+//! [params]
+//! BFLOW_RATE = 20
+//! SYS_ID = 81
+//! ```
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use serde::Deserialize;
+
+use super::transport::LinkUrl;
+use crate::camera::SourceSpec;
+use crate::params::{Params, Store, StoreError};
+
+/// The TOML config file, as written.
+#[derive(Clone, Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ConfigFile {
+    /// Frame source (`sim:…` or `replay:DIR`).
+    pub source: Option<String>,
+    /// MAVLink links.
+    pub links: Option<Vec<String>>,
+    /// Directory of the persisted parameters.
+    pub data_dir: Option<PathBuf>,
+    /// Parameter values by name.
+    pub params: Option<toml::Table>,
+}
+
+/// A config file that cannot be used.
+#[derive(Debug)]
+pub struct ConfigError(pub String);
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+impl ConfigFile {
+    /// Reads and parses `path`; errors name the file and line.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ConfigError(format!("{}: {e}", path.display())))?;
+        Self::parse(&text).map_err(|e| ConfigError(format!("{}: {e}", path.display())))
+    }
+
+    /// Parses TOML text.
+    pub fn parse(text: &str) -> Result<Self, ConfigError> {
+        toml::from_str(text).map_err(|e| {
+            let line = e
+                .span()
+                .map(|s| text[..s.start.min(text.len())].matches('\n').count() + 1);
+            let msg = e.message().to_string();
+            ConfigError(match line {
+                Some(l) => format!("line {l}: {msg}"),
+                None => msg,
+            })
+        })
+    }
+}
+
+/// What the command line says (each field overrides the config file).
+#[derive(Clone, Debug, Default)]
+pub struct Overrides {
+    /// `--source`.
+    pub source: Option<String>,
+    /// `--link` (replaces the file's links when not empty).
+    pub links: Vec<String>,
+    /// `--data-dir`.
+    pub data_dir: Option<PathBuf>,
+    /// `--duration`.
+    pub duration: Option<Duration>,
+    /// `--set NAME=VALUE`.
+    pub params: Vec<String>,
+}
+
+/// Everything the daemon needs to run.
+#[derive(Clone, Debug)]
+pub struct DaemonConfig {
+    /// Frame source; `None` runs without camera (HEARTBEAT, parameters).
+    pub source: Option<SourceSpec>,
+    /// MAVLink links.
+    pub links: Vec<LinkUrl>,
+    /// Where parameters persist; `None` keeps them in memory only.
+    pub data_dir: Option<PathBuf>,
+    /// Stop after this long (tests).
+    pub duration: Option<Duration>,
+    /// The resolved parameters.
+    pub params: Params,
+}
+
+/// The resolved configuration and the problems met on the way (each is
+/// reported; none stops the daemon).
+pub fn resolve(file: Option<&ConfigFile>, cli: &Overrides) -> (DaemonConfig, Vec<String>) {
+    let mut warnings = Vec::new();
+    let empty = ConfigFile::default();
+    let file = file.unwrap_or(&empty);
+    let mut params = Params::default();
+    if let Some(table) = &file.params {
+        for (name, value) in table {
+            let text = match value {
+                toml::Value::Integer(i) => i.to_string(),
+                toml::Value::Float(f) => f.to_string(),
+                toml::Value::Boolean(b) => u8::from(*b).to_string(),
+                other => other.to_string(),
+            };
+            if let Err(e) = params.set_text(name, &text) {
+                warnings.push(format!("config file: {e}"));
+            }
+        }
+    }
+    let data_dir = cli.data_dir.clone().or_else(|| file.data_dir.clone());
+    if let Some(dir) = &data_dir {
+        load_persisted(&Store::new(dir), &mut params, &mut warnings);
+    }
+    if let Err(e) = params.apply_overrides(&cli.params) {
+        warnings.push(format!("command line: {e}"));
+    }
+    let source = match cli.source.as_ref().or(file.source.as_ref()) {
+        Some(s) => match s.parse::<SourceSpec>() {
+            Ok(spec) => Some(spec),
+            Err(e) => {
+                warnings.push(format!("source: {e}"));
+                None
+            }
+        },
+        None => None,
+    };
+    let link_texts = if cli.links.is_empty() {
+        file.links.clone().unwrap_or_default()
+    } else {
+        cli.links.clone()
+    };
+    let mut links = Vec::new();
+    for text in &link_texts {
+        match text.parse::<LinkUrl>() {
+            Ok(url) => links.push(url),
+            Err(e) => warnings.push(e.to_string()),
+        }
+    }
+    let config = DaemonConfig {
+        source,
+        links,
+        data_dir,
+        duration: cli.duration,
+        params,
+    };
+    (config, warnings)
+}
+
+/// Loads the store into `params`; a damaged store is moved aside and the
+/// values so far are kept.
+fn load_persisted(store: &Store, params: &mut Params, warnings: &mut Vec<String>) {
+    match store.load() {
+        Ok(Some((stored, notes))) => {
+            warnings.extend(notes);
+            *params = stored;
+        }
+        Ok(None) => {}
+        Err(e @ (StoreError::Corrupt(_) | StoreError::UnknownVersion(_))) => {
+            let path = store.path();
+            let aside = path.with_extension("txt.bad");
+            let moved = std::fs::rename(&path, &aside).is_ok();
+            warnings.push(format!(
+                "{e}; using defaults{}",
+                if moved {
+                    format!(" (damaged file kept as {})", aside.display())
+                } else {
+                    String::new()
+                }
+            ));
+        }
+        Err(e) => warnings.push(format!("{e}; using defaults")),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::params::ParamId;
+
+    #[test]
+    fn precedence_defaults_file_store_cli() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = ConfigFile::parse(
+            "links = [\"udpout:127.0.0.1:14550\"]\n[params]\nBFLOW_RATE = 10\nSYS_ID = 5\nCAM_FPS = 40\n",
+        )
+        .unwrap();
+        let mut stored = Params::default();
+        stored.set_text("SYS_ID", "6").unwrap();
+        stored.set_text("CAM_FPS", "50").unwrap();
+        Store::new(dir.path()).save(&stored).unwrap();
+        let cli = Overrides {
+            data_dir: Some(dir.path().to_path_buf()),
+            params: vec!["CAM_FPS=60".into()],
+            ..Overrides::default()
+        };
+        let (config, warnings) = resolve(Some(&file), &cli);
+        assert!(warnings.is_empty(), "{warnings:?}");
+        // The store holds every writable value, so it wins over the file.
+        assert_eq!(config.params.f32(ParamId::BflowRate), 20.0);
+        assert_eq!(config.params.int(ParamId::SysId), 6);
+        assert_eq!(config.params.int(ParamId::CamFps), 60);
+        assert_eq!(config.links.len(), 1);
+
+        let (config, _) = resolve(Some(&file), &Overrides::default());
+        assert_eq!(config.params.f32(ParamId::BflowRate), 10.0);
+        assert_eq!(config.params.int(ParamId::SysId), 5);
+    }
+
+    #[test]
+    fn bad_inputs_are_reported_not_fatal() {
+        let err = ConfigFile::parse("links = [\n[params\n").unwrap_err();
+        assert!(err.0.contains("line"), "{err}");
+        assert!(ConfigFile::parse("colour = 3").is_err());
+        let file = ConfigFile::parse(
+            "source = \"cam\"\nlinks = [\"tcp:x\"]\n[params]\nNOPE = 1\nSYS_ID = 999\n",
+        )
+        .unwrap();
+        let (config, warnings) = resolve(Some(&file), &Overrides::default());
+        assert_eq!(warnings.len(), 4, "{warnings:?}");
+        assert!(config.source.is_none() && config.links.is_empty());
+        assert_eq!(config.params, Params::default());
+    }
+
+    #[test]
+    fn corrupt_store_is_replaced_by_defaults() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(
+            dir.path().join(crate::params::STORE_FILE),
+            "garbage\x00\x01",
+        )
+        .unwrap();
+        let cli = Overrides {
+            data_dir: Some(dir.path().to_path_buf()),
+            ..Overrides::default()
+        };
+        let (config, warnings) = resolve(None, &cli);
+        assert_eq!(config.params, Params::default());
+        assert_eq!(warnings.len(), 1);
+        assert!(dir.path().join("params.txt.bad").exists());
+    }
+}

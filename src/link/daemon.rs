@@ -1,0 +1,481 @@
+//! The daemon's main loop.
+//!
+//! Threads:
+//! - the frame thread paces the frame source in real time, runs the
+//!   estimation pipeline and adds each estimate to the [`FlowAccumulator`];
+//! - the service thread (the caller's) sends the flow messages at BFLOW_RATE
+//!   and HEARTBEAT at 1 Hz whatever the camera does, answers parameter
+//!   requests and commands, and reports link statistics;
+//! - each link has its own reader and writer thread ([`Hub`]).
+//!
+//! Nothing in the frame path allocates or waits for I/O: estimates go into
+//! the accumulator under a short lock, messages into fixed-capacity queues.
+
+use std::fmt;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread;
+use std::time::Duration;
+
+use mavlink::dialects::common::MavSeverity;
+use nix::time::{clock_gettime, ClockId};
+
+use super::config::DaemonConfig;
+use super::flow_window::FlowAccumulator;
+use super::hub::{Hub, Identity, Outbox, Sink};
+use super::messages::{self, FlowContext};
+use super::service::{ExitRequest, Service};
+use crate::camera::{self, FrameSource, SensorFrame};
+use crate::motion::camera::{CameraModel, Intrinsics};
+use crate::motion::ransac::RansacConfig;
+use crate::odometry::{latest_range, Pipeline, PipelineConfig};
+use crate::params::{ParamId, Params, Store};
+use crate::sensors::RangeSample;
+use crate::time::Micros;
+
+/// Interval between two parameters of a streamed list.
+const PARAM_STREAM_INTERVAL_US: Micros = 10_000;
+/// Longest the service loop waits for a request.
+const MAX_WAIT_US: Micros = 20_000;
+/// Time given to the writers to flush a reply before a reboot/shutdown.
+const EXIT_FLUSH: Duration = Duration::from_millis(200);
+
+/// Why the daemon returned.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Exit {
+    /// The stop flag was set (SIGINT/SIGTERM).
+    Stopped,
+    /// `--duration` elapsed.
+    Elapsed,
+    /// MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN asked for a restart.
+    Reboot,
+    /// MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN asked for a shutdown.
+    Shutdown,
+}
+
+/// The daemon could not start.
+#[derive(Debug)]
+pub struct DaemonError(pub String);
+
+impl fmt::Display for DaemonError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for DaemonError {}
+
+/// CLOCK_MONOTONIC in µs.
+pub fn monotonic_us() -> Micros {
+    match clock_gettime(ClockId::CLOCK_MONOTONIC) {
+        Ok(t) => t.tv_sec() as Micros * 1_000_000 + t.tv_nsec() as Micros / 1_000,
+        Err(_) => 0,
+    }
+}
+
+/// Runs the daemon until stopped, `config.duration` elapses or a reboot /
+/// shutdown is commanded (`stop` is polled, so a signal handler may set
+/// it). `notices` (configuration problems) are sent as
+/// STATUSTEXT once the links are open.
+pub fn run_daemon(
+    config: &DaemonConfig,
+    notices: &[String],
+    stop: &AtomicBool,
+) -> Result<Exit, DaemonError> {
+    let mut notices = notices.to_vec();
+    let max_sad = config.params.int(ParamId::BflowVThld) as u16;
+    let source = match &config.source {
+        Some(spec) => match camera::open(spec, max_sad) {
+            Ok(s) => Some(s),
+            Err(e) => {
+                notices.push(format!("camera: {e}"));
+                None
+            }
+        },
+        None => None,
+    };
+    run_with_source(config, source, &notices, stop)
+}
+
+/// Latency from a frame's timestamp to the message carrying it.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct LatencyStats {
+    /// Messages measured.
+    pub count: u64,
+    /// Sum of the latencies (µs).
+    pub sum_us: u64,
+    /// Largest latency (µs).
+    pub max_us: u64,
+}
+
+impl LatencyStats {
+    fn add(&mut self, us: u64) {
+        self.count += 1;
+        self.sum_us += us;
+        self.max_us = self.max_us.max(us);
+    }
+
+    /// Mean latency (µs), 0 without measurements.
+    pub fn mean_us(&self) -> u64 {
+        self.sum_us.checked_div(self.count).unwrap_or(0)
+    }
+}
+
+/// Like [`run_daemon`] with an already opened frame source (or none):
+/// the entry point for real camera and sensor back-ends.
+pub fn run_with_source(
+    config: &DaemonConfig,
+    source: Option<Box<dyn FrameSource>>,
+    notices: &[String],
+    stop: &AtomicBool,
+) -> Result<Exit, DaemonError> {
+    let params = &config.params;
+    let identity = Arc::new(Identity::new(
+        params.int(ParamId::SysId) as u8,
+        params.int(ParamId::SysCompId) as u8,
+    ));
+    let mut hub = Hub::open(
+        &config.links,
+        params.int(ParamId::LinkBaud) as u32,
+        Arc::clone(&identity),
+    )
+    .map_err(|e| DaemonError(e.to_string()))?;
+    let mut outbox = hub.outbox();
+    for n in notices {
+        eprintln!("piflowd: {n}");
+        outbox.broadcast(&messages::statustext(MavSeverity::MAV_SEVERITY_WARNING, n));
+    }
+    let store = config.data_dir.as_ref().map(Store::new);
+    let mut service = Service::new(params.clone(), store, identity);
+    let accumulator = Arc::new(Mutex::new(FlowAccumulator::new(
+        params.int(ParamId::FlowMinQual) as u8,
+    )));
+    let frames_stop = Arc::new(AtomicBool::new(false));
+    let camera_alive = Arc::new(AtomicBool::new(source.is_some()));
+    let frame_thread = source.map(|source| {
+        let worker = FrameWorker {
+            source,
+            pipeline_params: params.clone(),
+            accumulator: Arc::clone(&accumulator),
+            outbox: hub.outbox(),
+            stop: Arc::clone(&frames_stop),
+            alive: Arc::clone(&camera_alive),
+        };
+        thread::spawn(move || worker.run())
+    });
+    if frame_thread.is_none() {
+        let text = "no camera: sending HEARTBEAT and parameters only";
+        eprintln!("piflowd: {text}");
+        outbox.broadcast(&messages::statustext(
+            MavSeverity::MAV_SEVERITY_WARNING,
+            text,
+        ));
+    }
+    let mut service_loop = ServiceLoop {
+        start_us: monotonic_us(),
+        deadline_us: config
+            .duration
+            .map(|d| monotonic_us() + d.as_micros() as Micros),
+        accumulator,
+        camera_alive,
+        latency: LatencyStats::default(),
+        window_latency: LatencyStats::default(),
+    };
+    let exit = service_loop.run(&mut hub, &mut service, &mut outbox, stop);
+    frames_stop.store(true, Ordering::Relaxed);
+    if let Some(t) = frame_thread {
+        // A panicked frame thread has already reported through the camera flag.
+        let _ = t.join();
+    }
+    if matches!(exit, Exit::Reboot | Exit::Shutdown) {
+        thread::sleep(EXIT_FLUSH);
+    }
+    hub.shutdown();
+    let l = service_loop.latency;
+    eprintln!(
+        "piflowd: frame-to-message latency: mean {} us, max {} us over {} messages",
+        l.mean_us(),
+        l.max_us,
+        l.count
+    );
+    Ok(exit)
+}
+
+/// State of the service thread.
+struct ServiceLoop {
+    start_us: Micros,
+    deadline_us: Option<Micros>,
+    accumulator: Arc<Mutex<FlowAccumulator>>,
+    camera_alive: Arc<AtomicBool>,
+    latency: LatencyStats,
+    window_latency: LatencyStats,
+}
+
+impl ServiceLoop {
+    fn run(
+        &mut self,
+        hub: &mut Hub,
+        service: &mut Service,
+        outbox: &mut Outbox,
+        stop: &AtomicBool,
+    ) -> Exit {
+        let mut now = monotonic_us();
+        let mut next_flow = now;
+        let mut next_heartbeat = now;
+        let mut next_stats = now + 1_000_000;
+        let mut next_stream = now;
+        loop {
+            if stop.load(Ordering::Relaxed) {
+                return Exit::Stopped;
+            }
+            if self.deadline_us.is_some_and(|d| now >= d) {
+                return Exit::Elapsed;
+            }
+            match service.exit_request() {
+                Some(ExitRequest::Reboot) => return Exit::Reboot,
+                Some(ExitRequest::Shutdown) => return Exit::Shutdown,
+                None => {}
+            }
+            let params = service.params().clone();
+            if now >= next_heartbeat {
+                let healthy = self.camera_alive.load(Ordering::Relaxed);
+                outbox.broadcast(&messages::heartbeat(healthy));
+                next_heartbeat += 1_000_000;
+            }
+            if now >= next_flow {
+                self.send_flow(&params, now, outbox);
+                let period = (1e6 / params.get(ParamId::BflowRate)) as Micros;
+                next_flow += period;
+                if next_flow <= now {
+                    next_flow = now + period;
+                }
+            }
+            let stat_period = params.int(ParamId::LinkStatPer) as Micros * 1_000_000;
+            if stat_period > 0 && now >= next_stats {
+                self.send_stats(hub, service, now, outbox);
+                next_stats = now + stat_period;
+            }
+            if service.streaming() && now >= next_stream {
+                service.poll_stream(outbox);
+                next_stream = now + PARAM_STREAM_INTERVAL_US;
+            }
+            let mut wake = next_flow.min(next_heartbeat).min(now + MAX_WAIT_US);
+            if service.streaming() {
+                wake = wake.min(next_stream);
+            }
+            let wait = Duration::from_micros(wake.saturating_sub(monotonic_us()));
+            if let Some(request) = hub.recv(wait) {
+                service.handle(&request, outbox);
+            }
+            now = monotonic_us();
+        }
+    }
+
+    fn send_flow(&mut self, params: &Params, now: Micros, outbox: &mut Outbox) {
+        let (window, range, temperature) = match self.accumulator.lock() {
+            Ok(mut acc) => {
+                acc.set_min_quality(params.int(ParamId::FlowMinQual) as u8);
+                (acc.take(), acc.last_range(), acc.temperature_c())
+            }
+            Err(_) => return,
+        };
+        let ctx = FlowContext {
+            now_us: now,
+            sensor_id: params.int(ParamId::SysSensorId) as u8,
+            focal_px: [params.f32(ParamId::CamFx), params.f32(ParamId::CamFy)],
+            range,
+            range_timeout_us: params.int(ParamId::SonarTimeout) as Micros * 1_000,
+            temperature_c: temperature,
+        };
+        let mask = params.int(ParamId::LinkMsgMask);
+        if mask & 1 != 0 {
+            outbox.broadcast(&messages::optical_flow_rad(&window, &ctx));
+        }
+        if mask & 2 != 0 {
+            outbox.broadcast(&messages::optical_flow(&window, &ctx));
+        }
+        if mask & 4 != 0 {
+            outbox.broadcast(&messages::distance_sensor(&ctx));
+        }
+        if let Some(t) = window.newest_frame_us {
+            let latency = monotonic_us().saturating_sub(t);
+            self.latency.add(latency);
+            self.window_latency.add(latency);
+        }
+    }
+
+    /// Link counters as NAMED_VALUE_INT (names ≤ 10 characters), summed
+    /// over all links.
+    fn send_stats(&mut self, hub: &Hub, service: &Service, now: Micros, outbox: &mut Outbox) {
+        let ms = ((now - self.start_us) / 1000) as u32;
+        let sum = |f: &dyn Fn(&super::hub::LinkStats) -> u64| -> i64 {
+            hub.stats().iter().map(|s| f(s)).sum::<u64>() as i64
+        };
+        let counters = [
+            ("RX_FRAMES", sum(&|s| s.rx_frames.load(Ordering::Relaxed))),
+            ("RX_JUNK_B", sum(&|s| s.rx_junk_bytes())),
+            (
+                "RX_UNDEC",
+                sum(&|s| s.rx_undecodable.load(Ordering::Relaxed)),
+            ),
+            ("RX_DROP", sum(&|s| s.rx_dropped.load(Ordering::Relaxed))),
+            ("RX_IGNORE", service.ignored_requests() as i64),
+            ("TX_FRAMES", sum(&|s| s.tx_frames.load(Ordering::Relaxed))),
+            ("TX_DROP", sum(&|s| s.tx_dropped.load(Ordering::Relaxed))),
+            ("LAT_US", self.window_latency.mean_us() as i64),
+            ("LAT_MAX_US", self.window_latency.max_us as i64),
+        ];
+        for (name, value) in counters {
+            outbox.broadcast(&messages::named_int(ms, name, value));
+        }
+        self.window_latency = LatencyStats::default();
+    }
+}
+
+/// The frame thread: source → pipeline → accumulator, in real time.
+struct FrameWorker {
+    source: Box<dyn FrameSource>,
+    pipeline_params: Params,
+    accumulator: Arc<Mutex<FlowAccumulator>>,
+    outbox: Outbox,
+    stop: Arc<AtomicBool>,
+    alive: Arc<AtomicBool>,
+}
+
+/// A source more than this far behind real time is re-anchored.
+const MAX_LAG_US: i64 = 1_000_000;
+
+impl FrameWorker {
+    fn run(mut self) {
+        let p = self.pipeline_params.clone();
+        let mut pipeline = Pipeline::new(pipeline_config(&p, self.source.camera()));
+        let mut frame = SensorFrame::boxed();
+        let mut offset: Option<i64> = None;
+        let mut t_prev: Option<Micros> = None;
+        let mut last_range: Option<RangeSample> = None;
+        let use_gyro = p.int(ParamId::GyroEnable) != 0 && p.int(ParamId::BflowGyroCom) != 0;
+        let use_sonar = p.int(ParamId::SonarEnable) != 0;
+        let bias = [
+            p.f32(ParamId::GyroBiasX),
+            p.f32(ParamId::GyroBiasY),
+            p.f32(ParamId::GyroBiasZ),
+        ];
+        let range_timeout = p.int(ParamId::SonarTimeout) as Micros * 1_000;
+        while !self.stop.load(Ordering::Relaxed) {
+            match self.source.next_frame(&mut frame) {
+                Ok(true) => {}
+                Ok(false) => {
+                    self.lost("camera: source ended");
+                    return;
+                }
+                Err(e) => {
+                    self.lost(&format!("camera lost: {e}"));
+                    return;
+                }
+            }
+            let source_t = frame.t_us as i64;
+            let now = monotonic_us() as i64;
+            let off = match offset {
+                Some(o) if now - (source_t + o) <= MAX_LAG_US => o,
+                _ => {
+                    let o = now - source_t;
+                    println!("piflowd: source time {source_t} us = monotonic {now} us");
+                    t_prev = None;
+                    o
+                }
+            };
+            offset = Some(off);
+            frame.shift_time(off);
+            if !sleep_until(frame.t_us, &self.stop) {
+                return;
+            }
+            for g in &mut frame.gyro {
+                for (r, b) in g.rate.iter_mut().zip(bias) {
+                    *r -= b;
+                }
+            }
+            if use_sonar {
+                if let Some(r) = frame.range.last() {
+                    last_range = Some(*r);
+                }
+            }
+            let range_m = last_range.and_then(|r| latest_range(&[r], frame.t_us, range_timeout));
+            let gyro: &[_] = if use_gyro && frame.gyro_present {
+                &frame.gyro
+            } else {
+                &[]
+            };
+            let estimate =
+                t_prev.map(|tp| pipeline.process(&frame.field, tp, frame.t_us, gyro, range_m));
+            t_prev = Some(frame.t_us);
+            if let Ok(mut acc) = self.accumulator.lock() {
+                if let Some(e) = &estimate {
+                    acc.add(e);
+                }
+                if use_sonar {
+                    for r in &frame.range {
+                        acc.add_range(*r);
+                    }
+                }
+                acc.set_temperature(frame.temperature_c);
+            }
+        }
+    }
+
+    fn lost(&mut self, text: &str) {
+        eprintln!("piflowd: {text}");
+        self.alive.store(false, Ordering::Relaxed);
+        self.outbox.broadcast(&messages::statustext(
+            MavSeverity::MAV_SEVERITY_CRITICAL,
+            text,
+        ));
+    }
+}
+
+/// Sleeps until CLOCK_MONOTONIC reaches `t_us`; false if stopped meanwhile.
+fn sleep_until(t_us: Micros, stop: &AtomicBool) -> bool {
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            return false;
+        }
+        let now = monotonic_us();
+        if now >= t_us {
+            return true;
+        }
+        thread::sleep(Duration::from_micros((t_us - now).min(100_000)));
+    }
+}
+
+/// The pipeline settings from the parameters; `camera` (from a simulated or
+/// recorded source) replaces the CAM_* parameters.
+pub fn pipeline_config(p: &Params, camera: Option<CameraModel>) -> PipelineConfig {
+    let defaults = PipelineConfig::default();
+    let camera = camera.unwrap_or(CameraModel {
+        intrinsics: Intrinsics {
+            fx: p.f32(ParamId::CamFx),
+            fy: p.f32(ParamId::CamFy),
+            cx: p.f32(ParamId::CamCx),
+            cy: p.f32(ParamId::CamCy),
+        },
+        distortion: [
+            p.f32(ParamId::CamK1),
+            p.f32(ParamId::CamK2),
+            p.f32(ParamId::CamP1),
+            p.f32(ParamId::CamP2),
+            p.f32(ParamId::CamK3),
+        ],
+    });
+    PipelineConfig {
+        camera,
+        ransac: RansacConfig {
+            threshold: p.f32(ParamId::RansacThr),
+            confidence: p.f32(ParamId::RansacConf),
+            max_iterations: p.int(ParamId::RansacMaxIt) as u32,
+            seed: p.int(ParamId::RansacSeed) as u64,
+            ..defaults.ransac
+        },
+        max_sad: p.int(ParamId::BflowVThld) as u16,
+        range_timeout_us: p.int(ParamId::SonarTimeout) as Micros * 1_000,
+        ..defaults
+    }
+}

@@ -1,0 +1,337 @@
+//! Building the outgoing MAVLink messages (DESIGN.md §4 wire conventions).
+
+use mavlink::dialects::common::{
+    MavAutopilot, MavDistanceSensor, MavMessage, MavModeFlag, MavParamType, MavProtocolCapability,
+    MavSensorOrientation, MavSeverity, MavState, MavType, AUTOPILOT_VERSION_DATA,
+    DISTANCE_SENSOR_DATA, HEARTBEAT_DATA, NAMED_VALUE_INT_DATA, OPTICAL_FLOW_DATA,
+    OPTICAL_FLOW_RAD_DATA, PARAM_VALUE_DATA, STATUSTEXT_DATA,
+};
+
+use super::flow_window::FlowWindow;
+use crate::params::{ParamKind, Params, COUNT, TABLE};
+use crate::sensors::RangeSample;
+use crate::time::Micros;
+
+/// Smallest distance the HRLV-EZ4 reports (cm).
+pub const RANGE_MIN_CM: u16 = 30;
+/// Largest distance the HRLV-EZ4 reports (cm).
+pub const RANGE_MAX_CM: u16 = 500;
+
+/// Parameter encoding advertised in AUTOPILOT_VERSION: values are C-cast to
+/// float (an INT32 of 12 travels as 12.0).
+pub const PARAM_ENCODING: MavProtocolCapability =
+    MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST;
+
+/// What the flow messages need besides the integrated window.
+#[derive(Clone, Copy, Debug)]
+pub struct FlowContext {
+    /// Send time, CLOCK_MONOTONIC µs.
+    pub now_us: Micros,
+    /// sensor_id field.
+    pub sensor_id: u8,
+    /// Focal length along x and y (px), for the dpix fields of OPTICAL_FLOW.
+    pub focal_px: [f32; 2],
+    /// The newest range reading, if any.
+    pub range: Option<RangeSample>,
+    /// Age after which a range reading counts as lost (µs).
+    pub range_timeout_us: Micros,
+    /// Sensor temperature, if known.
+    pub temperature_c: Option<f32>,
+}
+
+impl FlowContext {
+    /// The range reading if it is fresh and within the sensor's limits.
+    fn valid_range(&self) -> Option<RangeSample> {
+        let r = self.range?;
+        let age = self.now_us.saturating_sub(r.t_us);
+        let cm = r.distance_m * 100.0;
+        let in_limits = cm >= RANGE_MIN_CM as f32 && cm <= RANGE_MAX_CM as f32;
+        (age <= self.range_timeout_us && in_limits).then_some(r)
+    }
+
+    fn time_usec(&self, w: &FlowWindow) -> u64 {
+        w.newest_frame_us.unwrap_or(self.now_us)
+    }
+}
+
+/// OPTICAL_FLOW_RAD (PX4): uncompensated flow angles with the gyro angles
+/// beside them; NaN gyro without gyro, distance −1 when unknown.
+pub fn optical_flow_rad(w: &FlowWindow, ctx: &FlowContext) -> MavMessage {
+    let gyro = w.gyro_rad.unwrap_or([f32::NAN; 3]);
+    let range = ctx.valid_range();
+    MavMessage::OPTICAL_FLOW_RAD(OPTICAL_FLOW_RAD_DATA {
+        time_usec: ctx.time_usec(w),
+        integration_time_us: w.integration_time_us,
+        integrated_x: w.flow_rad[0],
+        integrated_y: w.flow_rad[1],
+        integrated_xgyro: gyro[0],
+        integrated_ygyro: gyro[1],
+        integrated_zgyro: gyro[2],
+        time_delta_distance_us: range
+            .map(|r| ctx.now_us.saturating_sub(r.t_us).min(u32::MAX as u64) as u32)
+            .unwrap_or(0),
+        distance: range.map(|r| r.distance_m).unwrap_or(-1.0),
+        temperature: ctx
+            .temperature_c
+            .map(|c| (c * 100.0).clamp(i16::MIN as f32, i16::MAX as f32) as i16)
+            .unwrap_or(0),
+        sensor_id: ctx.sensor_id,
+        quality: w.quality,
+    })
+}
+
+/// OPTICAL_FLOW (ArduPilot): flow rates in the MAVLink 2 extension fields
+/// (rad/s, same axes and signs as OPTICAL_FLOW_RAD), metric velocity in
+/// `flow_comp_m_x/y`, the same angles in deci-pixels in `flow_x/y`.
+pub fn optical_flow(w: &FlowWindow, ctx: &FlowContext) -> MavMessage {
+    let dt = w.integration_time_us as f32 * 1e-6;
+    let rate = if dt > 0.0 {
+        [w.flow_rad[0] / dt, w.flow_rad[1] / dt]
+    } else {
+        [0.0; 2]
+    };
+    let dpix = |angle: f32, f: f32| (angle * f * 10.0).round().clamp(-32768.0, 32767.0) as i16;
+    MavMessage::OPTICAL_FLOW(OPTICAL_FLOW_DATA {
+        time_usec: ctx.time_usec(w),
+        flow_comp_m_x: w.velocity[0],
+        flow_comp_m_y: w.velocity[1],
+        ground_distance: ctx.valid_range().map(|r| r.distance_m).unwrap_or(-1.0),
+        flow_x: dpix(w.flow_rad[0], ctx.focal_px[1]),
+        flow_y: dpix(w.flow_rad[1], ctx.focal_px[0]),
+        sensor_id: ctx.sensor_id,
+        quality: w.quality,
+        flow_rate_x: rate[0],
+        flow_rate_y: rate[1],
+    })
+}
+
+/// DISTANCE_SENSOR: downward ultrasound; a lost or out-of-range reading is
+/// sent with signal_quality 1 ("invalid").
+pub fn distance_sensor(ctx: &FlowContext) -> MavMessage {
+    let range = ctx.valid_range();
+    let (current, quality) = match range {
+        Some(r) => ((r.distance_m * 100.0).round() as u16, 100),
+        None => (0, 1),
+    };
+    MavMessage::DISTANCE_SENSOR(DISTANCE_SENSOR_DATA {
+        time_boot_ms: (range.map(|r| r.t_us).unwrap_or(ctx.now_us) / 1000) as u32,
+        min_distance: RANGE_MIN_CM,
+        max_distance: RANGE_MAX_CM,
+        current_distance: current,
+        mavtype: MavDistanceSensor::MAV_DISTANCE_SENSOR_ULTRASOUND,
+        id: ctx.sensor_id,
+        orientation: MavSensorOrientation::MAV_SENSOR_ROTATION_PITCH_270,
+        // 1 cm² variance: the HRLV-EZ4 resolves 1 mm and is specified to ~1 %.
+        covariance: 1,
+        horizontal_fov: 0.0,
+        vertical_fov: 0.0,
+        quaternion: [0.0; 4],
+        signal_quality: quality,
+    })
+}
+
+/// HEARTBEAT of an onboard sensor that is no autopilot.
+pub fn heartbeat(healthy: bool) -> MavMessage {
+    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode: 0,
+        mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
+        base_mode: MavModeFlag::empty(),
+        system_status: if healthy {
+            MavState::MAV_STATE_ACTIVE
+        } else {
+            MavState::MAV_STATE_CRITICAL
+        },
+        mavlink_version: 3,
+    })
+}
+
+/// STATUSTEXT (truncated to the 50 characters of one chunk).
+pub fn statustext(severity: MavSeverity, text: &str) -> MavMessage {
+    let mut end = text.len().min(50);
+    while !text.is_char_boundary(end) {
+        end -= 1;
+    }
+    MavMessage::STATUSTEXT(STATUSTEXT_DATA {
+        severity,
+        text: text[..end].into(),
+        id: 0,
+        chunk_seq: 0,
+    })
+}
+
+/// NAMED_VALUE_INT carrying one counter.
+pub fn named_int(time_boot_ms: u32, name: &str, value: i64) -> MavMessage {
+    MavMessage::NAMED_VALUE_INT(NAMED_VALUE_INT_DATA {
+        time_boot_ms,
+        value: value.clamp(i32::MIN as i64, i32::MAX as i64) as i32,
+        name: name.into(),
+    })
+}
+
+/// MAVLink type of a parameter on the wire.
+pub fn param_type(kind: ParamKind) -> MavParamType {
+    match kind {
+        ParamKind::Int => MavParamType::MAV_PARAM_TYPE_INT32,
+        ParamKind::Real => MavParamType::MAV_PARAM_TYPE_REAL32,
+    }
+}
+
+/// PARAM_VALUE for the parameter at `index` (C-cast encoding).
+pub fn param_value(params: &Params, index: usize) -> Option<MavMessage> {
+    let def = TABLE.get(index)?;
+    Some(MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
+        param_value: params.value(index)? as f32,
+        param_count: COUNT as u16,
+        param_index: index as u16,
+        param_id: def.name.into(),
+        param_type: param_type(def.kind),
+    }))
+}
+
+/// AUTOPILOT_VERSION: MAVLink 2, C-cast parameters, software version.
+pub fn autopilot_version(sw_version: u32, uid: u64) -> MavMessage {
+    MavMessage::AUTOPILOT_VERSION(AUTOPILOT_VERSION_DATA {
+        capabilities: PARAM_ENCODING
+            | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_MAVLINK2
+            | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_COMMAND_INT,
+        uid,
+        flight_sw_version: sw_version,
+        middleware_sw_version: 0,
+        os_sw_version: 0,
+        board_version: 0,
+        vendor_id: 0,
+        product_id: 0,
+        flight_custom_version: [0; 8],
+        middleware_custom_version: [0; 8],
+        os_custom_version: [0; 8],
+        uid2: [0; 18],
+    })
+}
+
+/// PROTOCOL_VERSION: MAVLink 2.0 only. (Deprecated in the common dialect
+/// since 2025-11, still requested by ground stations in service.)
+#[allow(deprecated)]
+pub fn protocol_version() -> MavMessage {
+    use mavlink::dialects::common::PROTOCOL_VERSION_DATA;
+    MavMessage::PROTOCOL_VERSION(PROTOCOL_VERSION_DATA {
+        version: 200,
+        min_version: 200,
+        max_version: 200,
+        spec_version_hash: [0; 8],
+        library_version_hash: [0; 8],
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ctx(range: Option<RangeSample>) -> FlowContext {
+        FlowContext {
+            now_us: 10_000_000,
+            sensor_id: 77,
+            focal_px: [500.0, 500.0],
+            range,
+            range_timeout_us: 500_000,
+            temperature_c: Some(31.5),
+        }
+    }
+
+    fn window() -> FlowWindow {
+        FlowWindow {
+            newest_frame_us: Some(9_990_000),
+            integration_time_us: 50_000,
+            flow_rad: [0.01, -0.02],
+            gyro_rad: None,
+            quality: 180,
+            velocity: [0.4, 0.2],
+            frames: 2,
+            integrated_frames: 2,
+        }
+    }
+
+    #[test]
+    fn flow_rad_fields() {
+        let r = RangeSample {
+            t_us: 9_900_000,
+            distance_m: 1.25,
+        };
+        let MavMessage::OPTICAL_FLOW_RAD(m) = optical_flow_rad(&window(), &ctx(Some(r))) else {
+            panic!("wrong message");
+        };
+        assert_eq!(m.time_usec, 9_990_000);
+        assert_eq!(m.integration_time_us, 50_000);
+        assert_eq!(m.integrated_x, 0.01);
+        assert!(m.integrated_xgyro.is_nan() && m.integrated_zgyro.is_nan());
+        assert_eq!(m.distance, 1.25);
+        assert_eq!(m.time_delta_distance_us, 100_000);
+        assert_eq!(m.temperature, 3150);
+        assert_eq!((m.sensor_id, m.quality), (77, 180));
+    }
+
+    #[test]
+    fn stale_or_out_of_limits_range_is_unknown() {
+        let stale = RangeSample {
+            t_us: 1_000_000,
+            distance_m: 1.0,
+        };
+        let MavMessage::OPTICAL_FLOW_RAD(m) = optical_flow_rad(&window(), &ctx(Some(stale))) else {
+            panic!("wrong message");
+        };
+        assert_eq!(m.distance, -1.0);
+        let far = RangeSample {
+            t_us: 9_999_000,
+            distance_m: 5.0 + 0.01,
+        };
+        let MavMessage::DISTANCE_SENSOR(d) = distance_sensor(&ctx(Some(far))) else {
+            panic!("wrong message");
+        };
+        assert_eq!(d.signal_quality, 1);
+        let MavMessage::OPTICAL_FLOW(f) = optical_flow(&window(), &ctx(None)) else {
+            panic!("wrong message");
+        };
+        assert_eq!(f.ground_distance, -1.0);
+    }
+
+    #[test]
+    fn optical_flow_rates() {
+        let MavMessage::OPTICAL_FLOW(f) = optical_flow(&window(), &ctx(None)) else {
+            panic!("wrong message");
+        };
+        assert!((f.flow_rate_x - 0.2).abs() < 1e-6);
+        assert!((f.flow_rate_y + 0.4).abs() < 1e-6);
+        assert_eq!(f.flow_x, 50);
+        assert_eq!(f.flow_y, -100);
+        assert_eq!(f.flow_comp_m_x, 0.4);
+    }
+
+    #[test]
+    fn distance_sensor_fields() {
+        let r = RangeSample {
+            t_us: 9_950_000,
+            distance_m: 0.46,
+        };
+        let MavMessage::DISTANCE_SENSOR(d) = distance_sensor(&ctx(Some(r))) else {
+            panic!("wrong message");
+        };
+        assert_eq!(d.current_distance, 46);
+        assert_eq!((d.min_distance, d.max_distance), (30, 500));
+        assert_eq!(
+            d.orientation,
+            MavSensorOrientation::MAV_SENSOR_ROTATION_PITCH_270
+        );
+        assert_eq!(d.mavtype, MavDistanceSensor::MAV_DISTANCE_SENSOR_ULTRASOUND);
+        assert_eq!(d.signal_quality, 100);
+        assert_eq!(d.time_boot_ms, 9_950);
+    }
+
+    #[test]
+    fn statustext_truncates_on_char_boundary() {
+        let long = "é".repeat(40);
+        let MavMessage::STATUSTEXT(s) = statustext(MavSeverity::MAV_SEVERITY_WARNING, &long) else {
+            panic!("wrong message");
+        };
+        assert_eq!(s.text.to_str().unwrap().len(), 50);
+    }
+}

@@ -1,0 +1,664 @@
+//! The MAVLink parameter protocol and the commands piflow answers.
+//!
+//! - PARAM_REQUEST_LIST: every parameter in index order, paced (one per
+//!   [`Service::poll_stream`] call per link), on the link that asked.
+//! - PARAM_REQUEST_READ: by index, or by name when the index is −1.
+//! - PARAM_SET: answered with PARAM_VALUE carrying the current value, also
+//!   when the set is refused (a STATUSTEXT then says why); accepted values
+//!   are saved at once. Unknown names get no PARAM_VALUE (there is no value
+//!   to report), only a STATUSTEXT.
+//! - Requests are honoured when addressed to our system (or 0) and to our
+//!   component or MAV_COMP_ID_ALL (0); all others are ignored and counted.
+//! - COMMAND_LONG / COMMAND_INT: PREFLIGHT_STORAGE, PREFLIGHT_REBOOT_SHUTDOWN,
+//!   REQUEST_MESSAGE (AUTOPILOT_VERSION, PROTOCOL_VERSION, HEARTBEAT,
+//!   PARAM_VALUE), REQUEST_AUTOPILOT_CAPABILITIES; others → UNSUPPORTED.
+
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+
+use mavlink::dialects::common::{
+    MavCmd, MavMessage, MavParamType, MavResult, MavSeverity, COMMAND_ACK_DATA,
+};
+use mavlink::{MavHeader, Message};
+
+use super::hub::{Identity, Inbound, Sink};
+use super::messages;
+use crate::params::{self, ParamError, ParamId, Params, Store, COUNT, TABLE};
+
+/// Why the daemon should leave its main loop.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ExitRequest {
+    /// MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN with 1: restart.
+    Reboot,
+    /// MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN with 2: stop.
+    Shutdown,
+}
+
+/// One link's pending PARAM_REQUEST_LIST.
+#[derive(Clone, Copy, Debug)]
+struct ListStream {
+    link: usize,
+    next: usize,
+}
+
+/// Parameter and command service state.
+pub struct Service {
+    params: Params,
+    store: Option<Store>,
+    identity: Arc<Identity>,
+    streams: Vec<ListStream>,
+    exit: Option<ExitRequest>,
+    ignored: u64,
+}
+
+impl Service {
+    /// A service over `params`, persisting to `store` if given.
+    pub fn new(params: Params, store: Option<Store>, identity: Arc<Identity>) -> Self {
+        let service = Self {
+            params,
+            store,
+            identity,
+            streams: Vec::new(),
+            exit: None,
+            ignored: 0,
+        };
+        service.publish_identity();
+        service
+    }
+
+    /// The current parameters.
+    pub fn params(&self) -> &Params {
+        &self.params
+    }
+
+    /// A pending reboot or shutdown, if one was commanded.
+    pub fn exit_request(&self) -> Option<ExitRequest> {
+        self.exit
+    }
+
+    /// Requests addressed to other systems or components so far.
+    pub fn ignored_requests(&self) -> u64 {
+        self.ignored
+    }
+
+    /// True while a parameter list is being streamed.
+    pub fn streaming(&self) -> bool {
+        !self.streams.is_empty()
+    }
+
+    fn publish_identity(&self) {
+        let id = &self.identity;
+        id.system_id
+            .store(self.params.int(ParamId::SysId) as u8, Ordering::Relaxed);
+        id.component_id
+            .store(self.params.int(ParamId::SysCompId) as u8, Ordering::Relaxed);
+    }
+
+    fn addressed_to_us(&self, target_system: u8, target_component: u8) -> bool {
+        let (sys, comp) = self.identity.get();
+        (target_system == sys || target_system == 0)
+            && (target_component == comp || target_component == 0)
+    }
+
+    /// Handles one incoming message; replies go to `sink`.
+    pub fn handle(&mut self, inbound: &Inbound, sink: &mut dyn Sink) {
+        let link = inbound.link;
+        let message = &inbound.message;
+        let ours = matches!(
+            message,
+            MavMessage::PARAM_REQUEST_LIST(_)
+                | MavMessage::PARAM_REQUEST_READ(_)
+                | MavMessage::PARAM_SET(_)
+                | MavMessage::COMMAND_LONG(_)
+                | MavMessage::COMMAND_INT(_)
+        );
+        let target = (message.target_system_id(), message.target_component_id());
+        let (true, (Some(sys), Some(comp))) = (ours, target) else {
+            return;
+        };
+        if !self.accept(sys, comp) {
+            return;
+        }
+        match message {
+            MavMessage::PARAM_REQUEST_LIST(_) => {
+                self.streams.retain(|s| s.link != link);
+                self.streams.push(ListStream { link, next: 0 });
+            }
+            MavMessage::PARAM_REQUEST_READ(m) => {
+                self.read(link, m.param_index, m.param_id.to_str().unwrap_or(""), sink);
+            }
+            MavMessage::PARAM_SET(m) => {
+                let name = m.param_id.to_str().unwrap_or("");
+                self.set(link, name, m.param_value, m.param_type, sink);
+            }
+            MavMessage::COMMAND_LONG(m) => {
+                let p = [m.param1, m.param2, m.param3, m.param4];
+                self.command(link, &inbound.header, m.command, p, sink);
+            }
+            MavMessage::COMMAND_INT(m) => {
+                let p = [m.param1, m.param2, m.param3, m.param4];
+                self.command(link, &inbound.header, m.command, p, sink);
+            }
+            _ => {}
+        }
+    }
+
+    fn accept(&mut self, target_system: u8, target_component: u8) -> bool {
+        let ok = self.addressed_to_us(target_system, target_component);
+        if !ok {
+            self.ignored += 1;
+        }
+        ok
+    }
+
+    /// Sends the next parameter of every pending list; call at the pacing
+    /// interval.
+    pub fn poll_stream(&mut self, sink: &mut dyn Sink) {
+        for s in &mut self.streams {
+            if let Some(m) = messages::param_value(&self.params, s.next) {
+                sink.send(s.link, &m);
+            }
+            s.next += 1;
+        }
+        self.streams.retain(|s| s.next < COUNT);
+    }
+
+    fn read(&mut self, link: usize, index: i16, name: &str, sink: &mut dyn Sink) {
+        let found = if index >= 0 {
+            Some(index as usize).filter(|&i| i < COUNT)
+        } else {
+            params::lookup(name)
+        };
+        match found.and_then(|i| messages::param_value(&self.params, i)) {
+            Some(m) => sink.send(link, &m),
+            None => {
+                let why = if index >= 0 {
+                    ParamError::BadIndex(index as i64)
+                } else {
+                    ParamError::Unknown(name.to_string())
+                };
+                warn(sink, link, &why.to_string());
+            }
+        }
+    }
+
+    fn set(
+        &mut self,
+        link: usize,
+        name: &str,
+        value: f32,
+        kind: MavParamType,
+        sink: &mut dyn Sink,
+    ) {
+        let Some(index) = params::lookup(name) else {
+            warn(
+                sink,
+                link,
+                &ParamError::Unknown(name.to_string()).to_string(),
+            );
+            return;
+        };
+        let def = &TABLE[index];
+        let result = if kind != messages::param_type(def.kind) {
+            Err(ParamError::WrongType {
+                name: def.name,
+                expected: def.kind,
+            })
+        } else {
+            self.params.set(index, value as f64)
+        };
+        match result {
+            Ok(()) => {
+                if index == ParamId::SysId as usize || index == ParamId::SysCompId as usize {
+                    self.publish_identity();
+                }
+                if let Some(m) = messages::param_value(&self.params, index) {
+                    sink.broadcast(&m);
+                }
+                self.autosave(link, sink);
+            }
+            Err(e) => {
+                if let Some(m) = messages::param_value(&self.params, index) {
+                    sink.send(link, &m);
+                }
+                warn(sink, link, &format!("rejected: {e}"));
+            }
+        }
+    }
+
+    fn autosave(&mut self, link: usize, sink: &mut dyn Sink) {
+        if let Some(store) = &self.store {
+            if let Err(e) = store.save(&self.params) {
+                eprintln!("piflowd: {e}");
+                warn(sink, link, &format!("save failed: {e}"));
+            }
+        }
+    }
+
+    // REQUEST_AUTOPILOT_CAPABILITIES is superseded but still sent by ground stations.
+    #[allow(deprecated)]
+    fn command(
+        &mut self,
+        link: usize,
+        from: &MavHeader,
+        command: MavCmd,
+        p: [f32; 4],
+        sink: &mut dyn Sink,
+    ) {
+        let result = match command {
+            MavCmd::MAV_CMD_PREFLIGHT_STORAGE => self.storage(link, p[0], sink),
+            MavCmd::MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN => self.reboot_shutdown(p[0], p[1]),
+            MavCmd::MAV_CMD_REQUEST_MESSAGE => {
+                return self.request_message(link, from, command, p, sink);
+            }
+            MavCmd::MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES => {
+                ack(sink, link, from, command, MavResult::MAV_RESULT_ACCEPTED);
+                sink.send(link, &self.autopilot_version());
+                return;
+            }
+            _ => MavResult::MAV_RESULT_UNSUPPORTED,
+        };
+        ack(sink, link, from, command, result);
+    }
+
+    fn storage(&mut self, link: usize, action: f32, sink: &mut dyn Sink) -> MavResult {
+        let Some(store) = self.store.clone() else {
+            warn(sink, link, "no data directory: storage unavailable");
+            return MavResult::MAV_RESULT_FAILED;
+        };
+        let outcome = match action as i32 {
+            0 => match store.load() {
+                Ok(Some((loaded, notes))) => {
+                    for n in notes {
+                        warn(sink, link, &n);
+                    }
+                    self.replace_writable(&loaded);
+                    Ok(())
+                }
+                Ok(None) => Err("nothing stored".to_string()),
+                Err(e) => Err(e.to_string()),
+            },
+            1 => store.save(&self.params).map_err(|e| e.to_string()),
+            2 | 4 => {
+                self.replace_writable(&Params::default());
+                store.save(&self.params).map_err(|e| e.to_string())
+            }
+            _ => return MavResult::MAV_RESULT_DENIED,
+        };
+        match outcome {
+            Ok(()) => MavResult::MAV_RESULT_ACCEPTED,
+            Err(e) => {
+                warn(sink, link, &format!("storage: {e}"));
+                MavResult::MAV_RESULT_FAILED
+            }
+        }
+    }
+
+    /// Takes every writable value of `other`, keeping read-only facts.
+    fn replace_writable(&mut self, other: &Params) {
+        for (i, def) in TABLE.iter().enumerate() {
+            if let (false, Some(v)) = (def.read_only, other.value(i)) {
+                // Values of another Params are valid by construction.
+                let _ = self.params.set(i, v);
+            }
+        }
+        self.publish_identity();
+    }
+
+    fn reboot_shutdown(&mut self, autopilot: f32, computer: f32) -> MavResult {
+        let action = (autopilot as i32).max(computer as i32);
+        match action {
+            0 => MavResult::MAV_RESULT_ACCEPTED,
+            1 => {
+                self.exit = Some(ExitRequest::Reboot);
+                MavResult::MAV_RESULT_ACCEPTED
+            }
+            2 => {
+                self.exit = Some(ExitRequest::Shutdown);
+                MavResult::MAV_RESULT_ACCEPTED
+            }
+            _ => MavResult::MAV_RESULT_UNSUPPORTED,
+        }
+    }
+
+    fn request_message(
+        &mut self,
+        link: usize,
+        from: &MavHeader,
+        command: MavCmd,
+        p: [f32; 4],
+        sink: &mut dyn Sink,
+    ) {
+        let reply = match p[0] as i64 {
+            0 => Some(messages::heartbeat(true)),
+            22 => messages::param_value(&self.params, p[1].max(0.0) as usize),
+            148 => Some(self.autopilot_version()),
+            300 => Some(messages::protocol_version()),
+            _ => None,
+        };
+        match reply {
+            Some(m) => {
+                ack(sink, link, from, command, MavResult::MAV_RESULT_ACCEPTED);
+                sink.send(link, &m);
+            }
+            None => ack(sink, link, from, command, MavResult::MAV_RESULT_DENIED),
+        }
+    }
+
+    fn autopilot_version(&self) -> MavMessage {
+        let (sys, comp) = self.identity.get();
+        let sw = self.params.int(ParamId::SysSwVer) as u32;
+        messages::autopilot_version(sw, ((sys as u64) << 8) | comp as u64)
+    }
+}
+
+fn warn(sink: &mut dyn Sink, link: usize, text: &str) {
+    sink.send(
+        link,
+        &messages::statustext(MavSeverity::MAV_SEVERITY_WARNING, text),
+    );
+}
+
+fn ack(sink: &mut dyn Sink, link: usize, to: &MavHeader, command: MavCmd, result: MavResult) {
+    let m = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+        command,
+        result,
+        progress: 0,
+        result_param2: 0,
+        target_system: to.system_id as u8,
+        target_component: to.component_id,
+    });
+    sink.send(link, &m);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mavlink::dialects::common::{
+        COMMAND_LONG_DATA, PARAM_REQUEST_LIST_DATA, PARAM_REQUEST_READ_DATA, PARAM_SET_DATA,
+    };
+
+    #[derive(Default)]
+    struct Recorder {
+        sent: Vec<(Option<usize>, MavMessage)>,
+    }
+
+    impl Sink for Recorder {
+        fn broadcast(&mut self, m: &MavMessage) {
+            self.sent.push((None, m.clone()));
+        }
+        fn send(&mut self, link: usize, m: &MavMessage) {
+            self.sent.push((Some(link), m.clone()));
+        }
+    }
+
+    fn service(store: Option<Store>) -> Service {
+        Service::new(Params::default(), store, Arc::new(Identity::new(0, 0)))
+    }
+
+    fn inbound(link: usize, message: MavMessage) -> Inbound {
+        Inbound {
+            link,
+            header: MavHeader {
+                system_id: 255,
+                component_id: 190,
+                sequence: 0,
+            },
+            message,
+        }
+    }
+
+    fn set_msg(name: &str, value: f32, kind: MavParamType, comp: u8) -> MavMessage {
+        MavMessage::PARAM_SET(PARAM_SET_DATA {
+            param_value: value,
+            target_system: 81,
+            target_component: comp,
+            param_id: name.into(),
+            param_type: kind,
+        })
+    }
+
+    fn values(r: &Recorder) -> Vec<(String, f32)> {
+        r.sent
+            .iter()
+            .filter_map(|(_, m)| match m {
+                MavMessage::PARAM_VALUE(v) => {
+                    Some((v.param_id.to_str().unwrap_or("").to_string(), v.param_value))
+                }
+                _ => None,
+            })
+            .collect()
+    }
+
+    fn statustexts(r: &Recorder) -> usize {
+        r.sent
+            .iter()
+            .filter(|(_, m)| matches!(m, MavMessage::STATUSTEXT(_)))
+            .count()
+    }
+
+    #[test]
+    fn list_is_paced_complete_and_ordered() {
+        let mut s = service(None);
+        let mut r = Recorder::default();
+        let req = MavMessage::PARAM_REQUEST_LIST(PARAM_REQUEST_LIST_DATA {
+            target_system: 81,
+            target_component: 0,
+        });
+        s.handle(&inbound(1, req), &mut r);
+        assert!(r.sent.is_empty(), "list must not be sent in one burst");
+        for _ in 0..COUNT + 5 {
+            s.poll_stream(&mut r);
+        }
+        let names: Vec<String> = values(&r).into_iter().map(|(n, _)| n).collect();
+        let expected: Vec<&str> = TABLE.iter().map(|d| d.name).collect();
+        assert_eq!(names, expected);
+        assert!(r.sent.iter().all(|(l, _)| *l == Some(1)));
+        assert!(!s.streaming());
+    }
+
+    #[test]
+    fn read_by_index_and_name() {
+        let mut s = service(None);
+        let mut r = Recorder::default();
+        let read = |index: i16, name: &str| {
+            MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
+                param_index: index,
+                target_system: 81,
+                target_component: 50,
+                param_id: name.into(),
+            })
+        };
+        s.handle(&inbound(0, read(2, "")), &mut r);
+        s.handle(&inbound(0, read(-1, "BFLOW_RATE")), &mut r);
+        assert_eq!(
+            values(&r),
+            vec![
+                ("SYS_SENSOR_ID".to_string(), 77.0),
+                ("BFLOW_RATE".to_string(), 20.0)
+            ]
+        );
+        s.handle(&inbound(0, read(-1, "NO_SUCH")), &mut r);
+        s.handle(&inbound(0, read(COUNT as i16, "")), &mut r);
+        assert_eq!(values(&r).len(), 2);
+        assert_eq!(statustexts(&r), 2);
+    }
+
+    #[test]
+    fn set_accepts_rejects_and_echoes_current_value() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::new(dir.path());
+        let mut s = service(Some(store.clone()));
+        let mut r = Recorder::default();
+        let real = MavParamType::MAV_PARAM_TYPE_REAL32;
+        let int = MavParamType::MAV_PARAM_TYPE_INT32;
+        s.handle(&inbound(0, set_msg("BFLOW_RATE", 40.0, real, 50)), &mut r);
+        s.handle(&inbound(0, set_msg("BFLOW_RATE", 400.0, real, 50)), &mut r);
+        s.handle(&inbound(0, set_msg("BFLOW_RATE", 30.0, int, 50)), &mut r);
+        s.handle(&inbound(0, set_msg("SYS_SW_VER", 5.0, int, 50)), &mut r);
+        s.handle(&inbound(0, set_msg("NO_SUCH", 5.0, int, 50)), &mut r);
+        assert_eq!(
+            values(&r),
+            vec![
+                ("BFLOW_RATE".to_string(), 40.0),
+                ("BFLOW_RATE".to_string(), 40.0),
+                ("BFLOW_RATE".to_string(), 40.0),
+                ("SYS_SW_VER".to_string(), 100.0),
+            ]
+        );
+        assert_eq!(statustexts(&r), 4);
+        let (stored, _) = store.load().unwrap().unwrap();
+        assert_eq!(
+            stored.f32(ParamId::BflowRate),
+            40.0,
+            "accepted set autosaved"
+        );
+    }
+
+    #[test]
+    fn other_components_are_ignored() {
+        let mut s = service(None);
+        let mut r = Recorder::default();
+        let real = MavParamType::MAV_PARAM_TYPE_REAL32;
+        s.handle(&inbound(0, set_msg("BFLOW_RATE", 40.0, real, 51)), &mut r);
+        assert!(r.sent.is_empty());
+        assert_eq!(s.params().f32(ParamId::BflowRate), 20.0);
+        assert_eq!(s.ignored_requests(), 1);
+        s.handle(&inbound(0, set_msg("BFLOW_RATE", 40.0, real, 0)), &mut r);
+        assert_eq!(
+            s.params().f32(ParamId::BflowRate),
+            40.0,
+            "MAV_COMP_ID_ALL honoured"
+        );
+    }
+
+    #[test]
+    fn sys_id_change_is_live() {
+        let identity = Arc::new(Identity::new(0, 0));
+        let mut s = Service::new(Params::default(), None, Arc::clone(&identity));
+        assert_eq!(identity.get(), (81, 50));
+        let mut r = Recorder::default();
+        let int = MavParamType::MAV_PARAM_TYPE_INT32;
+        s.handle(&inbound(0, set_msg("SYS_ID", 82.0, int, 50)), &mut r);
+        assert_eq!(identity.get(), (82, 50));
+    }
+
+    fn command(cmd: MavCmd, p1: f32, p2: f32, comp: u8) -> MavMessage {
+        MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+            param1: p1,
+            param2: p2,
+            param3: 0.0,
+            param4: 0.0,
+            param5: 0.0,
+            param6: 0.0,
+            param7: 0.0,
+            command: cmd,
+            target_system: 81,
+            target_component: comp,
+            confirmation: 0,
+        })
+    }
+
+    fn acks(r: &Recorder) -> Vec<(MavCmd, MavResult)> {
+        r.sent
+            .iter()
+            .filter_map(|(_, m)| match m {
+                MavMessage::COMMAND_ACK(a) => Some((a.command, a.result)),
+                _ => None,
+            })
+            .collect()
+    }
+
+    #[test]
+    #[allow(deprecated)] // PROTOCOL_VERSION is still answered.
+    fn commands_are_acknowledged() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::new(dir.path());
+        let mut s = service(Some(store.clone()));
+        let mut r = Recorder::default();
+        let real = MavParamType::MAV_PARAM_TYPE_REAL32;
+        s.handle(&inbound(0, set_msg("BFLOW_RATE", 40.0, real, 50)), &mut r);
+        // Reset to defaults, then load the (now default) store.
+        s.handle(
+            &inbound(0, command(MavCmd::MAV_CMD_PREFLIGHT_STORAGE, 2.0, 0.0, 50)),
+            &mut r,
+        );
+        assert_eq!(s.params().f32(ParamId::BflowRate), 20.0);
+        s.handle(
+            &inbound(0, command(MavCmd::MAV_CMD_PREFLIGHT_STORAGE, 0.0, 0.0, 50)),
+            &mut r,
+        );
+        s.handle(
+            &inbound(0, command(MavCmd::MAV_CMD_REQUEST_MESSAGE, 148.0, 0.0, 50)),
+            &mut r,
+        );
+        s.handle(
+            &inbound(0, command(MavCmd::MAV_CMD_REQUEST_MESSAGE, 300.0, 0.0, 0)),
+            &mut r,
+        );
+        s.handle(
+            &inbound(0, command(MavCmd::MAV_CMD_NAV_TAKEOFF, 0.0, 0.0, 50)),
+            &mut r,
+        );
+        s.handle(
+            &inbound(
+                0,
+                command(MavCmd::MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1.0, 0.0, 7),
+            ),
+            &mut r,
+        );
+        assert_eq!(
+            s.exit_request(),
+            None,
+            "reboot for another component ignored"
+        );
+        s.handle(
+            &inbound(
+                0,
+                command(MavCmd::MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1.0, 0.0, 50),
+            ),
+            &mut r,
+        );
+        use MavResult::*;
+        assert_eq!(
+            acks(&r),
+            vec![
+                (MavCmd::MAV_CMD_PREFLIGHT_STORAGE, MAV_RESULT_ACCEPTED),
+                (MavCmd::MAV_CMD_PREFLIGHT_STORAGE, MAV_RESULT_ACCEPTED),
+                (MavCmd::MAV_CMD_REQUEST_MESSAGE, MAV_RESULT_ACCEPTED),
+                (MavCmd::MAV_CMD_REQUEST_MESSAGE, MAV_RESULT_ACCEPTED),
+                (MavCmd::MAV_CMD_NAV_TAKEOFF, MAV_RESULT_UNSUPPORTED),
+                (
+                    MavCmd::MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN,
+                    MAV_RESULT_ACCEPTED
+                ),
+            ]
+        );
+        assert_eq!(s.exit_request(), Some(ExitRequest::Reboot));
+        assert!(r.sent.iter().any(|(_, m)| matches!(
+            m,
+            MavMessage::AUTOPILOT_VERSION(v) if v.capabilities.contains(messages::PARAM_ENCODING)
+        )));
+        assert!(r
+            .sent
+            .iter()
+            .any(|(_, m)| matches!(m, MavMessage::PROTOCOL_VERSION(_))));
+    }
+
+    #[test]
+    fn storage_without_data_dir_fails_cleanly() {
+        let mut s = service(None);
+        let mut r = Recorder::default();
+        s.handle(
+            &inbound(0, command(MavCmd::MAV_CMD_PREFLIGHT_STORAGE, 1.0, 0.0, 50)),
+            &mut r,
+        );
+        assert_eq!(
+            acks(&r),
+            vec![(
+                MavCmd::MAV_CMD_PREFLIGHT_STORAGE,
+                MavResult::MAV_RESULT_FAILED
+            )]
+        );
+    }
+}

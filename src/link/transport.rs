@@ -1,0 +1,382 @@
+//! Byte transports under MAVLink links: UDP (client and server) and serial
+//! ports (raw termios). Framing and CRC are the `mavlink` crate's; this
+//! module only moves bytes, with a stop flag so that reader threads end
+//! promptly.
+
+use std::fmt;
+use std::fs::{File, OpenOptions};
+use std::io::{self, Read, Write};
+use std::net::{SocketAddr, ToSocketAddrs, UdpSocket};
+use std::os::fd::AsFd;
+use std::os::unix::fs::OpenOptionsExt;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use nix::poll::{poll, PollFd, PollFlags, PollTimeout};
+use nix::sys::termios::{self, BaudRate, SetArg};
+
+/// How often blocked reads look at the stop flag.
+const STOP_POLL: Duration = Duration::from_millis(100);
+
+/// A link address as given on the command line.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum LinkUrl {
+    /// `udpout:HOST:PORT` — send to a fixed peer, accept its replies.
+    UdpOut(String),
+    /// `udpin:HOST:PORT` — listen; reply to whoever spoke last.
+    UdpIn(String),
+    /// `serial:/dev/ttyX[:BAUD]` — a tty in raw 8N1 mode.
+    Serial(PathBuf, Option<u32>),
+}
+
+/// A link URL that cannot be understood.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct UrlError(pub String);
+
+impl fmt::Display for UrlError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "bad link {:?}: expected udpout:HOST:PORT, udpin:HOST:PORT or serial:/dev/ttyX:BAUD",
+            self.0
+        )
+    }
+}
+
+impl std::error::Error for UrlError {}
+
+impl std::str::FromStr for LinkUrl {
+    type Err = UrlError;
+
+    fn from_str(s: &str) -> Result<Self, UrlError> {
+        let err = || UrlError(s.to_string());
+        let (scheme, rest) = s.split_once(':').ok_or_else(err)?;
+        match scheme {
+            "udpout" | "udpin" => {
+                let (host, port) = rest.rsplit_once(':').ok_or_else(err)?;
+                if host.is_empty() || port.parse::<u16>().is_err() {
+                    return Err(err());
+                }
+                Ok(if scheme == "udpout" {
+                    Self::UdpOut(rest.to_string())
+                } else {
+                    Self::UdpIn(rest.to_string())
+                })
+            }
+            "serial" => {
+                if rest.is_empty() {
+                    return Err(err());
+                }
+                match rest.rsplit_once(':') {
+                    Some((path, baud)) => {
+                        let baud = baud.parse::<u32>().map_err(|_| err())?;
+                        Ok(Self::Serial(PathBuf::from(path), Some(baud)))
+                    }
+                    None => Ok(Self::Serial(PathBuf::from(rest), None)),
+                }
+            }
+            _ => Err(err()),
+        }
+    }
+}
+
+impl fmt::Display for LinkUrl {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::UdpOut(a) => write!(f, "udpout:{a}"),
+            Self::UdpIn(a) => write!(f, "udpin:{a}"),
+            Self::Serial(p, Some(b)) => write!(f, "serial:{}:{b}", p.display()),
+            Self::Serial(p, None) => write!(f, "serial:{}", p.display()),
+        }
+    }
+}
+
+/// Opening a link failed.
+#[derive(Debug)]
+pub struct OpenError {
+    /// The link that failed.
+    pub url: String,
+    /// What went wrong.
+    pub source: io::Error,
+}
+
+impl fmt::Display for OpenError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "cannot open link {}: {}", self.url, self.source)
+    }
+}
+
+impl std::error::Error for OpenError {}
+
+/// Receiving half of a transport: a byte stream that reports end of stream
+/// (`Ok(0)`) once `stop` is set.
+pub type ByteSource = Box<dyn Read + Send>;
+
+/// Sending half of a transport: each `write` call sends one whole frame.
+pub type ByteSink = Box<dyn Write + Send>;
+
+/// Opens `url`; `default_baud` applies to serial links given without speed.
+pub fn open(
+    url: &LinkUrl,
+    default_baud: u32,
+    stop: Arc<AtomicBool>,
+) -> Result<(ByteSource, ByteSink), OpenError> {
+    let fail = |source| OpenError {
+        url: url.to_string(),
+        source,
+    };
+    match url {
+        LinkUrl::UdpOut(addr) => {
+            let peer = resolve(addr).map_err(fail)?;
+            let bind: SocketAddr = if peer.is_ipv4() {
+                "0.0.0.0:0".parse().map_err(|_| fail(invalid("bind")))?
+            } else {
+                "[::]:0".parse().map_err(|_| fail(invalid("bind")))?
+            };
+            let socket = UdpSocket::bind(bind).map_err(fail)?;
+            udp_pair(socket, Some(peer), true, stop).map_err(fail)
+        }
+        LinkUrl::UdpIn(addr) => {
+            let socket = UdpSocket::bind(resolve(addr).map_err(fail)?).map_err(fail)?;
+            udp_pair(socket, None, false, stop).map_err(fail)
+        }
+        LinkUrl::Serial(path, baud) => {
+            let file = open_tty(path, baud.unwrap_or(default_baud)).map_err(fail)?;
+            let file = Arc::new(file);
+            let source = TtySource {
+                file: Arc::clone(&file),
+                stop,
+            };
+            Ok((Box::new(source), Box::new(TtySink(file))))
+        }
+    }
+}
+
+fn invalid(what: &str) -> io::Error {
+    io::Error::new(io::ErrorKind::InvalidInput, what.to_string())
+}
+
+fn resolve(addr: &str) -> io::Result<SocketAddr> {
+    addr.to_socket_addrs()?
+        .next()
+        .ok_or_else(|| invalid("address does not resolve"))
+}
+
+fn udp_pair(
+    socket: UdpSocket,
+    peer: Option<SocketAddr>,
+    fixed_peer: bool,
+    stop: Arc<AtomicBool>,
+) -> io::Result<(ByteSource, ByteSink)> {
+    socket.set_read_timeout(Some(STOP_POLL))?;
+    let socket = Arc::new(socket);
+    let peer = Arc::new(Mutex::new(peer));
+    let source = UdpSource {
+        socket: Arc::clone(&socket),
+        peer: Arc::clone(&peer),
+        fixed_peer,
+        stop,
+        datagram: vec![0; 65536],
+        start: 0,
+        end: 0,
+    };
+    Ok((Box::new(source), Box::new(UdpSink { socket, peer })))
+}
+
+/// Datagrams as a byte stream; remembers the last sender for replies.
+struct UdpSource {
+    socket: Arc<UdpSocket>,
+    peer: Arc<Mutex<Option<SocketAddr>>>,
+    fixed_peer: bool,
+    stop: Arc<AtomicBool>,
+    datagram: Vec<u8>,
+    start: usize,
+    end: usize,
+}
+
+impl Read for UdpSource {
+    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        while self.start == self.end {
+            if self.stop.load(Ordering::Relaxed) {
+                return Ok(0);
+            }
+            match self.socket.recv_from(&mut self.datagram) {
+                Ok((n, from)) => {
+                    if !self.fixed_peer {
+                        if let Ok(mut peer) = self.peer.lock() {
+                            *peer = Some(from);
+                        }
+                    }
+                    self.start = 0;
+                    self.end = n;
+                }
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        io::ErrorKind::WouldBlock
+                            | io::ErrorKind::TimedOut
+                            | io::ErrorKind::Interrupted
+                            // ICMP port unreachable from an absent udpout peer.
+                            | io::ErrorKind::ConnectionRefused
+                    ) => {}
+                Err(e) => return Err(e),
+            }
+        }
+        let n = buf.len().min(self.end - self.start);
+        buf[..n].copy_from_slice(&self.datagram[self.start..self.start + n]);
+        self.start += n;
+        Ok(n)
+    }
+}
+
+/// Sends each write as one datagram to the current peer (dropped silently
+/// while no peer is known).
+struct UdpSink {
+    socket: Arc<UdpSocket>,
+    peer: Arc<Mutex<Option<SocketAddr>>>,
+}
+
+impl Write for UdpSink {
+    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+        let peer = self.peer.lock().ok().and_then(|p| *p);
+        match peer {
+            Some(addr) => match self.socket.send_to(buf, addr) {
+                Ok(n) => Ok(n),
+                Err(e) if e.kind() == io::ErrorKind::ConnectionRefused => Ok(buf.len()),
+                Err(e) => Err(e),
+            },
+            None => Ok(buf.len()),
+        }
+    }
+
+    fn flush(&mut self) -> io::Result<()> {
+        Ok(())
+    }
+}
+
+fn baud_rate(baud: u32) -> io::Result<BaudRate> {
+    Ok(match baud {
+        1200 => BaudRate::B1200,
+        2400 => BaudRate::B2400,
+        4800 => BaudRate::B4800,
+        9600 => BaudRate::B9600,
+        19200 => BaudRate::B19200,
+        38400 => BaudRate::B38400,
+        57600 => BaudRate::B57600,
+        115200 => BaudRate::B115200,
+        230400 => BaudRate::B230400,
+        460800 => BaudRate::B460800,
+        500000 => BaudRate::B500000,
+        921600 => BaudRate::B921600,
+        1000000 => BaudRate::B1000000,
+        1500000 => BaudRate::B1500000,
+        2000000 => BaudRate::B2000000,
+        3000000 => BaudRate::B3000000,
+        _ => return Err(invalid(&format!("unsupported baud rate {baud}"))),
+    })
+}
+
+/// Opens a tty in raw 8N1 mode without flow control at `baud`.
+pub fn open_tty(path: &std::path::Path, baud: u32) -> io::Result<File> {
+    let rate = baud_rate(baud)?;
+    let file = OpenOptions::new()
+        .read(true)
+        .write(true)
+        .custom_flags(nix::libc::O_NOCTTY)
+        .open(path)?;
+    let mut tio = termios::tcgetattr(file.as_fd()).map_err(io::Error::from)?;
+    termios::cfmakeraw(&mut tio);
+    termios::cfsetspeed(&mut tio, rate).map_err(io::Error::from)?;
+    tio.control_flags |= termios::ControlFlags::CLOCAL | termios::ControlFlags::CREAD;
+    tio.control_flags &= !(termios::ControlFlags::CRTSCTS | termios::ControlFlags::CSTOPB);
+    tio.control_chars[termios::SpecialCharacterIndices::VMIN as usize] = 0;
+    tio.control_chars[termios::SpecialCharacterIndices::VTIME as usize] = 0;
+    termios::tcsetattr(file.as_fd(), SetArg::TCSANOW, &tio).map_err(io::Error::from)?;
+    Ok(file)
+}
+
+/// Reads a tty, waking every [`STOP_POLL`] to look at the stop flag.
+struct TtySource {
+    file: Arc<File>,
+    stop: Arc<AtomicBool>,
+}
+
+impl Read for TtySource {
+    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        loop {
+            if self.stop.load(Ordering::Relaxed) {
+                return Ok(0);
+            }
+            let mut fds = [PollFd::new(self.file.as_fd(), PollFlags::POLLIN)];
+            match poll(&mut fds, PollTimeout::from(STOP_POLL.as_millis() as u16)) {
+                Ok(0) => continue,
+                Ok(_) => {}
+                Err(nix::errno::Errno::EINTR) => continue,
+                Err(e) => return Err(e.into()),
+            }
+            match (&*self.file).read(buf) {
+                Ok(0) => continue,
+                Ok(n) => return Ok(n),
+                Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+                Err(e) if e.kind() == io::ErrorKind::WouldBlock => continue,
+                Err(e) => return Err(e),
+            }
+        }
+    }
+}
+
+struct TtySink(Arc<File>);
+
+impl Write for TtySink {
+    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+        (&*self.0).write(buf)
+    }
+
+    fn flush(&mut self) -> io::Result<()> {
+        (&*self.0).flush()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_link_urls() {
+        assert_eq!(
+            "udpout:127.0.0.1:14550".parse(),
+            Ok(LinkUrl::UdpOut("127.0.0.1:14550".into()))
+        );
+        assert_eq!(
+            "udpin:0.0.0.0:14540".parse(),
+            Ok(LinkUrl::UdpIn("0.0.0.0:14540".into()))
+        );
+        assert_eq!(
+            "serial:/dev/ttyAMA0:115200".parse(),
+            Ok(LinkUrl::Serial("/dev/ttyAMA0".into(), Some(115200)))
+        );
+        assert_eq!(
+            "serial:/dev/ttySC0".parse(),
+            Ok(LinkUrl::Serial("/dev/ttySC0".into(), None))
+        );
+        for bad in [
+            "tcp:1.2.3.4:5",
+            "udpout:1.2.3.4",
+            "udpin::x",
+            "serial:",
+            "x",
+        ] {
+            assert!(bad.parse::<LinkUrl>().is_err(), "{bad} accepted");
+        }
+        let url: LinkUrl = "serial:/dev/ttyS1:57600".parse().unwrap();
+        assert_eq!(url.to_string(), "serial:/dev/ttyS1:57600");
+    }
+
+    #[test]
+    fn unsupported_baud_is_an_error() {
+        assert!(baud_rate(12345).is_err());
+        assert!(baud_rate(115200).is_ok());
+    }
+}

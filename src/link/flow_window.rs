@@ -71,6 +71,9 @@ impl FlowAccumulator {
         w.frames += 1;
         w.newest_frame_us = Some(e.t_us);
         self.quality_sum += e.quality as u32;
+        if e.gyro_rad.is_none() {
+            self.gyro_missing = true;
+        }
         if e.quality < self.min_quality {
             return;
         }
@@ -78,13 +81,10 @@ impl FlowAccumulator {
         w.integration_time_us = w.integration_time_us.saturating_add(e.dt_us);
         w.flow_rad[0] += e.flow_rad[0];
         w.flow_rad[1] += e.flow_rad[1];
-        match e.gyro_rad {
-            Some(g) => {
-                for (s, v) in self.gyro_sum.iter_mut().zip(g) {
-                    *s += v;
-                }
+        if let Some(g) = e.gyro_rad {
+            for (s, v) in self.gyro_sum.iter_mut().zip(g) {
+                *s += v;
             }
-            None => self.gyro_missing = true,
         }
         self.velocity_sum[0] += e.velocity[0];
         self.velocity_sum[1] += e.velocity[1];
@@ -120,7 +120,8 @@ impl FlowAccumulator {
             let n = w.integrated_frames as f32;
             w.velocity = [self.velocity_sum[0] / n, self.velocity_sum[1] / n];
         }
-        w.gyro_rad = (!self.gyro_missing).then_some(self.gyro_sum);
+        // Unknown (not zero) when a frame lacked the gyro or no frame came.
+        w.gyro_rad = (w.frames > 0 && !self.gyro_missing).then_some(self.gyro_sum);
         self.window = FlowWindow::default();
         self.gyro_sum = [0.0; 3];
         self.gyro_missing = false;
@@ -178,6 +179,11 @@ mod tests {
         assert_eq!(acc.take().gyro_rad, None);
         acc.add(&estimate(3_000, 200, [0.01, 0.0], Some([0.01, 0.0, 0.0])));
         assert!(acc.take().gyro_rad.is_some());
+        acc.add(&estimate(4_000, 0, [0.0, 0.0], None));
+        assert_eq!(acc.take().gyro_rad, None, "failed frame without gyro");
+        acc.add(&estimate(5_000, 0, [0.0, 0.0], Some([0.3, 0.0, 0.0])));
+        assert_eq!(acc.take().gyro_rad, Some([0.0; 3]), "nothing integrated");
+        assert_eq!(acc.take().gyro_rad, None, "no frame at all");
     }
 
     #[test]

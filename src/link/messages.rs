@@ -45,7 +45,8 @@ impl FlowContext {
         let r = self.range?;
         let age = self.now_us.saturating_sub(r.t_us);
         let cm = r.distance_m * 100.0;
-        let in_limits = cm >= RANGE_MIN_CM as f32 && cm <= RANGE_MAX_CM as f32;
+        // The HRLV-EZ4 reports 5000 mm when it sees no target.
+        let in_limits = cm >= RANGE_MIN_CM as f32 && cm < RANGE_MAX_CM as f32;
         (age <= self.range_timeout_us && in_limits).then_some(r)
     }
 
@@ -282,7 +283,7 @@ mod tests {
         assert_eq!(m.distance, -1.0);
         let far = RangeSample {
             t_us: 9_999_000,
-            distance_m: 5.0 + 0.01,
+            distance_m: 5.0,
         };
         let MavMessage::DISTANCE_SENSOR(d) = distance_sensor(&ctx(Some(far))) else {
             panic!("wrong message");

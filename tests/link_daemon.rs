@@ -1,0 +1,120 @@
+//! The daemon in-process with the simulated rig, driven over UDP by the
+//! library's own ground station and checked with the mavlink crate.
+
+use std::net::UdpSocket;
+use std::sync::atomic::AtomicBool;
+use std::time::{Duration, Instant};
+
+use mavlink::dialects::common::MavMessage;
+use mavlink::MavlinkReader;
+use piflow::camera::{SimSource, SourceSpec};
+use piflow::link::client::{Client, ClientError};
+use piflow::link::{config, run_with_source, Exit, Overrides};
+use piflow::params::TABLE;
+
+fn free_port() -> u16 {
+    UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// Receives from a UDP socket as a byte stream.
+struct Datagrams(UdpSocket);
+
+impl std::io::Read for Datagrams {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        self.0.recv(buf)
+    }
+}
+
+#[test]
+fn daemon_streams_flow_and_serves_parameters() {
+    let listen = free_port();
+    let watch = UdpSocket::bind("127.0.0.1:0").unwrap();
+    watch
+        .set_read_timeout(Some(Duration::from_millis(200)))
+        .unwrap();
+    let watch_port = watch.local_addr().unwrap().port();
+    let overrides = Overrides {
+        links: vec![
+            format!("udpin:127.0.0.1:{listen}"),
+            format!("udpout:127.0.0.1:{watch_port}"),
+        ],
+        duration: Some(Duration::from_secs(4)),
+        params: vec!["BFLOW_RATE=25".into()],
+        ..Overrides::default()
+    };
+    let (daemon_config, warnings) = config::resolve(None, &overrides);
+    assert!(warnings.is_empty(), "{warnings:?}");
+    let spec: SourceSpec = "sim:hover-yaw,noise=none,size=240x240,fps=20"
+        .parse()
+        .unwrap();
+    let SourceSpec::Sim(scenario) = spec else {
+        panic!("not a simulator source");
+    };
+    let source = SimSource::new(&scenario, 6000).unwrap();
+    let daemon = std::thread::spawn(move || {
+        let stop = AtomicBool::new(false);
+        run_with_source(&daemon_config, Some(Box::new(source)), &[], &stop)
+    });
+
+    // Flow messages on the second link, at the configured rate.
+    let mut reader = MavlinkReader::new(Datagrams(watch));
+    let start = Instant::now();
+    let (mut rad, mut heartbeats) = (0, 0);
+    let mut with_gyro = 0;
+    while start.elapsed() < Duration::from_millis(2000) {
+        let Ok((header, msg)) = reader.read_any_message::<MavMessage>() else {
+            continue;
+        };
+        assert_eq!((header.system_id, header.component_id), (81, 50));
+        match msg {
+            MavMessage::OPTICAL_FLOW_RAD(m) => {
+                rad += 1;
+                if m.quality > 0 && m.integrated_zgyro.is_finite() {
+                    with_gyro += 1;
+                }
+            }
+            MavMessage::HEARTBEAT(_) => heartbeats += 1,
+            _ => {}
+        }
+    }
+    assert!(
+        (45..=55).contains(&rad),
+        "{rad} OPTICAL_FLOW_RAD in 2 s at 25 Hz"
+    );
+    assert!(
+        (1..=3).contains(&heartbeats),
+        "{heartbeats} heartbeats in 2 s"
+    );
+    assert!(with_gyro > 20, "hover-yaw tracked with gyro: {with_gyro}");
+
+    // The parameter service on the first link, through the ground station.
+    let url = format!("udpout:127.0.0.1:{listen}").parse().unwrap();
+    let mut gcs = Client::connect(&url, 0, Duration::from_secs(2)).unwrap();
+    assert_eq!(gcs.target(), (81, 50));
+    let list = gcs.list().unwrap();
+    let names: Vec<&str> = list.iter().map(|e| e.name.as_str()).collect();
+    let expected: Vec<&str> = TABLE.iter().map(|d| d.name).collect();
+    assert_eq!(names, expected);
+    assert_eq!(
+        gcs.get("BFLOW_RATE").unwrap().value,
+        25.0,
+        "command-line override"
+    );
+    assert_eq!(gcs.set("SONAR_TIMEOUT", "800").unwrap().value, 800.0);
+    match gcs.set("SONAR_TIMEOUT", "5") {
+        Err(ClientError::Rejected(why)) => assert!(why.contains("outside"), "{why}"),
+        other => panic!("out-of-range set not rejected: {other:?}"),
+    }
+    assert_eq!(gcs.get("SONAR_TIMEOUT").unwrap().value, 800.0);
+    assert!(matches!(
+        gcs.set("SONAR_TIMEOUT", "x"),
+        Err(ClientError::Input(_))
+    ));
+
+    let exit = daemon.join().unwrap().unwrap();
+    assert_eq!(exit, Exit::Elapsed);
+}

@@ -50,11 +50,16 @@ impl fmt::Display for ConfigError {
 impl std::error::Error for ConfigError {}
 
 impl ConfigFile {
-    /// Reads and parses `path`; errors name the file and line.
+    /// Reads and parses `path`; errors name the file (its last component,
+    /// to keep STATUSTEXT short) and the line.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| ConfigError(format!("{}: {e}", path.display())))?;
-        Self::parse(&text).map_err(|e| ConfigError(format!("{}: {e}", path.display())))
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| path.display().to_string());
+        let text =
+            std::fs::read_to_string(path).map_err(|e| ConfigError(format!("{name}: {e}")))?;
+        Self::parse(&text).map_err(|e| ConfigError(format!("{name}: {e}")))
     }
 
     /// Parses TOML text.

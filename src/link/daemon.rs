@@ -143,7 +143,9 @@ pub fn run_with_source(
     let mut outbox = hub.outbox();
     for n in notices {
         eprintln!("piflowd: {n}");
-        outbox.broadcast(&messages::statustext(MavSeverity::MAV_SEVERITY_WARNING, n));
+        for m in messages::statustext_chunks(MavSeverity::MAV_SEVERITY_WARNING, n) {
+            outbox.broadcast(&m);
+        }
     }
     let store = config.data_dir.as_ref().map(Store::new);
     let mut service = Service::new(params.clone(), store, identity);
@@ -166,10 +168,9 @@ pub fn run_with_source(
     if frame_thread.is_none() {
         let text = "no camera: sending HEARTBEAT and parameters only";
         eprintln!("piflowd: {text}");
-        outbox.broadcast(&messages::statustext(
-            MavSeverity::MAV_SEVERITY_WARNING,
-            text,
-        ));
+        for m in messages::statustext_chunks(MavSeverity::MAV_SEVERITY_WARNING, text) {
+            outbox.broadcast(&m);
+        }
     }
     let mut service_loop = ServiceLoop {
         start_us: monotonic_us(),
@@ -425,10 +426,9 @@ impl FrameWorker {
     fn lost(&mut self, text: &str) {
         eprintln!("piflowd: {text}");
         self.alive.store(false, Ordering::Relaxed);
-        self.outbox.broadcast(&messages::statustext(
-            MavSeverity::MAV_SEVERITY_CRITICAL,
-            text,
-        ));
+        for m in messages::statustext_chunks(MavSeverity::MAV_SEVERITY_CRITICAL, text) {
+            self.outbox.broadcast(&m);
+        }
     }
 }
 

@@ -7,6 +7,8 @@ use mavlink::dialects::common::{
     OPTICAL_FLOW_RAD_DATA, PARAM_VALUE_DATA, STATUSTEXT_DATA,
 };
 
+use std::sync::atomic::{AtomicU16, Ordering};
+
 use super::flow_window::FlowWindow;
 use crate::params::{ParamKind, Params, COUNT, TABLE};
 use crate::sensors::RangeSample;
@@ -147,18 +149,56 @@ pub fn heartbeat(healthy: bool) -> MavMessage {
     })
 }
 
-/// STATUSTEXT (truncated to the 50 characters of one chunk).
-pub fn statustext(severity: MavSeverity, text: &str) -> MavMessage {
-    let mut end = text.len().min(50);
-    while !text.is_char_boundary(end) {
+/// Longest text sent as STATUSTEXT (four chunks of 50 characters).
+pub const STATUSTEXT_MAX: usize = 200;
+const CHUNK: usize = 50;
+
+static STATUSTEXT_ID: AtomicU16 = AtomicU16::new(1);
+
+/// `text` as STATUSTEXT messages: one message if it fits in 50 bytes,
+/// otherwise MAVLink 2 chunks sharing a non-zero `id` and numbered by
+/// `chunk_seq`, the last one shorter than 50 bytes (an empty one if needed)
+/// so that receivers see the end. Longer texts are cut at
+/// [`STATUSTEXT_MAX`]; cuts fall on character boundaries.
+pub fn statustext_chunks(
+    severity: MavSeverity,
+    text: &str,
+) -> impl Iterator<Item = MavMessage> + '_ {
+    let text = &text[..floor_char_boundary(text, STATUSTEXT_MAX)];
+    let id = if text.len() <= CHUNK {
+        0
+    } else {
+        match STATUSTEXT_ID.fetch_add(1, Ordering::Relaxed) {
+            0 => STATUSTEXT_ID.fetch_add(1, Ordering::Relaxed),
+            id => id,
+        }
+    };
+    let mut rest = Some(text);
+    let mut seq = 0u8;
+    std::iter::from_fn(move || {
+        let current = rest?;
+        let end = floor_char_boundary(current, CHUNK);
+        let (chunk, tail) = current.split_at(end);
+        // A chunk of exactly 50 bytes needs a (possibly empty) successor.
+        rest = (id != 0 && chunk.len() == CHUNK).then_some(tail);
+        let m = MavMessage::STATUSTEXT(STATUSTEXT_DATA {
+            severity,
+            text: chunk.into(),
+            id,
+            chunk_seq: seq,
+        });
+        seq = seq.wrapping_add(1);
+        Some(m)
+    })
+}
+
+/// The largest `i <= max` that is a character boundary of `s`.
+fn floor_char_boundary(s: &str, max: usize) -> usize {
+    let mut end = s.len().min(max);
+    while !s.is_char_boundary(end) {
         end -= 1;
     }
-    MavMessage::STATUSTEXT(STATUSTEXT_DATA {
-        severity,
-        text: text[..end].into(),
-        id: 0,
-        chunk_seq: 0,
-    })
+    end
 }
 
 /// NAMED_VALUE_INT carrying one counter.
@@ -327,12 +367,39 @@ mod tests {
         assert_eq!(d.time_boot_ms, 9_950);
     }
 
+    fn texts(text: &str) -> Vec<(String, u16, u8)> {
+        statustext_chunks(MavSeverity::MAV_SEVERITY_WARNING, text)
+            .map(|m| match m {
+                MavMessage::STATUSTEXT(s) => {
+                    (s.text.to_str().unwrap().to_string(), s.id, s.chunk_seq)
+                }
+                _ => panic!("wrong message"),
+            })
+            .collect()
+    }
+
     #[test]
-    fn statustext_truncates_on_char_boundary() {
-        let long = "é".repeat(40);
-        let MavMessage::STATUSTEXT(s) = statustext(MavSeverity::MAV_SEVERITY_WARNING, &long) else {
-            panic!("wrong message");
-        };
-        assert_eq!(s.text.to_str().unwrap().len(), 50);
+    fn short_statustext_is_one_message() {
+        assert_eq!(
+            texts("camera lost"),
+            vec![("camera lost".to_string(), 0, 0)]
+        );
+    }
+
+    #[test]
+    fn long_statustext_is_chunked_on_char_boundaries() {
+        let long = "é".repeat(40); // 80 bytes
+        let chunks = texts(&long);
+        assert_eq!(chunks.len(), 2);
+        assert_ne!(chunks[0].1, 0);
+        assert_eq!(chunks[0].1, chunks[1].1);
+        assert_eq!((chunks[0].2, chunks[1].2), (0, 1));
+        assert_eq!(chunks[0].0.len(), 50);
+        assert_eq!(format!("{}{}", chunks[0].0, chunks[1].0), long);
+        let exact = "x".repeat(100);
+        let chunks = texts(&exact);
+        assert_eq!(chunks.len(), 3, "empty last chunk marks the end");
+        assert_eq!(chunks[2].0, "");
+        assert_eq!(texts(&"y".repeat(500)).len(), 5);
     }
 }

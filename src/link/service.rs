@@ -353,10 +353,9 @@ impl Service {
 }
 
 fn warn(sink: &mut dyn Sink, link: usize, text: &str) {
-    sink.send(
-        link,
-        &messages::statustext(MavSeverity::MAV_SEVERITY_WARNING, text),
-    );
+    for m in messages::statustext_chunks(MavSeverity::MAV_SEVERITY_WARNING, text) {
+        sink.send(link, &m);
+    }
 }
 
 fn ack(sink: &mut dyn Sink, link: usize, to: &MavHeader, command: MavCmd, result: MavResult) {

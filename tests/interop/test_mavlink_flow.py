@@ -205,3 +205,22 @@ def test_latency_frame_to_message(daemon_factory, datasets):
     assert all(v >= 0 for v in lat), "message older than its frame timestamp"
     # Bounded by one output period (50 ms) plus processing.
     assert p95 < 80_000, p95
+
+
+def test_simulated_rig_in_real_time(daemon_factory):
+    """--source sim: renders, emulates the CME and runs the pipeline live."""
+    port = free_udp_port()
+    conn = gcs(port)
+    d = daemon_factory(
+        ["--source=sim:hover-yaw,noise=none,size=240x240,fps=20", f"--link=udpout:127.0.0.1:{port}"],
+        duration=3,
+    )
+    msgs = collect(conn, 3.5)
+    assert d.wait() == 0, d.stderr
+    rad = of_type(msgs, "OPTICAL_FLOW_RAD")
+    good = [m for m in rad if m.quality > 0]
+    assert len(rad) >= 50 and len(good) > 0.7 * len(rad), (len(rad), len(good))
+    # Turning in place: gyro z integral follows the turn, flow stays small.
+    assert all(math.isfinite(m.integrated_zgyro) for m in good)
+    assert max(abs(m.integrated_zgyro) for m in good) > 0.005
+    assert all(abs(m.integrated_x - m.integrated_xgyro) < 0.02 for m in good)

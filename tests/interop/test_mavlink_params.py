@@ -207,3 +207,37 @@ def test_piflow_param_tool(daemon_factory, tmp_path):
     r = subprocess.run([str(PIFLOW), "param", "--link=udpout:127.0.0.1:9", "--timeout=1", "list"],
                        capture_output=True, text=True)
     assert r.returncode != 0 and "no HEARTBEAT" in r.stderr
+
+
+def test_config_file_and_its_errors(daemon_factory, tmp_path):
+    port = free_udp_port()
+    conn = gcs(port)
+    good = tmp_path / "piflow.toml"
+    good.write_text(f'links = ["udpout:127.0.0.1:{port}"]\n[params]\nSYS_SENSOR_ID = 12\nBFLOW_RATE = 10\n')
+    d = daemon_factory([f"--config={good}", "--set=BFLOW_RATE=15"], duration=3)
+    assert wait_for(conn, "HEARTBEAT", 3) is not None, "links from the config file"
+    assert read(conn, "SYS_SENSOR_ID").param_value == 12
+    assert read(conn, "BFLOW_RATE").param_value == 15, "command line over config file"
+    d.stop()
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('links = [\n"udpout:x"\nSYS_ID = \n')
+    d = daemon_factory([f"--config={bad}", f"--link=udpout:127.0.0.1:{port}"], duration=3)
+    text = wait_for(conn, "STATUSTEXT", 3, lambda m: "config" in m.text)
+    assert text is not None and "line" in text.text, text
+    assert read(conn, "SYS_SENSOR_ID").param_value == 77, "defaults after a bad config"
+    d.stop()
+
+
+def test_sigint_stops_cleanly(daemon_factory, tmp_path):
+    import signal
+
+    d, conn = start(daemon_factory, duration=30, extra=[f"--data-dir={tmp_path}"])
+    assert set_param(conn, "CAM_FPS", 45, INT32).param_value == 45
+    t0 = time.time()
+    d.proc.send_signal(signal.SIGINT)
+    assert d.wait(timeout=5) == 0
+    assert time.time() - t0 < 2, "slow to stop"
+    assert "latency" in d.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["params.txt"], "nothing half-written"
+    assert "CAM_FPS 45" in (tmp_path / "params.txt").read_text()

@@ -362,6 +362,7 @@ impl FrameWorker {
             p.f32(ParamId::GyroBiasZ),
         ];
         let range_timeout = p.int(ParamId::SonarTimeout) as Micros * 1_000;
+        let mut watch = SensorWatch::new(use_gyro, use_sonar, range_timeout);
         while !self.stop.load(Ordering::Relaxed) {
             match self.source.next_frame(&mut frame) {
                 Ok(true) => {}
@@ -406,6 +407,7 @@ impl FrameWorker {
             } else {
                 &[]
             };
+            watch.update(&frame, range_m.is_some(), &mut self.outbox);
             let estimate =
                 t_prev.map(|tp| pipeline.process(&frame.field, tp, frame.t_us, gyro, range_m));
             t_prev = Some(frame.t_us);
@@ -426,9 +428,73 @@ impl FrameWorker {
     fn lost(&mut self, text: &str) {
         eprintln!("piflowd: {text}");
         self.alive.store(false, Ordering::Relaxed);
-        for m in messages::statustext_chunks(MavSeverity::MAV_SEVERITY_CRITICAL, text) {
-            self.outbox.broadcast(&m);
+        notify(&mut self.outbox, MavSeverity::MAV_SEVERITY_CRITICAL, text);
+    }
+}
+
+/// Frames in a row without gyro samples before the gyro counts as lost.
+const GYRO_LOST_FRAMES: u32 = 3;
+
+/// Reports the gyro and the sonar going silent and coming back, once per
+/// change, as STATUSTEXT (no allocation: fixed texts).
+struct SensorWatch {
+    use_gyro: bool,
+    use_sonar: bool,
+    range_timeout_us: Micros,
+    first_frame_us: Option<Micros>,
+    gyro_gap: u32,
+    gyro_lost: bool,
+    sonar_lost: bool,
+}
+
+impl SensorWatch {
+    fn new(use_gyro: bool, use_sonar: bool, range_timeout_us: Micros) -> Self {
+        Self {
+            use_gyro,
+            use_sonar,
+            range_timeout_us,
+            first_frame_us: None,
+            gyro_gap: 0,
+            gyro_lost: false,
+            sonar_lost: false,
         }
+    }
+
+    fn update(&mut self, frame: &SensorFrame, range_fresh: bool, outbox: &mut Outbox) {
+        let first = *self.first_frame_us.get_or_insert(frame.t_us);
+        if self.use_gyro && frame.gyro_present {
+            self.gyro_gap = if frame.gyro.is_empty() {
+                self.gyro_gap + 1
+            } else {
+                0
+            };
+            let lost = self.gyro_gap >= GYRO_LOST_FRAMES;
+            if lost != self.gyro_lost {
+                self.gyro_lost = lost;
+                let text = if lost {
+                    "gyro lost: gyro integrals sent as NaN"
+                } else {
+                    "gyro back"
+                };
+                notify(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
+            }
+        }
+        let settled = frame.t_us.saturating_sub(first) > self.range_timeout_us;
+        if self.use_sonar && settled && range_fresh == self.sonar_lost {
+            self.sonar_lost = !range_fresh;
+            let text = if self.sonar_lost {
+                "sonar lost: distance unknown (-1)"
+            } else {
+                "sonar back"
+            };
+            notify(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
+        }
+    }
+}
+
+fn notify(outbox: &mut Outbox, severity: MavSeverity, text: &str) {
+    for m in messages::statustext_chunks(severity, text) {
+        outbox.broadcast(&m);
     }
 }
 

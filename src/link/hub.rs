@@ -305,6 +305,7 @@ fn spawn_reader(
             stats: Arc::clone(&stats),
         };
         let mut reader = MavlinkReader::new(counting);
+        let mut failing = false;
         loop {
             let raw = match reader.read_any_raw_message::<MavMessage>() {
                 Ok(raw) => raw,
@@ -312,7 +313,11 @@ fn spawn_reader(
                     return;
                 }
                 Err(MessageReadError::Io(e)) => {
-                    eprintln!("piflowd: link {link}: read error: {e}");
+                    // Reported once per failure streak; retried until stopped.
+                    if !failing {
+                        eprintln!("piflowd: link {link}: read error: {e}");
+                        failing = true;
+                    }
                     thread::sleep(Duration::from_millis(100));
                     continue;
                 }
@@ -321,6 +326,7 @@ fn spawn_reader(
                     continue;
                 }
             };
+            failing = false;
             stats.rx_frames.fetch_add(1, Ordering::Relaxed);
             stats
                 .rx_frame_bytes

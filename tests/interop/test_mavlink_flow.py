@@ -224,3 +224,38 @@ def test_simulated_rig_in_real_time(daemon_factory):
     assert all(math.isfinite(m.integrated_zgyro) for m in good)
     assert max(abs(m.integrated_zgyro) for m in good) > 0.005
     assert all(abs(m.integrated_x - m.integrated_xgyro) < 0.02 for m in good)
+
+
+def test_sensor_loss_is_flagged_and_rate_holds(daemon_factory, datasets, tmp_path):
+    """A dataset whose gyro falls silent for 1 s and whose sonar stops: the
+    daemon says so once per change, sends NaN gyro integrals and distance −1,
+    and keeps its output rate."""
+    import shutil
+
+    src = datasets["squares"]
+    broken = tmp_path / "broken"
+    shutil.copytree(src, broken)
+    gap = (3_000_000, 4_000_000)
+    sonar_end = 2_500_000
+    for name, keep in (("gyro.csv", lambda t: not gap[0] < t <= gap[1]), ("range.csv", lambda t: t <= sonar_end)):
+        lines = (src / name).read_text().splitlines()
+        kept = [lines[0]] + [l for l in lines[1:] if keep(int(l.split(",")[0]))]
+        (broken / name).write_text("\n".join(kept) + "\n")
+    d, msgs = run_replay(daemon_factory, broken, 5.0)
+    src0, mono0 = d.time_offsets()[0]
+    texts = [m.text for m in msgs if m.get_type() == "STATUSTEXT"]
+    assert [t for t in texts if "gyro" in t] == ["gyro lost: gyro integrals sent as NaN", "gyro back"], texts
+    assert [t for t in texts if "sonar" in t] == ["sonar lost: distance unknown (-1)"], texts
+    rad = of_type(msgs, "OPTICAL_FLOW_RAD")
+    rate = (len(rad) - 1) / ((rad[-1]._rx_us - rad[0]._rx_us) / 1e6)
+    assert abs(rate - FLOW_RATE_HZ) < 1.5, rate
+
+    def source_t(m):
+        return m.time_usec - mono0 + src0
+
+    in_gap = [m for m in rad if gap[0] + 100_000 < source_t(m) < gap[1] - 100_000]
+    assert in_gap and all(math.isnan(m.integrated_xgyro) for m in in_gap)
+    after = [m for m in rad if source_t(m) > gap[1] + 200_000]
+    assert after and all(math.isfinite(m.integrated_xgyro) for m in after if m.quality > 0)
+    late = [m for m in rad if source_t(m) > sonar_end + 600_000]
+    assert late and all(m.distance == -1 for m in late)

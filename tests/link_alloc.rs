@@ -1,0 +1,148 @@
+//! The daemon's per-frame and per-tick work must not touch the heap: frame
+//! sources, the flow accumulator, message building and the non-blocking
+//! queues. A counting global allocator (per thread) proves it.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::sync::Arc;
+
+use mavlink::dialects::common::MavSeverity;
+use piflow::camera::{FrameSource, ReplaySource, SensorFrame, SimSource};
+use piflow::dataset::{DatasetWriter, Meta};
+use piflow::link::flow_window::FlowAccumulator;
+use piflow::link::hub::{Hub, Identity, Sink};
+use piflow::link::messages::{self, FlowContext};
+use piflow::odometry::Estimate;
+use piflow::sensors::RangeSample;
+use piflow::sim::{NoiseLevel, Rig, Scenario, Trajectory};
+
+struct Counting;
+
+thread_local! {
+    /// Allocations made by the current thread (other threads don't count).
+    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
+}
+
+fn allocations() -> usize {
+    ALLOCATIONS.with(Cell::get)
+}
+
+fn count() {
+    // `try_with`: the slot may be gone while a thread shuts down.
+    let _ = ALLOCATIONS.try_with(|n| n.set(n.get() + 1));
+}
+
+// SAFETY: forwards to the system allocator, only counting calls.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        count();
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(layout) }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        count();
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn scenario() -> Scenario {
+    Scenario {
+        trajectory: Trajectory::Squares,
+        noise: NoiseLevel::Nominal,
+        duration_s: 1.0,
+        width: 160,
+        height: 160,
+        ..Scenario::default()
+    }
+}
+
+#[test]
+fn frame_sources_do_not_allocate_per_frame() {
+    let mut frame = SensorFrame::boxed();
+    let mut sim = SimSource::new(&scenario(), 6000).unwrap();
+    assert!(sim.next_frame(&mut frame).unwrap());
+    let before = allocations();
+    for _ in 0..10 {
+        assert!(sim.next_frame(&mut frame).unwrap());
+    }
+    assert_eq!(allocations() - before, 0, "SimSource::next_frame allocated");
+
+    let dir = tempfile::tempdir().unwrap();
+    let mut rig = Rig::new(&scenario()).unwrap();
+    let mut writer = DatasetWriter::create(dir.path(), Meta::from_rig(&rig), false).unwrap();
+    while let Some(step) = rig.step() {
+        writer.write_step(&step).unwrap();
+    }
+    writer.finish().unwrap();
+    let mut replay = ReplaySource::open(dir.path(), 6000).unwrap();
+    assert!(replay.next_frame(&mut frame).unwrap());
+    let before = allocations();
+    for _ in 0..60 {
+        // Runs past the end of the dataset: the loop restarts it.
+        assert!(replay.next_frame(&mut frame).unwrap());
+    }
+    assert_eq!(
+        allocations() - before,
+        0,
+        "ReplaySource::next_frame allocated"
+    );
+    assert!(frame.gyro_present && !frame.gyro.is_empty());
+}
+
+#[test]
+fn accumulating_building_and_queueing_do_not_allocate() {
+    let peer = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let url = format!("udpout:{}", peer.local_addr().unwrap())
+        .parse()
+        .unwrap();
+    let hub = Hub::open(&[url], 115_200, Arc::new(Identity::new(81, 50))).unwrap();
+    let mut outbox = hub.outbox();
+    let mut acc = FlowAccumulator::new(1);
+    let estimate = Estimate {
+        t_us: 1_000_000,
+        dt_us: 33_333,
+        flow_rad: [0.01, 0.02],
+        gyro_rad: Some([0.001, 0.0, 0.01]),
+        quality: 200,
+        ..Estimate::default()
+    };
+    let range = RangeSample {
+        t_us: 990_000,
+        distance_m: 0.46,
+    };
+    let before = allocations();
+    for i in 0..100u64 {
+        acc.add(&Estimate {
+            t_us: estimate.t_us + i * 33_333,
+            ..estimate
+        });
+        acc.add_range(range);
+        let window = acc.take();
+        let ctx = FlowContext {
+            now_us: 1_000_000 + i * 50_000,
+            sensor_id: 77,
+            focal_px: [532.0, 532.0],
+            range: acc.last_range(),
+            range_timeout_us: 500_000,
+            temperature_c: None,
+        };
+        outbox.broadcast(&messages::optical_flow_rad(&window, &ctx));
+        outbox.broadcast(&messages::optical_flow(&window, &ctx));
+        outbox.broadcast(&messages::distance_sensor(&ctx));
+        outbox.broadcast(&messages::heartbeat(true));
+        for m in messages::statustext_chunks(MavSeverity::MAV_SEVERITY_WARNING, "gyro back") {
+            outbox.broadcast(&m);
+        }
+    }
+    assert_eq!(allocations() - before, 0, "per-tick work allocated");
+}

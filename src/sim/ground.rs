@@ -191,6 +191,14 @@ impl Ground {
         let inv = 1.0 / self.cell_m;
         let wx = Self::axis_weights(x * inv);
         let wy = Self::axis_weights(y * inv);
+        let map_at = |ix: i32, iy: i32| cache.get(ix, iy).unwrap_or_else(|| self.cell_map(ix, iy));
+        if wx[0].1 == 1.0 && wy[0].1 == 1.0 {
+            // Inside a cell's core: one texture sample.
+            let map = map_at(wx[0].0, wy[0].0);
+            let u = map.centre[0] + map.m[0] * x + map.m[1] * y;
+            let v = map.centre[1] + map.m[2] * x + map.m[3] * y;
+            return self.sample_levels(u, v, blend);
+        }
         let mean = self.texture.mean;
         let (mut acc, mut norm) = (0.0f32, 0.0f32);
         for &(iy, wyv) in &wy {
@@ -202,7 +210,7 @@ impl Ground {
                 if w == 0.0 {
                     continue;
                 }
-                let map = cache.get(ix, iy).unwrap_or_else(|| self.cell_map(ix, iy));
+                let map = map_at(ix, iy);
                 let u = map.centre[0] + map.m[0] * x + map.m[1] * y;
                 let v = map.centre[1] + map.m[2] * x + map.m[3] * y;
                 acc += w * (self.sample_levels(u, v, blend) - mean);
@@ -215,6 +223,9 @@ impl Ground {
     #[inline]
     fn sample_levels(&self, u: f32, v: f32, blend: LevelBlend) -> f32 {
         let at = |level: &Level, index: usize| {
+            if index == 0 {
+                return level.bilinear(u, v);
+            }
             let scale = 1.0 / (1u32 << index) as f32;
             level.bilinear((u + 0.5) * scale - 0.5, (v + 0.5) * scale - 0.5)
         };

@@ -58,18 +58,17 @@ impl Level {
     /// clamped to the edges.
     #[inline]
     pub fn bilinear(&self, u: f32, v: f32) -> f32 {
-        let max_u = (self.width - 1) as f32;
-        let max_v = (self.height - 1) as f32;
-        let u = u.clamp(0.0, max_u);
-        let v = v.clamp(0.0, max_v);
+        // Clamping to the last-but-one texel keeps the 2×2 neighbourhood inside.
+        let u = u.clamp(0.0, self.width.saturating_sub(2) as f32);
+        let v = v.clamp(0.0, self.height.saturating_sub(2) as f32);
         let (u0, v0) = (u as usize, v as usize);
-        let (u1, v1) = ((u0 + 1).min(self.width - 1), (v0 + 1).min(self.height - 1));
         let (fu, fv) = (u - u0 as f32, v - v0 as f32);
-        let row0 = v0 * self.width;
-        let row1 = v1 * self.width;
+        let i = v0 * self.width + u0;
         let t = &self.texels;
-        let top = t[row0 + u0] + (t[row0 + u1] - t[row0 + u0]) * fu;
-        let bottom = t[row1 + u0] + (t[row1 + u1] - t[row1 + u0]) * fu;
+        let (a, b) = (t[i], t[i + 1]);
+        let (c, d) = (t[i + self.width], t[i + self.width + 1]);
+        let top = a + (b - a) * fu;
+        let bottom = c + (d - c) * fu;
         top + (bottom - top) * fv
     }
 
@@ -234,15 +233,16 @@ fn value_noise(seed: u64, x: f64, y: f64, period: f64) -> f64 {
 }
 
 /// A `side`×`side` procedural ground: octaves of value noise from 2 to 256
-/// texels plus a few thousand soft-edged blobs (pebbles, leaves) of random
-/// size and brightness, contrast-stretched to mean 128, σ ≈ 45.
+/// texels (amplitude ∝ period^0.1, so fine detail is strong) plus a few
+/// thousand soft-edged blobs (pebbles, leaves) of random size and
+/// brightness added on top and a per-texel grain, contrast-stretched to mean 128, σ ≈ 45.
 pub fn procedural(seed: u64, side: usize) -> Texture {
     let side = side.max(MIN_TEXTURE_SIDE);
     let mut field = vec![0.0f64; side * side];
     let mut period = 256.0;
     let mut octave = 0u64;
     while period >= 2.0 {
-        let amplitude = (period / 256.0f64).powf(0.6);
+        let amplitude = (period / 256.0f64).powf(0.1);
         let octave_seed = hash3(seed, 77, octave as i64);
         for (i, value) in field.iter_mut().enumerate() {
             let (x, y) = ((i % side) as f64, (i / side) as f64);
@@ -254,6 +254,11 @@ pub fn procedural(seed: u64, side: usize) -> Texture {
     let mut rng = Rng::substream(seed, 78);
     for _ in 0..(side * side / 300) {
         add_blob(&mut field, side, &mut rng);
+    }
+    // Grain: independent per-texel noise (sand, soil).
+    let grain_seed = hash3(seed, 79, 0);
+    for (i, value) in field.iter_mut().enumerate() {
+        *value += 0.8 * (unit_f64(hash3(grain_seed, i as i64, 0)) - 0.5);
     }
     let n = field.len() as f64;
     let mean = field.iter().sum::<f64>() / n;
@@ -273,11 +278,11 @@ pub fn procedural(seed: u64, side: usize) -> Texture {
 
 /// Adds one elliptical blob with a soft edge.
 fn add_blob(field: &mut [f64], side: usize, rng: &mut Rng) {
-    let radius = 2.0 + 40.0 * rng.uniform().powi(3);
+    let radius = 2.0 + 30.0 * rng.uniform().powi(3);
     let aspect = rng.range(0.4, 1.0);
     let angle = rng.range(0.0, std::f64::consts::PI);
     let (cx, cy) = (rng.range(0.0, side as f64), rng.range(0.0, side as f64));
-    let level = rng.range(-1.5, 1.5);
+    let level = rng.range(-2.0, 2.0);
     let (sa, ca) = angle.sin_cos();
     let reach = radius.ceil() as i64 + 2;
     for y in (cy as i64 - reach).max(0)..(cy as i64 + reach).min(side as i64) {
@@ -287,8 +292,8 @@ fn add_blob(field: &mut [f64], side: usize, rng: &mut Rng) {
             let r = (a * a + b * b).sqrt() / radius;
             if r < 1.2 {
                 let weight = 1.0 - ((r - 0.8) / 0.4).clamp(0.0, 1.0);
-                let cell = &mut field[y as usize * side + x as usize];
-                *cell = *cell * (1.0 - weight) + level * weight;
+                // Additive, so the finer octaves stay visible on the blob.
+                field[y as usize * side + x as usize] += level * weight;
             }
         }
     }

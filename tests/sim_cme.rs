@@ -247,3 +247,68 @@ fn identical_frames_give_zero_vectors_and_sad() {
     let v = vectors(w, h, &frame, &frame);
     assert!(v.iter().all(|&e| e == (0, 0, 0)));
 }
+
+/// Fraction of macroblocks (away from the border) whose CME vector is
+/// within 2 px of the true field between consecutive frames of a run.
+fn run_accuracy(scenario: &Scenario) -> f64 {
+    let mut rig = Rig::new(scenario).expect("rig");
+    let camera = rig.intrinsics();
+    let (mut good, mut total) = (0usize, 0usize);
+    let mut prev_t = None;
+    loop {
+        let Some((t, cme)) = rig.step().map(|s| (s.t_us, s.cme.to_vec())) else {
+            break;
+        };
+        if let Some(pt) = prev_t {
+            let truth = true_vectors(
+                &camera,
+                scenario.width,
+                scenario.height,
+                &rig.pose_at(pt),
+                &rig.pose_at(t),
+            );
+            for (e, t) in entries(&cme).iter().zip(&truth) {
+                if let Some((tx, ty)) = t {
+                    if tx.abs() < 62.0 && ty.abs() < 62.0 {
+                        total += 1;
+                        good += ((e.0 as f64 - tx).abs() <= 2.0 && (e.1 as f64 - ty).abs() <= 2.0)
+                            as usize;
+                    }
+                }
+            }
+        }
+        prev_t = Some(t);
+    }
+    good as f64 / total as f64
+}
+
+#[test]
+fn vectors_follow_the_truth_along_whole_runs() {
+    let cases = [
+        (Trajectory::Squares, "grass", NoiseLevel::Nominal, 0.97),
+        (Trajectory::Circles, "gravel", NoiseLevel::Nominal, 0.97),
+        (Trajectory::Flight, "grass", NoiseLevel::Nominal, 0.97),
+        (Trajectory::HoverYaw, "procedural", NoiseLevel::Harsh, 0.9),
+        (Trajectory::Flight, "gravel", NoiseLevel::Harsh, 0.9),
+    ];
+    for (trajectory, texture, noise, bound) in cases {
+        let scenario = Scenario {
+            trajectory,
+            texture: texture.parse().expect("texture"),
+            duration_s: 4.0,
+            noise,
+            width: 320,
+            height: 240,
+            ..Scenario::default()
+        };
+        let fraction = run_accuracy(&scenario);
+        println!(
+            "{trajectory} {texture} {noise}: {:.1} % of blocks within 2 px",
+            100.0 * fraction
+        );
+        assert!(
+            fraction >= bound,
+            "{trajectory} on {texture}, {noise}: {fraction:.3} < {bound}"
+        );
+    }
+}

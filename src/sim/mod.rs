@@ -359,7 +359,7 @@ impl Rig {
             } else {
                 0.0
             };
-            *out = (gain * value + noise).round().clamp(0.0, 255.0) as u8;
+            *out = render::to_gray(gain * value + noise);
         }
     }
 

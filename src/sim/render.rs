@@ -77,7 +77,7 @@ impl Renderer {
         acc.fill(0.0);
         self.accumulate(pose, 1.0, acc);
         for (f, a) in frame.iter_mut().zip(acc.iter()) {
-            *f = a.round().clamp(0.0, 255.0) as u8;
+            *f = to_gray(*a);
         }
     }
 
@@ -105,6 +105,12 @@ impl Renderer {
         let weight = 1.0 / poses.len() as f32;
         let (w, h) = (self.width as usize, self.height as usize);
         for pose in poses {
+            if pose == centre {
+                out.iter_mut()
+                    .zip(sharp.iter())
+                    .for_each(|(o, s)| *o += weight * s);
+                continue;
+            }
             let [a, b, c, d, e, f] = self.subframe_warp(centre, pose);
             for (v, row) in out.chunks_exact_mut(w).enumerate() {
                 let (mut u_src, mut v_src) = (b * v as f32 + c, e * v as f32 + f);
@@ -212,10 +218,16 @@ pub fn view_pixel(camera: &CameraModel, pose: &Pose, g: [f64; 2]) -> Option<(f64
 fn bilinear(image: &[f32], w: usize, h: usize, u: f32, v: f32) -> f32 {
     let u = u.clamp(0.0, (w - 1) as f32);
     let v = v.clamp(0.0, (h - 1) as f32);
-    let (u0, v0) = (u as usize, v as usize);
+    let (u0, v0) = (u as i32 as usize, v as i32 as usize);
     let (u1, v1) = ((u0 + 1).min(w - 1), (v0 + 1).min(h - 1));
     let (fu, fv) = (u - u0 as f32, v - v0 as f32);
     let top = image[v0 * w + u0] + (image[v0 * w + u1] - image[v0 * w + u0]) * fu;
     let bottom = image[v1 * w + u0] + (image[v1 * w + u1] - image[v1 * w + u0]) * fu;
     top + (bottom - top) * fv
+}
+
+/// Rounds a brightness to 8 bits, saturating (without a libm call).
+#[inline]
+pub fn to_gray(value: f32) -> u8 {
+    (value.clamp(0.0, 255.0) + 0.5) as u8
 }

@@ -61,7 +61,8 @@ impl Level {
         // Clamping to the last-but-one texel keeps the 2×2 neighbourhood inside.
         let u = u.clamp(0.0, self.width.saturating_sub(2) as f32);
         let v = v.clamp(0.0, self.height.saturating_sub(2) as f32);
-        let (u0, v0) = (u as usize, v as usize);
+        // (via i32: a cheaper conversion than f32 → usize; u, v ≥ 0 here)
+        let (u0, v0) = (u as i32 as usize, v as i32 as usize);
         let (fu, fv) = (u - u0 as f32, v - v0 as f32);
         let i = v0 * self.width + u0;
         let t = &self.texels;

@@ -255,10 +255,7 @@ fn run_accuracy(scenario: &Scenario) -> f64 {
     let camera = rig.intrinsics();
     let (mut good, mut total) = (0usize, 0usize);
     let mut prev_t = None;
-    loop {
-        let Some((t, cme)) = rig.step().map(|s| (s.t_us, s.cme.to_vec())) else {
-            break;
-        };
+    while let Some((t, cme)) = rig.step().map(|s| (s.t_us, s.cme.to_vec())) {
         if let Some(pt) = prev_t {
             let truth = true_vectors(
                 &camera,

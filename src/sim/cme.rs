@@ -178,12 +178,6 @@ impl CmeEmulator {
         self.cols * self.rows * 4
     }
 
-    /// Forgets the previous frame: the next frame is treated as the first.
-    pub fn reset(&mut self) {
-        self.has_prev = false;
-        self.vectors.fill([0, 0]);
-    }
-
     /// Processes the next frame (`width*height` gray) and writes its buffer
     /// into `out` (`frame_bytes()` long).
     pub fn process(&mut self, frame: &[u8], out: &mut [u8]) {

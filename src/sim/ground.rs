@@ -95,11 +95,6 @@ impl Ground {
         self.texel_m as f64
     }
 
-    /// Side of one ground cell in metres.
-    pub fn cell_m(&self) -> f64 {
-        self.cell_m as f64
-    }
-
     /// Mean brightness of the texture (shown where a ray misses the ground).
     pub fn mean(&self) -> f32 {
         self.texture.mean

@@ -40,11 +40,6 @@ impl Renderer {
         &self.camera
     }
 
-    /// The ground.
-    pub fn ground(&self) -> &Ground {
-        &self.ground
-    }
-
     /// Adds `weight` × the view from `pose` to `acc` (`width*height`, row-major).
     pub fn accumulate(&mut self, pose: &Pose, weight: f32, acc: &mut [f32]) {
         let r = pose.rotation().map(|row| row.map(|v| v as f32));

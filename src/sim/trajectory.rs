@@ -275,6 +275,47 @@ impl ArcTable {
     }
 }
 
+/// Distance along the circle: speed `CRUISE + SWING·sin(ωt + φ)` (0.13–0.47
+/// m/s), ramped up from rest over the first seconds. The ramp is tabulated,
+/// the rest is integrated in closed form, so long runs cost no memory.
+#[derive(Clone, Debug)]
+struct CircleArc {
+    omega: f64,
+    phase: f64,
+    ramp: ArcTable,
+}
+
+impl CircleArc {
+    const CRUISE: f64 = 0.3;
+    const SWING: f64 = 0.17;
+
+    fn new(period: f64, phase: f64) -> Self {
+        let omega = TAU / period;
+        let ramp = ArcTable::new(START_RAMP_S, |t| {
+            let rate = if t < START_RAMP_S {
+                (1.0 - (PI * t / START_RAMP_S).cos()) / 2.0
+            } else {
+                1.0
+            };
+            rate * Self::cruise(omega, phase, t)
+        });
+        Self { omega, phase, ramp }
+    }
+
+    fn cruise(omega: f64, phase: f64, t: f64) -> f64 {
+        Self::CRUISE + Self::SWING * (omega * t + phase).sin()
+    }
+
+    fn at(&self, t: f64) -> f64 {
+        if t <= START_RAMP_S {
+            return self.ramp.at(t);
+        }
+        let (w, p, t0) = (self.omega, self.phase, START_RAMP_S);
+        self.ramp.at(t0) + Self::CRUISE * (t - t0)
+            - Self::SWING / w * ((w * t + p).cos() - (w * t0 + p).cos())
+    }
+}
+
 /// Small natural motion of a rig: position, altitude and attitude jitter.
 #[derive(Clone, Debug)]
 struct Jitter {
@@ -323,7 +364,7 @@ enum Shape {
     Squares(Legs),
     Circles {
         radius: f64,
-        arc: ArcTable,
+        arc: CircleArc,
     },
     HoverYaw(Legs),
     Flight {
@@ -362,13 +403,7 @@ impl Path {
             ),
             Trajectory::Circles => {
                 let radius = rng.range(0.5, 1.0);
-                let period = rng.range(15.0, 30.0);
-                let phase = rng.range(0.0, TAU);
-                let arc = ArcTable::new(duration + 1.0, move |t| {
-                    let ramp =
-                        (start_warp(t + 1e-3, START_RAMP_S) - start_warp(t, START_RAMP_S)) / 1e-3;
-                    ramp * (0.3 + 0.17 * (TAU * t / period + phase).sin())
-                });
+                let arc = CircleArc::new(rng.range(15.0, 30.0), rng.range(0.0, TAU));
                 (
                     Shape::Circles { radius, arc },
                     Jitter::new(&mut rng, 0.002, 0.001, 0.3 * deg, 0.8 * deg, (0.5, 2.0)),

@@ -370,3 +370,29 @@ fn scenario_out_of_range_is_an_error() {
         assert!(matches!(Rig::new(&s), Err(SimError::Scenario(_))), "{s:?}");
     }
 }
+
+/// Standard deviation of the change of mean frame brightness between frames.
+fn brightness_jitter(noise: NoiseLevel) -> f64 {
+    let scenario = Scenario {
+        width: 160,
+        height: 160,
+        ..small(Trajectory::HoverYaw, noise, 3.0)
+    };
+    let mut rig = Rig::new(&scenario).expect("rig");
+    let mut means = Vec::new();
+    while let Some(step) = rig.step() {
+        means.push(step.frame.iter().map(|&p| p as f64).sum::<f64>() / step.frame.len() as f64);
+    }
+    let d: Vec<f64> = means.windows(2).map(|w| w[1] - w[0]).collect();
+    let mean = d.iter().sum::<f64>() / d.len() as f64;
+    (d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / d.len() as f64).sqrt()
+}
+
+#[test]
+fn harsh_noise_flickers_and_none_does_not() {
+    let none = brightness_jitter(NoiseLevel::None);
+    let harsh = brightness_jitter(NoiseLevel::Harsh);
+    // 4 % gain σ on a mean near 120 → ~7 gray levels frame to frame.
+    assert!(none < 0.5, "none: {none}");
+    assert!(harsh > 3.0, "harsh: {harsh}");
+}

@@ -127,3 +127,66 @@ fn far_views_are_prefiltered() {
         "adjacent {adjacent:.1} vs random pairs {random_pair:.1}"
     );
 }
+
+/// Mean absolute difference between pixels `du`, `dv` apart.
+fn gradient(image: &[f32], du: usize, dv: usize) -> f64 {
+    let mut sum = 0.0;
+    let mut n = 0usize;
+    for v in 0..W - dv {
+        for u in 0..W - du {
+            sum += (image[v * W + u] - image[(v + dv) * W + u + du]).abs() as f64;
+            n += 1;
+        }
+    }
+    sum / n as f64
+}
+
+#[test]
+fn motion_blur_smears_along_the_motion_only() {
+    let texture = Texture::load(&TextureSpec::Name("gravel".into()), 3).expect("texture");
+    let mut r = Renderer::new(
+        CameraModel::camera_v2(480, 480),
+        480,
+        480,
+        Ground::new(texture, TEXEL_M, 5),
+    );
+    let centre = Pose {
+        altitude: 0.46,
+        ..Pose::default()
+    };
+    // Sub-frames spread over 8 px of motion along x, then along y.
+    let step = 2.0 * 0.46 / 531.97;
+    let (mut sharp, mut blurred) = (vec![0.0; W * W], vec![0.0; W * W]);
+    for along_x in [true, false] {
+        let poses: Vec<Pose> = (-2..=2)
+            .map(|k| {
+                let d = k as f64 * step;
+                if along_x {
+                    Pose { x: d, ..centre }
+                } else {
+                    Pose { y: d, ..centre }
+                }
+            })
+            .collect();
+        r.render_blurred(&centre, &poses, &mut sharp, &mut blurred);
+        let ratio_u = gradient(&blurred, 1, 0) / gradient(&sharp, 1, 0);
+        let ratio_v = gradient(&blurred, 0, 1) / gradient(&sharp, 0, 1);
+        // Averaging shifted copies lowers every gradient a little, the
+        // gradient along the motion much more.
+        let (along, across) = if along_x {
+            (ratio_u, ratio_v)
+        } else {
+            (ratio_v, ratio_u)
+        };
+        assert!(
+            along < 0.7 * across,
+            "along x: {along_x}: along {along:.3}, across {across:.3}"
+        );
+    }
+    // Without motion, the blurred image is the sharp one.
+    r.render_blurred(&centre, &[centre; 3], &mut sharp, &mut blurred);
+    assert!(sharp
+        .iter()
+        .zip(&blurred)
+        .all(|(a, b)| (a - b).abs() < 1e-3));
+}

@@ -201,41 +201,23 @@ impl CmeEmulator {
     }
 
     /// Exhaustive 1/8-resolution search of each region's translation.
+    /// Regions tile the image minus a margin as wide as the search range,
+    /// so every candidate stays inside the frame.
     fn coarse_search(&mut self) {
         let (cur, prev) = (&self.cur.eighth, &self.prev.eighth);
-        let range = MAX_DISPLACEMENT / 8;
-        let margin_x = (range as usize).min(cur.width.saturating_sub(REGIONS) / 2);
-        let margin_y = (range as usize).min(cur.height.saturating_sub(REGIONS) / 2);
-        let inner_w = cur.width - 2 * margin_x;
-        let inner_h = cur.height - 2 * margin_y;
+        let range = (MAX_DISPLACEMENT / 8) as usize;
+        let margin = [
+            range.min(cur.width.saturating_sub(REGIONS) / 2),
+            range.min(cur.height.saturating_sub(REGIONS) / 2),
+        ];
+        let inner = [cur.width - 2 * margin[0], cur.height - 2 * margin[1]];
         for ry in 0..REGIONS {
             for rx in 0..REGIONS {
-                let x0 = margin_x + rx * inner_w / REGIONS;
-                let x1 = margin_x + (rx + 1) * inner_w / REGIONS;
-                let y0 = margin_y + ry * inner_h / REGIONS;
-                let y1 = margin_y + (ry + 1) * inner_h / REGIONS;
-                let (mut best_sad, mut best) = (u32::MAX, [0i32, 0]);
-                for dy in -(margin_y as i32)..=margin_y as i32 {
-                    for dx in -(margin_x as i32)..=margin_x as i32 {
-                        let mut sad = 0u32;
-                        for y in y0..y1 {
-                            let a = &cur.pixels[y * cur.width + x0..y * cur.width + x1];
-                            let start =
-                                ((y as i32 + dy) as usize) * prev.width + (x0 as i32 + dx) as usize;
-                            let b = &prev.pixels[start..start + (x1 - x0)];
-                            sad += a
-                                .iter()
-                                .zip(b)
-                                .map(|(&p, &q)| p.abs_diff(q) as u32)
-                                .sum::<u32>();
-                        }
-                        // Ties prefer the smaller displacement.
-                        let shorter = dx.abs() + dy.abs() < best[0].abs() + best[1].abs();
-                        if sad < best_sad || sad == best_sad && shorter {
-                            (best_sad, best) = (sad, [dx, dy]);
-                        }
-                    }
-                }
+                let x =
+                    margin[0] + rx * inner[0] / REGIONS..margin[0] + (rx + 1) * inner[0] / REGIONS;
+                let y =
+                    margin[1] + ry * inner[1] / REGIONS..margin[1] + (ry + 1) * inner[1] / REGIONS;
+                let best = best_region_shift(cur, prev, x, y, margin);
                 self.regional[ry * REGIONS + rx] = [best[0] * 4, best[1] * 4];
             }
         }
@@ -261,6 +243,25 @@ impl CmeEmulator {
 
     /// Best even displacement and its full-resolution SAD for one macroblock.
     fn search_block(&mut self, bx: usize, by: usize) -> ([i32; 2], u32) {
+        let (candidates, count) = self.predictors(bx, by);
+        let mut best = ([0, 0], u32::MAX);
+        for &c in &candidates[..count] {
+            let c = self.clamp_half(bx, by, c);
+            let cost = self.half_cost(bx, by, c);
+            if cost < best.1 {
+                best = (c, cost);
+            }
+        }
+        let half = self.descend(bx, by, best);
+        let (full, sad) = self.refine_full(bx, by, half);
+        self.next_vectors[by * (self.cols - 1) + bx] = [full[0] / 2, full[1] / 2];
+        (full, sad)
+    }
+
+    /// Half-resolution starting points for block (bx, by): zero, its vector
+    /// in the previous frame, its region's coarse shift and the vectors of
+    /// its left, top and top-right neighbours found in this frame.
+    fn predictors(&self, bx: usize, by: usize) -> ([[i32; 2]; 6], usize) {
         let blocks_x = self.cols - 1;
         let index = by * blocks_x + bx;
         let region_x = (bx * REGIONS / blocks_x).min(REGIONS - 1);
@@ -269,28 +270,25 @@ impl CmeEmulator {
         candidates[1] = self.vectors[index];
         candidates[2] = self.regional[region_y * REGIONS + region_x];
         let mut count = 3;
-        if bx > 0 {
-            candidates[count] = self.next_vectors[index - 1];
+        let mut push = |v: [i32; 2]| {
+            candidates[count] = v;
             count += 1;
+        };
+        if bx > 0 {
+            push(self.next_vectors[index - 1]);
         }
         if by > 0 {
-            candidates[count] = self.next_vectors[index - blocks_x];
-            count += 1;
+            push(self.next_vectors[index - blocks_x]);
             if bx + 1 < blocks_x {
-                candidates[count] = self.next_vectors[index - blocks_x + 1];
-                count += 1;
+                push(self.next_vectors[index - blocks_x + 1]);
             }
         }
-        let mut best = [0, 0];
-        let mut best_cost = u32::MAX;
-        for &c in &candidates[..count] {
-            let c = self.clamp_half(bx, by, c);
-            let cost = self.half_cost(bx, by, c);
-            if cost < best_cost {
-                best_cost = cost;
-                best = c;
-            }
-        }
+        (candidates, count)
+    }
+
+    /// 8-neighbour descent at half resolution from `start` (displacement, cost).
+    fn descend(&self, bx: usize, by: usize, start: ([i32; 2], u32)) -> [i32; 2] {
+        let (mut best, mut best_cost) = start;
         for _ in 0..MAX_DESCENT {
             let centre = best;
             for (dx, dy) in NEIGHBOURS {
@@ -300,17 +298,14 @@ impl CmeEmulator {
                 }
                 let cost = self.half_cost(bx, by, c);
                 if cost < best_cost {
-                    best_cost = cost;
-                    best = c;
+                    (best, best_cost) = (c, cost);
                 }
             }
             if best == centre {
                 break;
             }
         }
-        let (full, sad) = self.refine_full(bx, by, best);
-        self.next_vectors[index] = [full[0] / 2, full[1] / 2];
-        (full, sad)
+        best
     }
 
     /// Checks the 3×3 even neighbours of a half-resolution result at full resolution.
@@ -327,6 +322,40 @@ impl CmeEmulator {
         }
         best
     }
+}
+
+/// The shift (within ±`margin`) minimising the SAD of the region `x`×`y`
+/// of `cur` against `prev`; ties prefer the smaller shift.
+fn best_region_shift(
+    cur: &Plane,
+    prev: &Plane,
+    x: std::ops::Range<usize>,
+    y: std::ops::Range<usize>,
+    margin: [usize; 2],
+) -> [i32; 2] {
+    let (mx, my) = (margin[0] as i32, margin[1] as i32);
+    let (mut best_sad, mut best) = (u32::MAX, [0i32, 0]);
+    for dy in -my..=my {
+        for dx in -mx..=mx {
+            let mut sad = 0u32;
+            for row in y.clone() {
+                let a = &cur.pixels[row * cur.width..][x.clone()];
+                let start =
+                    (row as i32 + dy) as usize * prev.width + (x.start as i32 + dx) as usize;
+                let b = &prev.pixels[start..start + x.len()];
+                sad += a
+                    .iter()
+                    .zip(b)
+                    .map(|(&p, &q)| p.abs_diff(q) as u32)
+                    .sum::<u32>();
+            }
+            let shorter = dx.abs() + dy.abs() < best[0].abs() + best[1].abs();
+            if sad < best_sad || sad == best_sad && shorter {
+                (best_sad, best) = (sad, [dx, dy]);
+            }
+        }
+    }
+    best
 }
 
 /// The 8-neighbourhood, in half-resolution pixels.

@@ -20,8 +20,9 @@ fn small(trajectory: Trajectory, noise: NoiseLevel, duration_s: f32) -> Scenario
 }
 
 /// Every output of a run, flattened to bytes.
-fn run_bytes(scenario: &Scenario) -> Vec<u8> {
+fn run_bytes(scenario: &Scenario, threads: usize) -> Vec<u8> {
     let mut rig = Rig::new(scenario).expect("rig");
+    rig.set_render_threads(threads);
     let mut out = Vec::new();
     while let Some(step) = rig.step() {
         out.extend_from_slice(step.frame);
@@ -41,10 +42,15 @@ fn run_bytes(scenario: &Scenario) -> Vec<u8> {
 fn same_seed_same_bytes_other_seed_other_bytes() {
     let mut scenario = small(Trajectory::Flight, NoiseLevel::Harsh, 0.5);
     scenario.texture = TextureSpec::Procedural;
-    let a = run_bytes(&scenario);
-    assert_eq!(a, run_bytes(&scenario));
+    let a = run_bytes(&scenario, 1);
+    assert_eq!(a, run_bytes(&scenario, 1));
+    assert_eq!(
+        a,
+        run_bytes(&scenario, 3),
+        "output independent of render threads"
+    );
     scenario.seed = 2;
-    assert_ne!(a, run_bytes(&scenario));
+    assert_ne!(a, run_bytes(&scenario, 1));
 }
 
 #[test]

@@ -175,7 +175,8 @@ pub struct Rig {
     timing: StepTiming,
 }
 
-/// Cumulative CPU time (of the stepping thread) per stage.
+/// Cumulative CPU time per stage (of the stepping thread and, for
+/// rendering, its worker threads).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct StepTiming {
     /// Frames produced.
@@ -187,7 +188,7 @@ pub struct StepTiming {
 }
 
 /// CPU time of the calling thread, s (0 where the clock is unavailable).
-fn thread_cpu_seconds() -> f64 {
+pub(crate) fn thread_cpu_seconds() -> f64 {
     use nix::time::{clock_gettime, ClockId};
     clock_gettime(ClockId::CLOCK_THREAD_CPUTIME_ID)
         .map(|t| t.tv_sec() as f64 + t.tv_nsec() as f64 * 1e-9)
@@ -263,6 +264,12 @@ impl Rig {
         self.gyro.bias()
     }
 
+    /// Renders with `threads` threads (default 1, which allocates nothing
+    /// per frame). The output does not depend on it, only the time does.
+    pub fn set_render_threads(&mut self, threads: usize) {
+        self.renderer.set_threads(threads);
+    }
+
     /// CPU time spent so far rendering frames and emulating the CME.
     pub fn timing(&self) -> StepTiming {
         self.timing
@@ -292,13 +299,14 @@ impl Rig {
         let t_us = self.scenario.frame_time(index);
         self.collect_gyro(t_us);
         self.collect_range(t_us);
-        let before_render = thread_cpu_seconds();
+        let before_render = thread_cpu_seconds() + self.renderer.worker_cpu_s();
         self.render_frame(sim_seconds(t_us));
         let before_cme = thread_cpu_seconds();
+        let render_s = before_cme + self.renderer.worker_cpu_s() - before_render;
         self.cme.process(&self.frame, &mut self.cme_buffer);
         let after_cme = thread_cpu_seconds();
         self.timing.frames += 1;
-        self.timing.render_s += before_cme - before_render;
+        self.timing.render_s += render_s;
         self.timing.cme_s += after_cme - before_cme;
         let truth = self.truth(index, t_us);
         self.index += 1;

@@ -3,7 +3,8 @@
 //! filtering.
 
 use super::camera::CameraModel;
-use super::ground::{CellCache, Ground};
+use super::ground::{CellCache, Ground, LevelBlend};
+use super::thread_cpu_seconds;
 use super::trajectory::Pose;
 
 /// Renders views of a [`Ground`] through a [`CameraModel`].
@@ -15,6 +16,18 @@ pub struct Renderer {
     rays: Vec<f32>,
     ground: Ground,
     cells: CellCache,
+    threads: usize,
+    worker_cpu_s: f64,
+}
+
+/// One pose's ray-casting parameters.
+struct View {
+    r: [[f32; 3]; 3],
+    px: f32,
+    py: f32,
+    alt: f32,
+    blend: LevelBlend,
+    weight: f32,
 }
 
 /// Smallest z component (in the world) of a ray that still meets the ground;
@@ -32,6 +45,8 @@ impl Renderer {
             rays,
             ground,
             cells: CellCache::default(),
+            threads: 1,
+            worker_cpu_s: 0.0,
         }
     }
 
@@ -49,21 +64,75 @@ impl Renderer {
         let blend = self
             .ground
             .level_blend(range / (self.camera.fx * self.ground.texel_m()));
-        let (px, py, alt) = (pose.x as f32, pose.y as f32, pose.altitude as f32);
-        let mean = self.ground.mean();
-        for (out, ray) in acc.iter_mut().zip(self.rays.chunks_exact(2)) {
+        let view = View {
+            r,
+            px: pose.x as f32,
+            py: pose.y as f32,
+            alt: pose.altitude as f32,
+            blend,
+            weight,
+        };
+        let threads = self.threads.max(1);
+        if threads == 1 {
+            self.cast(&view, &self.rays, acc);
+            return;
+        }
+        // Rows split evenly between threads; each pixel is independent.
+        let rows_per_thread = (self.height as usize).div_ceil(threads);
+        let chunk = rows_per_thread * self.width as usize;
+        let this = &*self;
+        let worker_cpu_s: f64 = std::thread::scope(|scope| {
+            let workers: Vec<_> = acc
+                .chunks_mut(chunk)
+                .zip(this.rays.chunks(2 * chunk))
+                .map(|(out, rays)| {
+                    let view = &view;
+                    scope.spawn(move || {
+                        let start = thread_cpu_seconds();
+                        this.cast(view, rays, out);
+                        thread_cpu_seconds() - start
+                    })
+                })
+                .collect();
+            workers
+                .into_iter()
+                .map(|w| {
+                    w.join()
+                        .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+                })
+                .sum()
+        });
+        self.worker_cpu_s += worker_cpu_s;
+    }
+
+    /// CPU time spent so far by ray-casting worker threads, s.
+    pub fn worker_cpu_s(&self) -> f64 {
+        self.worker_cpu_s
+    }
+
+    /// Ray-casts the pixels whose rays are `rays` into `out`.
+    fn cast(&self, view: &View, rays: &[f32], out: &mut [f32]) {
+        let (r, mean) = (&view.r, self.ground.mean());
+        for (out, ray) in out.iter_mut().zip(rays.chunks_exact(2)) {
             let (xn, yn) = (ray[0], ray[1]);
             let dz = r[2][0] * xn + r[2][1] * yn + r[2][2];
             let value = if dz < MIN_RAY_Z {
                 mean
             } else {
-                let t = alt / dz;
-                let gx = px + t * (r[0][0] * xn + r[0][1] * yn + r[0][2]);
-                let gy = py + t * (r[1][0] * xn + r[1][1] * yn + r[1][2]);
-                self.ground.sample(&self.cells, gx, gy, blend)
+                let t = view.alt / dz;
+                let gx = view.px + t * (r[0][0] * xn + r[0][1] * yn + r[0][2]);
+                let gy = view.py + t * (r[1][0] * xn + r[1][1] * yn + r[1][2]);
+                self.ground.sample(&self.cells, gx, gy, view.blend)
             };
-            *out += weight * value;
+            *out += view.weight * value;
         }
+    }
+
+    /// Spreads ray casting over `threads` threads (1: the calling thread
+    /// only, the default). With more, each frame spawns scoped threads, so
+    /// it allocates: meant for offline simulation.
+    pub fn set_threads(&mut self, threads: usize) {
+        self.threads = threads.max(1);
     }
 
     /// Renders the view from `pose` into `frame` (8-bit gray), using `acc`

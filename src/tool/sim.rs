@@ -96,6 +96,8 @@ impl SimArgs {
 pub fn run(args: &SimArgs) -> Result<(), SimToolError> {
     let scenario = args.scenario();
     let mut rig = Rig::new(&scenario)?;
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    rig.set_render_threads(cores.min(4));
     let mut writer = DatasetWriter::create(&args.out, Meta::from_rig(&rig), args.frames)?;
     let progress = if std::io::stderr().is_terminal() {
         let bar = indicatif::ProgressBar::new(scenario.frames() as u64);

@@ -166,7 +166,7 @@ pub struct Rig {
     index: u32,
     next_gyro_us: Micros,
     next_sonar_us: Micros,
-    accumulator: Vec<f32>,
+    blurred: Vec<f32>,
     sharp: Vec<f32>,
     frame: Vec<u8>,
     cme_buffer: Vec<u8>,
@@ -239,7 +239,7 @@ impl Rig {
             index: 0,
             next_gyro_us: FIRST_FRAME_US - 8 * GYRO_PERIOD_US + gyro_phase,
             next_sonar_us: FIRST_FRAME_US - SONAR_PERIOD_US + sonar_phase,
-            accumulator: vec![0.0; pixels],
+            blurred: vec![0.0; pixels],
             sharp: vec![0.0; pixels],
             frame: vec![0; pixels],
             gyro_buffer: Vec::with_capacity(gyro_per_frame),
@@ -358,10 +358,10 @@ impl Rig {
         }
         let centre = self.path.pose(t);
         self.renderer
-            .render_blurred(&centre, &poses[..n], &mut self.sharp, &mut self.accumulator);
+            .render_blurred(&centre, &poses[..n], &mut self.sharp, &mut self.blurred);
         let gain = (1.0 + p.flicker_sigma * self.image_rng.gaussian()) as f32;
         let sigma = p.image_sigma;
-        for (out, &value) in self.frame.iter_mut().zip(&self.accumulator) {
+        for (out, &value) in self.frame.iter_mut().zip(&self.blurred) {
             let noise = if sigma > 0.0 {
                 sigma * self.image_rng.fast_gaussian()
             } else {

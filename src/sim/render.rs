@@ -27,7 +27,6 @@ struct View {
     py: f32,
     alt: f32,
     blend: LevelBlend,
-    weight: f32,
 }
 
 /// Smallest z component (in the world) of a ray that still meets the ground;
@@ -55,41 +54,41 @@ impl Renderer {
         &self.camera
     }
 
-    /// Adds `weight` × the view from `pose` to `acc` (`width*height`, row-major).
-    pub fn accumulate(&mut self, pose: &Pose, weight: f32, acc: &mut [f32]) {
+    /// Ray-casts the view from `pose` into `out` (`width*height`, row-major,
+    /// brightness 0..255).
+    pub fn cast_view(&mut self, pose: &Pose, out: &mut [f32]) {
         let r = pose.rotation().map(|row| row.map(|v| v as f32));
         self.prepare_cells(pose, &r);
         // Footprint of one pixel on the ground, in texels, along the optical axis.
         let range = pose.altitude / (r[2][2] as f64).max(MIN_RAY_Z as f64);
-        let blend = self
-            .ground
-            .level_blend(range / (self.camera.fx * self.ground.texel_m()));
+        let texels_per_pixel = range / (self.camera.fx * self.ground.texel_m());
         let view = View {
             r,
             px: pose.x as f32,
             py: pose.y as f32,
             alt: pose.altitude as f32,
-            blend,
-            weight,
+            blend: self.ground.level_blend(texels_per_pixel),
         };
-        let threads = self.threads.max(1);
-        if threads == 1 {
-            self.cast(&view, &self.rays, acc);
-            return;
+        if self.threads <= 1 {
+            self.cast(&view, &self.rays, out);
+        } else {
+            self.worker_cpu_s += self.cast_parallel(&view, out);
         }
-        // Rows split evenly between threads; each pixel is independent.
-        let rows_per_thread = (self.height as usize).div_ceil(threads);
+    }
+
+    /// [`cast`](Self::cast) with the rows split evenly between `threads`
+    /// scoped threads; returns their CPU time.
+    fn cast_parallel(&self, view: &View, out: &mut [f32]) -> f64 {
+        let rows_per_thread = (self.height as usize).div_ceil(self.threads);
         let chunk = rows_per_thread * self.width as usize;
-        let this = &*self;
-        let worker_cpu_s: f64 = std::thread::scope(|scope| {
-            let workers: Vec<_> = acc
+        std::thread::scope(|scope| {
+            let workers: Vec<_> = out
                 .chunks_mut(chunk)
-                .zip(this.rays.chunks(2 * chunk))
+                .zip(self.rays.chunks(2 * chunk))
                 .map(|(out, rays)| {
-                    let view = &view;
                     scope.spawn(move || {
                         let start = thread_cpu_seconds();
-                        this.cast(view, rays, out);
+                        self.cast(view, rays, out);
                         thread_cpu_seconds() - start
                     })
                 })
@@ -101,8 +100,7 @@ impl Renderer {
                         .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
                 })
                 .sum()
-        });
-        self.worker_cpu_s += worker_cpu_s;
+        })
     }
 
     /// CPU time spent so far by ray-casting worker threads, s.
@@ -124,7 +122,7 @@ impl Renderer {
                 let gy = view.py + t * (r[1][0] * xn + r[1][1] * yn + r[1][2]);
                 self.ground.sample(&self.cells, gx, gy, view.blend)
             };
-            *out += view.weight * value;
+            *out = value;
         }
     }
 
@@ -138,8 +136,7 @@ impl Renderer {
     /// Renders the view from `pose` into `frame` (8-bit gray), using `acc`
     /// as scratch (both `width*height`).
     pub fn render(&mut self, pose: &Pose, acc: &mut [f32], frame: &mut [u8]) {
-        acc.fill(0.0);
-        self.accumulate(pose, 1.0, acc);
+        self.cast_view(pose, acc);
         for (f, a) in frame.iter_mut().zip(acc.iter()) {
             *f = to_gray(*a);
         }
@@ -159,32 +156,34 @@ impl Renderer {
         sharp: &mut [f32],
         out: &mut [f32],
     ) {
-        sharp.fill(0.0);
-        self.accumulate(centre, 1.0, sharp);
+        self.cast_view(centre, sharp);
         if poses.len() <= 1 {
             out.copy_from_slice(sharp);
             return;
         }
         out.fill(0.0);
         let weight = 1.0 / poses.len() as f32;
-        let (w, h) = (self.width as usize, self.height as usize);
         for pose in poses {
             if pose == centre {
                 out.iter_mut()
                     .zip(sharp.iter())
                     .for_each(|(o, s)| *o += weight * s);
-                continue;
+            } else {
+                let warp = self.subframe_warp(centre, pose);
+                self.add_warped(sharp, warp, weight, out);
             }
-            let [a, b, c, d, e, f] = self.subframe_warp(centre, pose);
-            for (v, row) in out.chunks_exact_mut(w).enumerate() {
-                let (mut u_src, mut v_src) = (b * v as f32 + c, e * v as f32 + f);
-                for (u, o) in row.iter_mut().enumerate() {
-                    if u > 0 {
-                        u_src += a;
-                        v_src += d;
-                    }
-                    *o += weight * bilinear(sharp, w, h, u_src, v_src);
-                }
+        }
+    }
+
+    /// Adds `weight` × `image` resampled through the affine `warp` to `out`.
+    fn add_warped(&self, image: &[f32], warp: [f32; 6], weight: f32, out: &mut [f32]) {
+        let [a, b, c, d, e, f] = warp;
+        let (w, h) = (self.width as usize, self.height as usize);
+        for (v, row) in out.chunks_exact_mut(w).enumerate() {
+            let v = v as f32;
+            for (u, o) in row.iter_mut().enumerate() {
+                let u = u as f32;
+                *o += weight * bilinear(image, w, h, a * u + b * v + c, d * u + e * v + f);
             }
         }
     }

@@ -402,3 +402,60 @@ fn harsh_noise_flickers_and_none_does_not() {
     assert!(none < 0.5, "none: {none}");
     assert!(harsh > 3.0, "harsh: {harsh}");
 }
+
+#[test]
+fn truth_velocity_integrates_to_truth_position_and_gyro_to_yaw() {
+    for trajectory in [
+        Trajectory::Circles,
+        Trajectory::Flight,
+        Trajectory::HoverYaw,
+    ] {
+        let scenario = small(trajectory, NoiseLevel::None, 20.0);
+        let mut rig = Rig::new(&scenario).expect("rig");
+        let (mut truth, mut gyro) = (Vec::new(), Vec::new());
+        while let Some(step) = rig.step() {
+            truth.push(step.truth);
+            gyro.extend_from_slice(step.gyro);
+        }
+        // Velocity is in the current heading frame: rotate by yaw into the
+        // start frame and integrate (trapezoids at 30 Hz).
+        let (mut x, mut y) = (0.0, 0.0);
+        for w in truth.windows(2) {
+            let dt = (w[1].t_us - w[0].t_us) as f64 * 1e-6;
+            let start_frame = |r: &piflow::dataset::TruthRow| {
+                let (s, c) = r.yaw.sin_cos();
+                (c * r.vx - s * r.vy, s * r.vx + c * r.vy)
+            };
+            let (a, b) = (start_frame(&w[0]), start_frame(&w[1]));
+            x += 0.5 * (a.0 + b.0) * dt;
+            y += 0.5 * (a.1 + b.1) * dt;
+        }
+        let last = truth.last().expect("frames");
+        let path: f64 = truth
+            .windows(2)
+            .map(|w| (w[1].x - w[0].x).hypot(w[1].y - w[0].y))
+            .sum();
+        let error = (x - last.x).hypot(y - last.y);
+        assert!(
+            error < 0.002 * path.max(1.0),
+            "{trajectory}: integrated {x:.3},{y:.3} vs {:.3},{:.3}",
+            last.x,
+            last.y
+        );
+        // Gyro z (no noise, no bias) integrates to the heading change; the
+        // small tilt makes body z differ slightly from the vertical.
+        let first = gyro.partition_point(|g| g.t_us <= truth[0].t_us);
+        let end = gyro.partition_point(|g| g.t_us <= last.t_us);
+        let yaw: f64 = gyro[first..end]
+            .iter()
+            .map(|g| g.rate[2] as f64 * 1.25e-3)
+            .sum();
+        let tolerance = 0.02 * last.yaw.abs() + 0.02;
+        assert!(
+            (yaw - last.yaw).abs() < tolerance,
+            "{trajectory}: gyro yaw {yaw:.4} vs truth {:.4}",
+            last.yaw
+        );
+        assert!(truth.iter().all(|r| r.altitude > 0.3));
+    }
+}

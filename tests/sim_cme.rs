@@ -309,3 +309,43 @@ fn vectors_follow_the_truth_along_whole_runs() {
         );
     }
 }
+
+#[test]
+fn median_vector_matches_truth_velocity_in_the_heading_frame() {
+    // Circles turn the heading with the path, so a wrong velocity frame shows.
+    let scenario = Scenario {
+        trajectory: Trajectory::Circles,
+        texture: TextureSpec::Name("grass".into()),
+        duration_s: 8.0,
+        noise: NoiseLevel::None,
+        width: 320,
+        height: 240,
+        ..Scenario::default()
+    };
+    let mut rig = Rig::new(&scenario).expect("rig");
+    let camera = rig.intrinsics();
+    let (cols, _) = cme_grid(320, 240);
+    let (mut good, mut total) = (0, 0);
+    while let Some(step) = rig.step() {
+        if step.index == 0 {
+            continue;
+        }
+        let e: Vec<_> = entries(step.cme)
+            .into_iter()
+            .enumerate()
+            .filter(|(i, _)| i % cols != cols - 1)
+            .map(|(_, e)| e)
+            .collect();
+        let mx = median(e.iter().map(|v| v.0 as i32).collect()) as f64;
+        let my = median(e.iter().map(|v| v.1 as i32).collect()) as f64;
+        // prev = cur + v = f·(velocity·dt)/Z along the sensor axes.
+        let t = &step.truth;
+        let (ex, ey) = (
+            camera.fx * t.vx / 30.0 / t.altitude,
+            camera.fy * t.vy / 30.0 / t.altitude,
+        );
+        total += 1;
+        good += ((mx - ex).abs() <= 1.6 && (my - ey).abs() <= 1.6) as usize;
+    }
+    assert!(good * 10 >= total * 9, "{good}/{total} frames");
+}

@@ -310,13 +310,12 @@ fn vectors_follow_the_truth_along_whole_runs() {
     }
 }
 
-#[test]
-fn median_vector_matches_truth_velocity_in_the_heading_frame() {
-    // Circles turn the heading with the path, so a wrong velocity frame shows.
+/// Fraction of frames whose median CME vector matches the truth velocity.
+fn velocity_agreement(trajectory: Trajectory) -> f64 {
     let scenario = Scenario {
-        trajectory: Trajectory::Circles,
+        trajectory,
         texture: TextureSpec::Name("grass".into()),
-        duration_s: 8.0,
+        duration_s: 12.0,
         noise: NoiseLevel::None,
         width: 320,
         height: 240,
@@ -340,12 +339,20 @@ fn median_vector_matches_truth_velocity_in_the_heading_frame() {
         let my = median(e.iter().map(|v| v.1 as i32).collect()) as f64;
         // prev = cur + v = f·(velocity·dt)/Z along the sensor axes.
         let t = &step.truth;
-        let (ex, ey) = (
-            camera.fx * t.vx / 30.0 / t.altitude,
-            camera.fy * t.vy / 30.0 / t.altitude,
-        );
+        let ex = camera.fx * t.vx / scenario.fps as f64 / t.altitude;
+        let ey = camera.fy * t.vy / scenario.fps as f64 / t.altitude;
         total += 1;
         good += ((mx - ex).abs() <= 1.6 && (my - ey).abs() <= 1.6) as usize;
     }
-    assert!(good * 10 >= total * 9, "{good}/{total} frames");
+    good as f64 / total as f64
+}
+
+#[test]
+fn median_vector_matches_truth_velocity_in_the_heading_frame() {
+    // Squares move along both sensor axes in both directions (signs);
+    // circles turn the heading with the path (the velocity's frame).
+    for trajectory in [Trajectory::Squares, Trajectory::Circles] {
+        let agreement = velocity_agreement(trajectory);
+        assert!(agreement >= 0.9, "{trajectory}: {agreement:.3} of frames");
+    }
 }

@@ -35,6 +35,14 @@ pub struct CellCache {
 }
 
 impl CellCache {
+    /// A cache with room for `cells` cells before it has to grow.
+    pub fn with_capacity(cells: usize) -> Self {
+        Self {
+            maps: Vec::with_capacity(cells),
+            ..Self::default()
+        }
+    }
+
     #[inline]
     fn get(&self, ix: i32, iy: i32) -> Option<CellMap> {
         let (dx, dy) = (ix.wrapping_sub(self.ix0), iy.wrapping_sub(self.iy0));

@@ -4,8 +4,9 @@
 //! A [`Scenario`] names what to simulate; a [`Rig`] steps through it one
 //! camera frame at a time, producing the frame, its VideoCore CME buffer,
 //! the gyro and sonar samples since the previous frame, and the ground
-//! truth — deterministically for a seed. Every frame is produced without
-//! allocation, so the daemon can run a rig in real time.
+//! truth — deterministically for a seed. Frames are produced without
+//! allocation (single-threaded rendering, views up to ~15 m altitude), so
+//! the daemon can run a rig in real time.
 
 pub mod camera;
 pub mod cme;

@@ -29,6 +29,10 @@ struct View {
     blend: LevelBlend,
 }
 
+/// Ground cells cached without reallocation: a 480×480 view sees ~200 at
+/// 3 m, ~1500 at 10 m.
+const CELLS_RESERVED: usize = 4096;
+
 /// Smallest z component (in the world) of a ray that still meets the ground;
 /// flatter rays show the texture mean (never reached by the trajectories).
 const MIN_RAY_Z: f32 = 0.05;
@@ -43,7 +47,7 @@ impl Renderer {
             height,
             rays,
             ground,
-            cells: CellCache::default(),
+            cells: CellCache::with_capacity(CELLS_RESERVED),
             threads: 1,
             worker_cpu_s: 0.0,
         }

@@ -56,7 +56,7 @@ pub struct Level {
 impl Level {
     /// Bilinear sample at texel coordinates (centre of texel (0,0) at 0,0),
     /// clamped to the edges.
-    #[inline]
+    #[inline(always)]
     pub fn bilinear(&self, u: f32, v: f32) -> f32 {
         // Clamping to the last-but-one texel keeps the 2×2 neighbourhood inside.
         let u = u.clamp(0.0, self.width.saturating_sub(2) as f32);

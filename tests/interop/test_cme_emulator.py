@@ -81,3 +81,52 @@ def test_emulator_agrees_with_dis_flow(tmp_path, trajectory, texture, noise):
           f"CPU per frame: emulator {cme_ms:.2} ms, DIS {dis_ms:.2} ms (ratio {dis_ms / cme_ms:.1f})")
     assert total > 1000
     assert agree / total >= 0.9, f"{agree}/{total} blocks agree with DIS"
+
+
+def similarity_residual(src, dst):
+    """RMS residual (px) of the least-squares similarity src -> dst."""
+    a = np.zeros((2 * len(src), 4))
+    a[0::2] = np.column_stack([src[:, 0], -src[:, 1], np.ones(len(src)), np.zeros(len(src))])
+    a[1::2] = np.column_stack([src[:, 1], src[:, 0], np.zeros(len(src)), np.ones(len(src))])
+    b = dst.reshape(-1)
+    p, *_ = np.linalg.lstsq(a, b, rcond=None)
+    return float(np.sqrt(np.mean((a @ p - b) ** 2)))
+
+
+def test_rendered_distortion_follows_opencv_model(tmp_path):
+    """Between two views of the flat ground, ideal (undistorted) points move
+    by a similarity. Undistorting DIS correspondences with OpenCV and the
+    dataset's intrinsics must remove the non-similar part that the lens
+    distortion adds; the opposite distortion must make it worse."""
+    subprocess.run(
+        [str(PIFLOW), "sim", "--trajectory", "squares", "--texture", "gravel", "--noise", "none",
+         "--duration", "4", "--frames", "--out", str(tmp_path)],
+        check=True, capture_output=True)
+    meta = json.loads((tmp_path / "meta.json").read_text())
+    truth = np.genfromtxt(tmp_path / "truth.csv", delimiter=",", names=True)
+    # The fastest moment, and a frame gap that makes the shift 30-40 px.
+    speed = np.hypot(truth["vx"], truth["vy"])
+    i = int(np.argmax(speed[:-8]))
+    per_frame = speed[i] / meta["fps"] / truth["altitude"][i] * meta["intrinsics"]["fx"]
+    gap = int(np.clip(np.ceil(30 / per_frame), 1, 8))
+    cur = read_pgm(tmp_path / "frames" / f"{i + gap:06d}.pgm")
+    prev = read_pgm(tmp_path / "frames" / f"{i:06d}.pgm")
+    flow = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM).calc(cur, prev, None)
+    ys, xs = np.mgrid[48:meta["height"] - 48:12, 48:meta["width"] - 48:12]
+    pts = np.column_stack([xs.ravel(), ys.ravel()]).astype(np.float64)
+    matched = pts + flow[ys.ravel(), xs.ravel()]
+    shift = np.median(np.linalg.norm(matched - pts, axis=1))
+    assert shift > 25, f"need a large displacement to see the distortion ({shift:.1f} px)"
+    intr = meta["intrinsics"]
+    k = np.array([[intr["fx"], 0, intr["cx"]], [0, intr["fy"], intr["cy"]], [0, 0, 1]])
+
+    def ideal(p, dist):
+        return cv2.undistortPoints(p.reshape(-1, 1, 2), k, np.array(dist), P=k).reshape(-1, 2)
+
+    raw = similarity_residual(pts, matched)
+    right = similarity_residual(ideal(pts, meta["distortion"]), ideal(matched, meta["distortion"]))
+    wrong_dist = [-c for c in meta["distortion"]]
+    wrong = similarity_residual(ideal(pts, wrong_dist), ideal(matched, wrong_dist))
+    print(f"similarity residual: raw {raw:.3f} px, undistorted {right:.3f} px, opposite {wrong:.3f} px")
+    assert right < 0.5 * raw
+    assert wrong > raw

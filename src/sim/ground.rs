@@ -3,8 +3,8 @@
 //! A texture is laid on the ground at a physical scale (`texel_m` metres per
 //! texel). The plane is cut into square cells; each cell shows its own
 //! window of the texture, rotated by one of 256 angles, optionally mirrored
-//! and offset by a random sub-texel amount, all keyed on a hash of the cell
-//! and the seed. Neighbouring cells overlap by a blend band and are mixed
+//! and centred at a random point of the texture (16-bit resolution per
+//! axis), all keyed on a hash of the cell and the seed. Neighbouring cells overlap by a blend band and are mixed
 //! with smooth, variance-preserving weights, so there are neither seams nor
 //! two identical patches: a window repeats only if two cells draw the same
 //! angle, mirror and 16-bit offsets.
@@ -17,7 +17,7 @@ const BAND: f32 = 0.15;
 /// Number of distinct rotation angles.
 const ANGLES: usize = 256;
 
-/// Per-cell mapping from ground metres (relative to the cell centre) to texels.
+/// Per-cell affine mapping from world metres to texels.
 #[derive(Clone, Copy, Debug)]
 struct CellMap {
     m: [f32; 4],

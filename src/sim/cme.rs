@@ -43,11 +43,17 @@ pub fn cme_grid(width: u32, height: u32) -> (usize, usize) {
 }
 
 /// A gray image with a stride, padded to whole macroblocks.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Default)]
 struct Plane {
     width: usize,
     height: usize,
     pixels: Vec<u8>,
+}
+
+impl std::fmt::Debug for Plane {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Plane({}×{})", self.width, self.height)
+    }
 }
 
 impl Plane {
@@ -138,7 +144,7 @@ const REGIONS: usize = 3;
 const MAX_DESCENT: usize = 16;
 
 /// Turns consecutive gray frames into VideoCore-format CME buffers.
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct CmeEmulator {
     width: usize,
     height: usize,
@@ -152,6 +158,16 @@ pub struct CmeEmulator {
     /// This frame's vectors per macroblock, half-resolution units.
     next_vectors: Vec<[i32; 2]>,
     regional: [[i32; 2]; REGIONS * REGIONS],
+}
+
+impl std::fmt::Debug for CmeEmulator {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CmeEmulator")
+            .field("size", &(self.width, self.height))
+            .field("grid", &(self.cols, self.rows))
+            .field("has_prev", &self.has_prev)
+            .finish_non_exhaustive()
+    }
 }
 
 impl CmeEmulator {

@@ -64,7 +64,7 @@ pub struct LevelBlend {
 }
 
 /// An infinite, non-periodic textured plane.
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct Ground {
     texture: Texture,
     seed: u64,
@@ -72,6 +72,16 @@ pub struct Ground {
     cell_m: f32,
     window_radius: f32,
     rotations: Vec<[f32; 2]>,
+}
+
+impl std::fmt::Debug for Ground {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Ground")
+            .field("texture", &self.texture.size())
+            .field("texel_m", &self.texel_m)
+            .field("cell_m", &self.cell_m)
+            .finish_non_exhaustive()
+    }
 }
 
 impl Ground {

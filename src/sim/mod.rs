@@ -153,7 +153,6 @@ pub struct SimStep<'a> {
 }
 
 /// The simulated sensor rig, stepping through a [`Scenario`] frame by frame.
-#[derive(Debug)]
 pub struct Rig {
     scenario: Scenario,
     params: NoiseParams,
@@ -201,6 +200,17 @@ const MAX_SUBFRAMES: usize = 8;
 
 /// Half-step of the central differences for velocities and rates, s.
 const DIFF_STEP_S: f64 = 2.5e-4;
+
+impl std::fmt::Debug for Rig {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Rig")
+            .field("scenario", &self.scenario)
+            .field("next_frame", &self.index)
+            .field("renderer", &self.renderer)
+            .field("timing", &self.timing)
+            .finish_non_exhaustive()
+    }
+}
 
 impl Rig {
     /// Loads the texture, draws the trajectory and sensor errors from the

@@ -8,7 +8,7 @@ use super::thread_cpu_seconds;
 use super::trajectory::Pose;
 
 /// Renders views of a [`Ground`] through a [`CameraModel`].
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct Renderer {
     camera: CameraModel,
     width: u32,
@@ -36,6 +36,17 @@ const CELLS_RESERVED: usize = 4096;
 /// Smallest z component (in the world) of a ray that still meets the ground;
 /// flatter rays show the texture mean (never reached by the trajectories).
 const MIN_RAY_Z: f32 = 0.05;
+
+impl std::fmt::Debug for Renderer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Renderer")
+            .field("camera", &self.camera)
+            .field("size", &(self.width, self.height))
+            .field("ground", &self.ground)
+            .field("threads", &self.threads)
+            .finish_non_exhaustive()
+    }
+}
 
 impl Renderer {
     /// Precomputes the undistorted ray of every pixel.

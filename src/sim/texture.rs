@@ -43,7 +43,7 @@ impl std::fmt::Display for TextureSpec {
 }
 
 /// One level of a mip pyramid.
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct Level {
     /// Width in texels.
     pub width: usize,
@@ -51,6 +51,12 @@ pub struct Level {
     pub height: usize,
     /// Texel values 0..255, row-major.
     pub texels: Vec<f32>,
+}
+
+impl std::fmt::Debug for Level {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Level({}×{})", self.width, self.height)
+    }
 }
 
 impl Level {

@@ -247,3 +247,112 @@ fn identical_frames_give_zero_vectors_and_sad() {
     let v = vectors(w, h, &frame, &frame);
     assert!(v.iter().all(|&e| e == (0, 0, 0)));
 }
+
+/// Fraction of macroblocks (away from the border) whose CME vector is
+/// within 2 px of the true field between consecutive frames of a run.
+fn run_accuracy(scenario: &Scenario) -> f64 {
+    let mut rig = Rig::new(scenario).expect("rig");
+    let camera = rig.intrinsics();
+    let (mut good, mut total) = (0usize, 0usize);
+    let mut prev_t = None;
+    while let Some((t, cme)) = rig.step().map(|s| (s.t_us, s.cme.to_vec())) {
+        if let Some(pt) = prev_t {
+            let truth = true_vectors(
+                &camera,
+                scenario.width,
+                scenario.height,
+                &rig.pose_at(pt),
+                &rig.pose_at(t),
+            );
+            for (e, t) in entries(&cme).iter().zip(&truth) {
+                if let Some((tx, ty)) = t {
+                    if tx.abs() < 62.0 && ty.abs() < 62.0 {
+                        total += 1;
+                        good += ((e.0 as f64 - tx).abs() <= 2.0 && (e.1 as f64 - ty).abs() <= 2.0)
+                            as usize;
+                    }
+                }
+            }
+        }
+        prev_t = Some(t);
+    }
+    good as f64 / total as f64
+}
+
+#[test]
+fn vectors_follow_the_truth_along_whole_runs() {
+    let cases = [
+        (Trajectory::Squares, "grass", NoiseLevel::Nominal, 0.97),
+        (Trajectory::Circles, "gravel", NoiseLevel::Nominal, 0.97),
+        (Trajectory::Flight, "grass", NoiseLevel::Nominal, 0.97),
+        (Trajectory::HoverYaw, "procedural", NoiseLevel::Harsh, 0.9),
+        (Trajectory::Flight, "gravel", NoiseLevel::Harsh, 0.9),
+    ];
+    for (trajectory, texture, noise, bound) in cases {
+        let scenario = Scenario {
+            trajectory,
+            texture: texture.parse().expect("texture"),
+            duration_s: 4.0,
+            noise,
+            width: 320,
+            height: 240,
+            ..Scenario::default()
+        };
+        let fraction = run_accuracy(&scenario);
+        println!(
+            "{trajectory} {texture} {noise}: {:.1} % of blocks within 2 px",
+            100.0 * fraction
+        );
+        assert!(
+            fraction >= bound,
+            "{trajectory} on {texture}, {noise}: {fraction:.3} < {bound}"
+        );
+    }
+}
+
+/// Fraction of frames whose median CME vector matches the truth velocity.
+fn velocity_agreement(trajectory: Trajectory) -> f64 {
+    let scenario = Scenario {
+        trajectory,
+        texture: TextureSpec::Name("grass".into()),
+        duration_s: 12.0,
+        noise: NoiseLevel::None,
+        width: 320,
+        height: 240,
+        ..Scenario::default()
+    };
+    let mut rig = Rig::new(&scenario).expect("rig");
+    let camera = rig.intrinsics();
+    let (cols, _) = cme_grid(320, 240);
+    let (mut good, mut total) = (0, 0);
+    while let Some(step) = rig.step() {
+        if step.index == 0 {
+            continue;
+        }
+        let e: Vec<_> = entries(step.cme)
+            .into_iter()
+            .enumerate()
+            .filter(|(i, _)| i % cols != cols - 1)
+            .map(|(_, e)| e)
+            .collect();
+        let mx = median(e.iter().map(|v| v.0 as i32).collect()) as f64;
+        let my = median(e.iter().map(|v| v.1 as i32).collect()) as f64;
+        // prev = cur + v = f·(velocity·dt)/Z along the sensor axes.
+        let t = &step.truth;
+        let ex = camera.fx * t.vx / scenario.fps as f64 / t.altitude;
+        let ey = camera.fy * t.vy / scenario.fps as f64 / t.altitude;
+        total += 1;
+        good += ((mx - ex).abs() <= 1.6 && (my - ey).abs() <= 1.6) as usize;
+    }
+    good as f64 / total as f64
+}
+
+#[test]
+fn median_vector_matches_truth_velocity_in_the_heading_frame() {
+    // Squares move along both sensor axes in both directions (signs);
+    // circles turn the heading with the path (the velocity's frame).
+    for trajectory in [Trajectory::Squares, Trajectory::Circles] {
+        let agreement = velocity_agreement(trajectory);
+        assert!(agreement >= 0.9, "{trajectory}: {agreement:.3} of frames");
+    }
+}

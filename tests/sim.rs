@@ -20,8 +20,9 @@ fn small(trajectory: Trajectory, noise: NoiseLevel, duration_s: f32) -> Scenario
 }
 
 /// Every output of a run, flattened to bytes.
-fn run_bytes(scenario: &Scenario) -> Vec<u8> {
+fn run_bytes(scenario: &Scenario, threads: usize) -> Vec<u8> {
     let mut rig = Rig::new(scenario).expect("rig");
+    rig.set_render_threads(threads);
     let mut out = Vec::new();
     while let Some(step) = rig.step() {
         out.extend_from_slice(step.frame);
@@ -41,10 +42,15 @@ fn run_bytes(scenario: &Scenario) -> Vec<u8> {
 fn same_seed_same_bytes_other_seed_other_bytes() {
     let mut scenario = small(Trajectory::Flight, NoiseLevel::Harsh, 0.5);
     scenario.texture = TextureSpec::Procedural;
-    let a = run_bytes(&scenario);
-    assert_eq!(a, run_bytes(&scenario));
+    let a = run_bytes(&scenario, 1);
+    assert_eq!(a, run_bytes(&scenario, 1));
+    assert_eq!(
+        a,
+        run_bytes(&scenario, 3),
+        "output independent of render threads"
+    );
     scenario.seed = 2;
-    assert_ne!(a, run_bytes(&scenario));
+    assert_ne!(a, run_bytes(&scenario, 1));
 }
 
 #[test]
@@ -368,5 +374,88 @@ fn scenario_out_of_range_is_an_error() {
     ];
     for s in bad {
         assert!(matches!(Rig::new(&s), Err(SimError::Scenario(_))), "{s:?}");
+    }
+}
+
+/// Standard deviation of the change of mean frame brightness between frames.
+fn brightness_jitter(noise: NoiseLevel) -> f64 {
+    let scenario = Scenario {
+        width: 160,
+        height: 160,
+        ..small(Trajectory::HoverYaw, noise, 3.0)
+    };
+    let mut rig = Rig::new(&scenario).expect("rig");
+    let mut means = Vec::new();
+    while let Some(step) = rig.step() {
+        means.push(step.frame.iter().map(|&p| p as f64).sum::<f64>() / step.frame.len() as f64);
+    }
+    let d: Vec<f64> = means.windows(2).map(|w| w[1] - w[0]).collect();
+    let mean = d.iter().sum::<f64>() / d.len() as f64;
+    (d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / d.len() as f64).sqrt()
+}
+
+#[test]
+fn harsh_noise_flickers_and_none_does_not() {
+    let none = brightness_jitter(NoiseLevel::None);
+    let harsh = brightness_jitter(NoiseLevel::Harsh);
+    // 4 % gain σ on a mean near 120 → ~7 gray levels frame to frame.
+    assert!(none < 0.5, "none: {none}");
+    assert!(harsh > 3.0, "harsh: {harsh}");
+}
+
+#[test]
+fn truth_velocity_integrates_to_truth_position_and_gyro_to_yaw() {
+    for trajectory in [
+        Trajectory::Circles,
+        Trajectory::Flight,
+        Trajectory::HoverYaw,
+    ] {
+        let scenario = small(trajectory, NoiseLevel::None, 20.0);
+        let mut rig = Rig::new(&scenario).expect("rig");
+        let (mut truth, mut gyro) = (Vec::new(), Vec::new());
+        while let Some(step) = rig.step() {
+            truth.push(step.truth);
+            gyro.extend_from_slice(step.gyro);
+        }
+        // Velocity is in the current heading frame: rotate by yaw into the
+        // start frame and integrate (trapezoids at 30 Hz).
+        let (mut x, mut y) = (0.0, 0.0);
+        for w in truth.windows(2) {
+            let dt = (w[1].t_us - w[0].t_us) as f64 * 1e-6;
+            let start_frame = |r: &piflow::dataset::TruthRow| {
+                let (s, c) = r.yaw.sin_cos();
+                (c * r.vx - s * r.vy, s * r.vx + c * r.vy)
+            };
+            let (a, b) = (start_frame(&w[0]), start_frame(&w[1]));
+            x += 0.5 * (a.0 + b.0) * dt;
+            y += 0.5 * (a.1 + b.1) * dt;
+        }
+        let last = truth.last().expect("frames");
+        let path: f64 = truth
+            .windows(2)
+            .map(|w| (w[1].x - w[0].x).hypot(w[1].y - w[0].y))
+            .sum();
+        let error = (x - last.x).hypot(y - last.y);
+        assert!(
+            error < 0.002 * path.max(1.0),
+            "{trajectory}: integrated {x:.3},{y:.3} vs {:.3},{:.3}",
+            last.x,
+            last.y
+        );
+        // Gyro z (no noise, no bias) integrates to the heading change; the
+        // small tilt makes body z differ slightly from the vertical.
+        let first = gyro.partition_point(|g| g.t_us <= truth[0].t_us);
+        let end = gyro.partition_point(|g| g.t_us <= last.t_us);
+        let yaw: f64 = gyro[first..end]
+            .iter()
+            .map(|g| g.rate[2] as f64 * 1.25e-3)
+            .sum();
+        let tolerance = 0.02 * last.yaw.abs() + 0.02;
+        assert!(
+            (yaw - last.yaw).abs() < tolerance,
+            "{trajectory}: gyro yaw {yaw:.4} vs truth {:.4}",
+            last.yaw
+        );
+        assert!(truth.iter().all(|r| r.altitude > 0.3));
     }
 }

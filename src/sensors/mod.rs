@@ -3,6 +3,22 @@
 
 use crate::time::Micros;
 
+pub mod gyro;
+pub mod gyro_buffer;
+pub mod hrlv;
+pub mod l3gd20h;
+pub mod sample_clock;
+pub mod sc16is752;
+
+#[cfg(feature = "std")]
+pub mod gyro_source;
+#[cfg(feature = "std")]
+pub mod health;
+#[cfg(feature = "std")]
+pub mod linux;
+#[cfg(feature = "std")]
+pub mod sonar_source;
+
 /// One gyroscope sample in the camera (sensor) frame: x right in the image,
 /// y down in the image, z along the optical axis towards the ground.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]

@@ -1,0 +1,204 @@
+//! Linux plumbing for the sensors: I2C buses, INT2 edge events, delays.
+//!
+//! On a Raspberry Pi (feature `rpi`) rppal provides I2C and GPIO edge
+//! interrupts; elsewhere (feature `linux-hal`) linux-embedded-hal provides
+//! `/dev/i2c-N` and the GPIO character device. Without an interrupt line the
+//! gyro is polled (see [`crate::sensors::gyro_source`]). Edge timestamps are
+//! the kernel's, taken in the interrupt handler on CLOCK_MONOTONIC (the
+//! default event clock of the GPIO character device since Linux 5.7).
+
+use crate::time::Micros;
+use std::io;
+use std::time::Duration;
+
+/// A source of timestamped rising edges (the gyro's INT2 line).
+pub trait EdgeSource: Send {
+    /// Waits up to `timeout` for a rising edge; returns its CLOCK_MONOTONIC time.
+    fn wait_rising(&mut self, timeout: Duration) -> io::Result<Option<Micros>>;
+}
+
+impl EdgeSource for crate::sensors::l3gd20h::model::ModelInt2 {
+    fn wait_rising(&mut self, timeout: Duration) -> io::Result<Option<Micros>> {
+        Ok(crate::sensors::l3gd20h::model::ModelInt2::wait_rising(
+            self, timeout,
+        ))
+    }
+}
+
+/// `embedded_hal::delay::DelayNs` on `std::thread::sleep`.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StdDelay;
+
+impl embedded_hal::delay::DelayNs for StdDelay {
+    fn delay_ns(&mut self, ns: u32) {
+        std::thread::sleep(Duration::from_nanos(ns as u64));
+    }
+}
+
+/// Where the INT2 line is wired.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct GpioLine {
+    /// GPIO character device, e.g. `/dev/gpiochip0` (ignored by rppal).
+    pub chip: String,
+    /// Line offset on that chip (the BCM GPIO number on a Raspberry Pi).
+    pub line: u32,
+}
+
+impl GpioLine {
+    /// Parses `N` (on `/dev/gpiochip0`) or `/dev/gpiochipK:N`.
+    pub fn parse(spec: &str) -> Result<GpioLine, String> {
+        let (chip, line) = match spec.rsplit_once(':') {
+            Some((chip, line)) => (chip.to_string(), line),
+            None => ("/dev/gpiochip0".to_string(), spec),
+        };
+        let line = line
+            .parse::<u32>()
+            .map_err(|_| format!("bad GPIO line '{spec}' (expected N or /dev/gpiochipK:N)"))?;
+        Ok(GpioLine { chip, line })
+    }
+}
+
+/// The platform I2C bus type.
+#[cfg(feature = "rpi")]
+pub type SystemI2c = rppal::i2c::I2c;
+/// The platform I2C bus type.
+#[cfg(all(feature = "linux-hal", not(feature = "rpi")))]
+pub type SystemI2c = linux_embedded_hal::I2cdev;
+
+/// Opens I2C bus `bus` (`/dev/i2c-<bus>`).
+#[cfg(feature = "rpi")]
+pub fn open_i2c(bus: u8) -> io::Result<SystemI2c> {
+    rppal::i2c::I2c::with_bus(bus).map_err(|e| io::Error::other(format!("/dev/i2c-{bus}: {e}")))
+}
+
+/// Opens I2C bus `bus` (`/dev/i2c-<bus>`).
+#[cfg(all(feature = "linux-hal", not(feature = "rpi")))]
+pub fn open_i2c(bus: u8) -> io::Result<SystemI2c> {
+    linux_embedded_hal::I2cdev::new(format!("/dev/i2c-{bus}"))
+        .map_err(|e| io::Error::other(format!("/dev/i2c-{bus}: {e}")))
+}
+
+/// Rising edges through rppal's GPIO interrupts.
+#[cfg(feature = "rpi")]
+pub struct RppalEdges {
+    pin: rppal::gpio::InputPin,
+}
+
+#[cfg(feature = "rpi")]
+impl RppalEdges {
+    /// Configures BCM GPIO `line.line` as an input with a rising-edge interrupt.
+    pub fn open(line: &GpioLine) -> io::Result<RppalEdges> {
+        let bcm = u8::try_from(line.line)
+            .map_err(|_| io::Error::other(format!("GPIO {} out of range", line.line)))?;
+        let gpio = rppal::gpio::Gpio::new().map_err(|e| io::Error::other(format!("GPIO: {e}")))?;
+        let mut pin = gpio
+            .get(bcm)
+            .map_err(|e| io::Error::other(format!("GPIO {bcm}: {e}")))?
+            .into_input();
+        pin.set_interrupt(rppal::gpio::Trigger::RisingEdge, None)
+            .map_err(|e| io::Error::other(format!("GPIO {bcm} interrupt: {e}")))?;
+        Ok(RppalEdges { pin })
+    }
+}
+
+#[cfg(feature = "rpi")]
+impl EdgeSource for RppalEdges {
+    fn wait_rising(&mut self, timeout: Duration) -> io::Result<Option<Micros>> {
+        let event = self
+            .pin
+            .poll_interrupt(false, Some(timeout))
+            .map_err(|e| io::Error::other(format!("GPIO interrupt: {e}")))?;
+        Ok(event.map(|e| e.timestamp.as_micros() as Micros))
+    }
+}
+
+/// Rising edges through the GPIO character device (gpio-cdev).
+#[cfg(feature = "linux-hal")]
+pub struct CdevEdges {
+    events: linux_embedded_hal::gpio_cdev::LineEventHandle,
+}
+
+#[cfg(feature = "linux-hal")]
+impl CdevEdges {
+    /// Requests rising-edge events on `line`.
+    pub fn open(line: &GpioLine) -> io::Result<CdevEdges> {
+        use linux_embedded_hal::gpio_cdev::{Chip, EventRequestFlags, LineRequestFlags};
+        let context = |e: linux_embedded_hal::gpio_cdev::Error| {
+            io::Error::other(format!("{} line {}: {e}", line.chip, line.line))
+        };
+        let mut chip = Chip::new(&line.chip).map_err(context)?;
+        let events = chip
+            .get_line(line.line)
+            .map_err(context)?
+            .events(
+                LineRequestFlags::INPUT,
+                EventRequestFlags::RISING_EDGE,
+                "piflow-int2",
+            )
+            .map_err(context)?;
+        Ok(CdevEdges { events })
+    }
+}
+
+#[cfg(feature = "linux-hal")]
+impl EdgeSource for CdevEdges {
+    fn wait_rising(&mut self, timeout: Duration) -> io::Result<Option<Micros>> {
+        use nix::poll::{poll, PollFd, PollFlags, PollTimeout};
+        use std::os::fd::{AsRawFd, BorrowedFd};
+        let raw = self.events.as_raw_fd();
+        // SAFETY: the descriptor belongs to `self.events`, which outlives this call.
+        let fd = unsafe { BorrowedFd::borrow_raw(raw) };
+        let mut fds = [PollFd::new(fd, PollFlags::POLLIN)];
+        let timeout = PollTimeout::try_from(timeout).unwrap_or(PollTimeout::MAX);
+        if poll(&mut fds, timeout).map_err(io::Error::from)? == 0 {
+            return Ok(None);
+        }
+        let event = self
+            .events
+            .get_event()
+            .map_err(|e| io::Error::other(format!("GPIO event: {e}")))?;
+        Ok(Some(event.timestamp() / 1_000))
+    }
+}
+
+/// Opens the platform's edge source for `line`.
+#[cfg(feature = "rpi")]
+pub fn open_edges(line: &GpioLine) -> io::Result<Box<dyn EdgeSource>> {
+    Ok(Box::new(RppalEdges::open(line)?))
+}
+
+/// Opens the platform's edge source for `line`.
+#[cfg(all(feature = "linux-hal", not(feature = "rpi")))]
+pub fn open_edges(line: &GpioLine) -> io::Result<Box<dyn EdgeSource>> {
+    Ok(Box::new(CdevEdges::open(line)?))
+}
+
+impl EdgeSource for Box<dyn EdgeSource> {
+    fn wait_rising(&mut self, timeout: Duration) -> io::Result<Option<Micros>> {
+        (**self).wait_rising(timeout)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_gpio_lines() {
+        assert_eq!(
+            GpioLine::parse("24").unwrap(),
+            GpioLine {
+                chip: "/dev/gpiochip0".into(),
+                line: 24
+            }
+        );
+        assert_eq!(
+            GpioLine::parse("/dev/gpiochip2:5").unwrap(),
+            GpioLine {
+                chip: "/dev/gpiochip2".into(),
+                line: 5
+            }
+        );
+        assert!(GpioLine::parse("x").is_err());
+    }
+}

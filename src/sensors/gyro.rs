@@ -344,11 +344,11 @@ impl BiasEstimator {
         let n = self.count as f64;
         let mut mean = [0.0f32; 3];
         let mut worst = 0.0f64;
-        for axis in 0..3 {
+        for (axis, m_out) in mean.iter_mut().enumerate() {
             let m = self.sum[axis] / n;
             let var = (self.sum_sq[axis] / n - m * m).max(0.0);
             worst = worst.max(libm::sqrt(var));
-            mean[axis] = m as f32;
+            *m_out = m as f32;
         }
         if worst > max_std_rad_s as f64 {
             return Err(BiasError::NotAtRest {

@@ -47,6 +47,33 @@ impl GyroWindow<'_> {
     pub fn is_complete(&self) -> bool {
         self.incomplete.is_none()
     }
+
+    /// ∫ rate dt over [t0, t1] in rad (trapezoids, linear interpolation at
+    /// both ends); None unless the window is complete.
+    pub fn integrate(&self, t0: Micros, t1: Micros) -> Option<[f32; 3]> {
+        if !self.is_complete() {
+            return None;
+        }
+        let mut sum = [0.0f32; 3];
+        for pair in self.samples.windows(2) {
+            let (a, b) = (pair[0], pair[1]);
+            let (u0, u1) = (a.t_us.max(t0), b.t_us.min(t1));
+            if u1 <= u0 {
+                continue;
+            }
+            let span = (b.t_us - a.t_us) as f32;
+            let at = |u: Micros| -> [f32; 3] {
+                let w = (u - a.t_us) as f32 / span;
+                core::array::from_fn(|k| a.rate[k] + w * (b.rate[k] - a.rate[k]))
+            };
+            let (r0, r1) = (at(u0), at(u1));
+            let dt = (u1 - u0) as f32 * 1e-6;
+            for k in 0..3 {
+                sum[k] += 0.5 * (r0[k] + r1[k]) * dt;
+            }
+        }
+        Some(sum)
+    }
 }
 
 /// Recent gyro samples and gap markers.
@@ -213,6 +240,28 @@ mod tests {
         assert!(w.is_complete());
         assert_eq!(w.samples.first().unwrap().t_us, 39_750);
         assert_eq!(w.samples.last().unwrap().t_us, 71_000);
+    }
+
+    #[test]
+    fn integration_interpolates_at_both_ends() {
+        let mut buffer = GyroBuffer::new(3_750);
+        // Rate about x grows linearly: r(t) = t (in s) rad/s, sampled every 1.25 ms.
+        for k in 0..100u64 {
+            let t_us = 1_000 + k * 1_250;
+            buffer.push(GyroEvent::Sample(GyroSample {
+                t_us,
+                rate: [t_us as f32 * 1e-6, 1.0, 0.0],
+            }));
+        }
+        let mut out = [GyroSample::default(); 64];
+        let (t0, t1) = (10_300, 43_900);
+        let w = buffer.window(t0, t1, &mut out);
+        let angle = w.integrate(t0, t1).unwrap();
+        let (a, b) = (t0 as f32 * 1e-6, t1 as f32 * 1e-6);
+        assert!((angle[0] - 0.5 * (b * b - a * a)).abs() < 1e-7);
+        assert!((angle[1] - (b - a)).abs() < 1e-6);
+        let w = buffer.window(43_900, 200_000, &mut out);
+        assert_eq!(w.integrate(43_900, 200_000), None);
     }
 
     #[test]

@@ -469,7 +469,12 @@ impl<E: EdgeSource> Pump<E> {
             if self.stopping() {
                 return None;
             }
-            let wake = self.wait();
+            // Retries go straight back to the bus: the edge has already happened.
+            let wake = if failures == 0 {
+                self.wait()
+            } else {
+                Wake::Poll
+            };
             match reader.service(wake, &mut monotonic_us, sink) {
                 Ok(_) => return Some(true),
                 Err(e) => {

@@ -100,11 +100,8 @@ impl Uart {
             reg::DLL if self.divisor_latch() => self.dll = value,
             reg::DLH if self.divisor_latch() => self.dlh = value,
             reg::EFR if self.enhanced() => self.efr = value,
-            reg::RHR_THR => {
-                if self.tx.len() < FIFO_DEPTH {
-                    self.tx.push_back(value);
-                }
-            }
+            // A write to a full TX FIFO is lost, as on the chip.
+            reg::RHR_THR if self.tx.len() < FIFO_DEPTH => self.tx.push_back(value),
             reg::IER => self.ier = value,
             reg::IIR_FCR => {
                 self.fcr = value;

@@ -515,3 +515,22 @@ impl<E: EdgeSource> Pump<E> {
         (self.config.chip.watermark as f64 / self.config.chip.odr.hz() as f64 * 1e6) as Micros
     }
 }
+
+/// Opens the L3GD20H on `/dev/i2c-<bus>` with INT2 on `int2` (polling when
+/// None or when the line cannot be opened) and starts its thread.
+#[cfg(any(feature = "rpi", feature = "linux-hal"))]
+pub fn spawn_hardware_gyro(
+    bus: u8,
+    int2: Option<&crate::sensors::linux::GpioLine>,
+    config: GyroSourceConfig,
+) -> io::Result<GyroHandle> {
+    let i2c = crate::sensors::linux::open_i2c(bus)?;
+    let edges = int2.and_then(|line| match crate::sensors::linux::open_edges(line) {
+        Ok(edges) => Some(edges),
+        Err(e) => {
+            eprintln!("piflow: warning: gyro interrupt line: {e}");
+            None
+        }
+    });
+    spawn_gyro(i2c, edges, config)
+}

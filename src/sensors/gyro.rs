@@ -6,7 +6,7 @@
 //! reports lost data as an explicit [`GyroEvent::Gap`], never silently.
 
 use crate::sensors::l3gd20h::{self, FifoStatus, L3gd20h, RawSample, FIFO_DEPTH};
-use crate::sensors::sample_clock::{AnchorOutcome, SampleClock};
+use crate::sensors::sample_clock::SampleClock;
 use crate::sensors::GyroSample;
 use crate::time::Micros;
 use embedded_hal::i2c::I2c;
@@ -84,6 +84,9 @@ pub struct GyroCounters {
     pub stale_edges: u32,
     /// Anchors rejected by the sample clock.
     pub clock_outliers: u32,
+    /// Times the sample clock restarted after repeated outliers (timing
+    /// re-anchored, no data lost).
+    pub clock_restarts: u32,
 }
 
 /// Timestamps, scales and de-biases L3GD20H FIFO data.
@@ -151,6 +154,7 @@ impl<I2C: I2c> GyroReader<I2C> {
     pub fn counters(&self) -> GyroCounters {
         GyroCounters {
             clock_outliers: self.clock.outliers(),
+            clock_restarts: self.clock.restarts(),
             ..self.counters
         }
     }
@@ -240,9 +244,7 @@ impl<I2C: I2c> GyroReader<I2C> {
     }
 
     fn anchor(&mut self, index: u64, t: Micros) {
-        if self.clock.anchor(index, t) == AnchorOutcome::Restarted {
-            self.gap_pending = self.last_t.is_some();
-        }
+        self.clock.anchor(index, t);
     }
 
     fn drain(
@@ -356,5 +358,40 @@ impl BiasEstimator {
             });
         }
         Ok(mean)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn axis_maps_are_signed_permutations() {
+        assert!(AxisMap::new([1, 2, 3]).is_some());
+        assert!(AxisMap::new([-2, 1, 3]).is_some());
+        assert!(AxisMap::new([1, 1, 3]).is_none());
+        assert!(AxisMap::new([0, 2, 3]).is_none());
+        assert!(AxisMap::new([4, 2, 3]).is_none());
+        let turned = AxisMap::new([-2, 1, 3]).unwrap();
+        assert_eq!(turned.apply([1.0, 2.0, 3.0]), [-2.0, 1.0, 3.0]);
+        assert_eq!(AxisMap::IDENTITY.apply([1.0, 2.0, 3.0]), [1.0, 2.0, 3.0]);
+    }
+
+    #[test]
+    fn bias_is_the_mean_at_rest_and_refused_when_moving() {
+        let mut rest = BiasEstimator::default();
+        let mut moving = BiasEstimator::default();
+        for k in 0..400 {
+            let wobble = if k % 2 == 0 { 0.001 } else { -0.001 };
+            rest.add([0.02 + wobble, -0.01, 0.005]);
+            moving.add([0.02 + 0.2 * (k as f32 * 0.05).sin(), 0.0, 0.0]);
+        }
+        let bias = rest.finish(400, 0.0087).unwrap();
+        assert!((bias[0] - 0.02).abs() < 1e-6 && (bias[1] + 0.01).abs() < 1e-6);
+        assert!(matches!(
+            moving.finish(400, 0.0087),
+            Err(BiasError::NotAtRest { .. })
+        ));
+        assert_eq!(rest.finish(401, 0.0087), Err(BiasError::TooFewSamples(400)));
     }
 }

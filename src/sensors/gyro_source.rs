@@ -102,6 +102,10 @@ pub struct GyroStatus {
     pub queue_full: AtomicU32,
     /// Measured output data rate, mHz.
     pub odr_mhz: AtomicU32,
+    /// Timing anchors rejected / timing re-anchored (diagnostics of the sample clock).
+    pub clock_outliers: AtomicU32,
+    /// Times the sample clock restarted.
+    pub clock_restarts: AtomicU32,
     /// Temperature in 0.01 °C (i32::MIN until read).
     pub temperature_centi_c: AtomicI32,
     /// Bias in use, rad/s as f32 bits.
@@ -202,6 +206,7 @@ where
             edges,
             status: status.clone(),
             stop: stop.clone(),
+            dither: 0x2545_F491,
         },
         sink: QueueSink::new(producer),
         bias: None,
@@ -439,6 +444,8 @@ struct Pump<E> {
     edges: Option<E>,
     status: Arc<GyroStatus>,
     stop: Arc<AtomicBool>,
+    /// State of the poll-interval dither.
+    dither: u32,
 }
 
 impl<E: EdgeSource> Pump<E> {
@@ -505,10 +512,22 @@ impl<E: EdgeSource> Pump<E> {
                 }
             },
             None => {
-                std::thread::sleep(self.config.poll_interval);
+                std::thread::sleep(self.config.poll_interval + self.dither_one_sample());
                 Wake::Poll
             }
         }
+    }
+
+    /// A pseudo-random extra sleep of up to one sample period. A poll only
+    /// says the newest sample is at most one period old; regular polls would
+    /// sample that phase in a slow beat and bias the fitted rate, dithered
+    /// polls average it out.
+    fn dither_one_sample(&mut self) -> Duration {
+        self.dither ^= self.dither << 13;
+        self.dither ^= self.dither >> 17;
+        self.dither ^= self.dither << 5;
+        let period_us = 1e6 / self.config.chip.odr.hz() as f64;
+        Duration::from_micros((self.dither as f64 / u32::MAX as f64 * period_us) as u64)
     }
 
     fn expected_interval_us(&self) -> Micros {

@@ -197,21 +197,49 @@ fn the_port_is_a_byte_stream_both_ways() {
 }
 
 #[test]
+fn the_port_waits_on_the_irq_line() {
+    let model = Sc16is752Model::new(DEFAULT_XTAL_HZ);
+    let mut port = BridgePort::open(
+        model.clone(),
+        Channel::A,
+        DEFAULT_XTAL_HZ,
+        115_200,
+        Duration::from_millis(500),
+    )
+    .unwrap()
+    .with_irq(Box::new(model.irq()));
+    let sender = {
+        let model = model.clone();
+        std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(50));
+            model.receive(0, b"hello");
+        })
+    };
+    let mut buf = [0u8; 16];
+    let n = port.read(&mut buf).unwrap();
+    sender.join().unwrap();
+    assert_eq!(&buf[..n], b"hello");
+}
+
+#[test]
 fn link_specifications_parse_with_defaults_and_clear_errors() {
     let spec = BridgeSpec::parse("sc16is752:/dev/spidev1.0").unwrap();
     assert_eq!(
         (spec.spidev.as_str(), spec.baud, spec.channel),
         ("/dev/spidev1.0", 115_200, Channel::A)
     );
-    let spec = BridgeSpec::parse("sc16is752:/dev/spidev0.1:921600:B").unwrap();
+    assert_eq!(spec.irq, None);
+    let spec = BridgeSpec::parse("sc16is752:/dev/spidev0.1:921600:B:24").unwrap();
     assert_eq!((spec.baud, spec.channel), (921_600, Channel::B));
+    assert_eq!(spec.irq.map(|l| l.line), Some(24));
     for bad in [
         "serial:/dev/ttyS0",
         "sc16is752:",
         "sc16is752:/dev/spidev1.0:fast",
         "sc16is752:/dev/spidev1.0:115200:C",
         "sc16is752:/dev/spidev1.0:3000000",
-        "sc16is752:/dev/spidev1.0:115200:A:extra",
+        "sc16is752:/dev/spidev1.0:115200:A:irq",
+        "sc16is752:/dev/spidev1.0:115200:A:24:extra",
     ] {
         let err = BridgeSpec::parse(bad).unwrap_err();
         assert!(

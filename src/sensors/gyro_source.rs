@@ -9,6 +9,8 @@ use crate::sensors::gyro::{AxisMap, BiasEstimator, GyroEvent, GyroReader, Wake};
 use crate::sensors::gyro_buffer::GyroBuffer;
 use crate::sensors::health::{Health, HealthCell};
 use crate::sensors::l3gd20h::{self, L3gd20h};
+#[cfg(any(feature = "rpi", feature = "linux-hal"))]
+use crate::sensors::linux::Edge;
 use crate::sensors::linux::{EdgeSource, StdDelay};
 use crate::system::rt::{self, monotonic_us, ThreadRt};
 use crate::time::Micros;
@@ -502,7 +504,7 @@ impl<E: EdgeSource> Pump<E> {
     fn wait(&mut self) -> Wake {
         let timeout = Duration::from_micros(self.expected_interval_us() * 5 / 2);
         match self.edges.as_mut() {
-            Some(edges) => match edges.wait_rising(timeout) {
+            Some(edges) => match edges.wait_edge(timeout) {
                 Ok(Some(t)) => Wake::Edge(t),
                 Ok(None) => Wake::Poll,
                 Err(e) => {
@@ -544,12 +546,14 @@ pub fn spawn_hardware_gyro(
     config: GyroSourceConfig,
 ) -> io::Result<GyroHandle> {
     let i2c = crate::sensors::linux::open_i2c(bus)?;
-    let edges = int2.and_then(|line| match crate::sensors::linux::open_edges(line) {
-        Ok(edges) => Some(edges),
-        Err(e) => {
-            eprintln!("piflow: warning: gyro interrupt line: {e}");
-            None
-        }
-    });
+    let edges = int2.and_then(
+        |line| match crate::sensors::linux::open_edges(line, Edge::Rising) {
+            Ok(edges) => Some(edges),
+            Err(e) => {
+                eprintln!("piflow: warning: gyro interrupt line: {e}");
+                None
+            }
+        },
+    );
     spawn_gyro(i2c, edges, config)
 }

@@ -11,14 +11,24 @@ use crate::time::Micros;
 use std::io;
 use std::time::Duration;
 
-/// A source of timestamped rising edges (the gyro's INT2 line).
+/// A source of timestamped edges of one kind (the gyro's INT2 rising, the
+/// bridge's active-low IRQ falling).
 pub trait EdgeSource: Send {
-    /// Waits up to `timeout` for a rising edge; returns its CLOCK_MONOTONIC time.
-    fn wait_rising(&mut self, timeout: Duration) -> io::Result<Option<Micros>>;
+    /// Waits up to `timeout` for the edge; returns its CLOCK_MONOTONIC time.
+    fn wait_edge(&mut self, timeout: Duration) -> io::Result<Option<Micros>>;
+}
+
+/// Which edge a line reports.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Edge {
+    /// Low → high (L3GD20H INT2, active high).
+    Rising,
+    /// High → low (SC16IS752 IRQ, active low).
+    Falling,
 }
 
 impl EdgeSource for crate::sensors::l3gd20h::model::ModelInt2 {
-    fn wait_rising(&mut self, timeout: Duration) -> io::Result<Option<Micros>> {
+    fn wait_edge(&mut self, timeout: Duration) -> io::Result<Option<Micros>> {
         Ok(crate::sensors::l3gd20h::model::ModelInt2::wait_rising(
             self, timeout,
         ))
@@ -86,8 +96,8 @@ pub struct RppalEdges {
 
 #[cfg(feature = "rpi")]
 impl RppalEdges {
-    /// Configures BCM GPIO `line.line` as an input with a rising-edge interrupt.
-    pub fn open(line: &GpioLine) -> io::Result<RppalEdges> {
+    /// Configures BCM GPIO `line.line` as an input interrupting on `edge`.
+    pub fn open(line: &GpioLine, edge: Edge) -> io::Result<RppalEdges> {
         let bcm = u8::try_from(line.line)
             .map_err(|_| io::Error::other(format!("GPIO {} out of range", line.line)))?;
         let gpio = rppal::gpio::Gpio::new().map_err(|e| io::Error::other(format!("GPIO: {e}")))?;
@@ -95,7 +105,11 @@ impl RppalEdges {
             .get(bcm)
             .map_err(|e| io::Error::other(format!("GPIO {bcm}: {e}")))?
             .into_input();
-        pin.set_interrupt(rppal::gpio::Trigger::RisingEdge, None)
+        let trigger = match edge {
+            Edge::Rising => rppal::gpio::Trigger::RisingEdge,
+            Edge::Falling => rppal::gpio::Trigger::FallingEdge,
+        };
+        pin.set_interrupt(trigger, None)
             .map_err(|e| io::Error::other(format!("GPIO {bcm} interrupt: {e}")))?;
         Ok(RppalEdges { pin })
     }
@@ -103,7 +117,7 @@ impl RppalEdges {
 
 #[cfg(feature = "rpi")]
 impl EdgeSource for RppalEdges {
-    fn wait_rising(&mut self, timeout: Duration) -> io::Result<Option<Micros>> {
+    fn wait_edge(&mut self, timeout: Duration) -> io::Result<Option<Micros>> {
         let event = self
             .pin
             .poll_interrupt(false, Some(timeout))
@@ -120,8 +134,8 @@ pub struct CdevEdges {
 
 #[cfg(feature = "linux-hal")]
 impl CdevEdges {
-    /// Requests rising-edge events on `line`.
-    pub fn open(line: &GpioLine) -> io::Result<CdevEdges> {
+    /// Requests `edge` events on `line`.
+    pub fn open(line: &GpioLine, edge: Edge) -> io::Result<CdevEdges> {
         use linux_embedded_hal::gpio_cdev::{Chip, EventRequestFlags, LineRequestFlags};
         let context = |e: linux_embedded_hal::gpio_cdev::Error| {
             io::Error::other(format!("{} line {}: {e}", line.chip, line.line))
@@ -132,8 +146,11 @@ impl CdevEdges {
             .map_err(context)?
             .events(
                 LineRequestFlags::INPUT,
-                EventRequestFlags::RISING_EDGE,
-                "piflow-int2",
+                match edge {
+                    Edge::Rising => EventRequestFlags::RISING_EDGE,
+                    Edge::Falling => EventRequestFlags::FALLING_EDGE,
+                },
+                "piflow",
             )
             .map_err(context)?;
         Ok(CdevEdges { events })
@@ -142,7 +159,7 @@ impl CdevEdges {
 
 #[cfg(feature = "linux-hal")]
 impl EdgeSource for CdevEdges {
-    fn wait_rising(&mut self, timeout: Duration) -> io::Result<Option<Micros>> {
+    fn wait_edge(&mut self, timeout: Duration) -> io::Result<Option<Micros>> {
         use nix::poll::{poll, PollFd, PollFlags, PollTimeout};
         use std::os::fd::{AsRawFd, BorrowedFd};
         let raw = self.events.as_raw_fd();
@@ -163,19 +180,19 @@ impl EdgeSource for CdevEdges {
 
 /// Opens the platform's edge source for `line`.
 #[cfg(feature = "rpi")]
-pub fn open_edges(line: &GpioLine) -> io::Result<Box<dyn EdgeSource>> {
-    Ok(Box::new(RppalEdges::open(line)?))
+pub fn open_edges(line: &GpioLine, edge: Edge) -> io::Result<Box<dyn EdgeSource>> {
+    Ok(Box::new(RppalEdges::open(line, edge)?))
 }
 
 /// Opens the platform's edge source for `line`.
 #[cfg(all(feature = "linux-hal", not(feature = "rpi")))]
-pub fn open_edges(line: &GpioLine) -> io::Result<Box<dyn EdgeSource>> {
-    Ok(Box::new(CdevEdges::open(line)?))
+pub fn open_edges(line: &GpioLine, edge: Edge) -> io::Result<Box<dyn EdgeSource>> {
+    Ok(Box::new(CdevEdges::open(line, edge)?))
 }
 
 impl EdgeSource for Box<dyn EdgeSource> {
-    fn wait_rising(&mut self, timeout: Duration) -> io::Result<Option<Micros>> {
-        (**self).wait_rising(timeout)
+    fn wait_edge(&mut self, timeout: Duration) -> io::Result<Option<Micros>> {
+        (**self).wait_edge(timeout)
     }
 }
 

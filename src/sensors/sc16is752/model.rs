@@ -219,6 +219,13 @@ impl Sc16is752Model {
         self.chip().register_writes.clone()
     }
 
+    /// The IRQ pin as an edge source: reports as soon as it is asserted.
+    pub fn irq(&self) -> ModelIrq {
+        ModelIrq {
+            model: self.clone(),
+        }
+    }
+
     /// Makes every transfer fail (chip absent or bus broken).
     pub fn set_failing(&self, fail: bool) {
         self.chip().fail = fail;
@@ -283,4 +290,27 @@ fn decode(address: u8) -> (bool, u8, usize) {
         (address >> 3) & 0x0F,
         ((address >> 1) & 0x03) as usize & 1,
     )
+}
+
+/// The modelled IRQ pin, polled every 100 µs.
+pub struct ModelIrq {
+    model: Sc16is752Model,
+}
+
+impl crate::sensors::linux::EdgeSource for ModelIrq {
+    fn wait_edge(
+        &mut self,
+        timeout: std::time::Duration,
+    ) -> std::io::Result<Option<crate::time::Micros>> {
+        let deadline = std::time::Instant::now() + timeout;
+        loop {
+            if self.model.irq_asserted() {
+                return Ok(Some(crate::system::rt::monotonic_us()));
+            }
+            if std::time::Instant::now() >= deadline {
+                return Ok(None);
+            }
+            std::thread::sleep(std::time::Duration::from_micros(100));
+        }
+    }
 }

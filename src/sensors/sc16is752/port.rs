@@ -2,6 +2,7 @@
 //! link can run over it: link kind `sc16is752:/dev/spidevB.C[:BAUD[:CHANNEL]]`.
 
 use super::{Channel, Sc16is752, DEFAULT_XTAL_HZ};
+use crate::sensors::linux::{EdgeSource, GpioLine};
 use embedded_hal::spi::SpiDevice;
 use std::io;
 use std::time::{Duration, Instant};
@@ -22,10 +23,13 @@ pub struct BridgeSpec {
     pub channel: Channel,
     /// Crystal frequency.
     pub xtal_hz: u32,
+    /// GPIO of the chip's IRQ output (None: poll RXLVL).
+    pub irq: Option<GpioLine>,
 }
 
 impl BridgeSpec {
-    /// Parses `sc16is752:/dev/spidev1.0[:BAUD[:CHANNEL]]` (CHANNEL `A` or `B`).
+    /// Parses `sc16is752:/dev/spidev1.0[:BAUD[:CHANNEL[:IRQ_GPIO]]]`
+    /// (CHANNEL `A` or `B`, IRQ_GPIO a line on `/dev/gpiochip0`).
     pub fn parse(spec: &str) -> Result<BridgeSpec, String> {
         let rest = spec
             .strip_prefix("sc16is752:")
@@ -47,6 +51,10 @@ impl BridgeSpec {
             Some("B") | Some("b") | Some("1") => Channel::B,
             Some(c) => return Err(format!("'{spec}': channel must be A or B, not '{c}'")),
         };
+        let irq = match parts.next() {
+            None => None,
+            Some(line) => Some(GpioLine::parse(line).map_err(|e| format!("'{spec}': IRQ: {e}"))?),
+        };
         if let Some(extra) = parts.next() {
             return Err(format!("'{spec}': unexpected '{extra}'"));
         }
@@ -58,6 +66,7 @@ impl BridgeSpec {
             baud,
             channel,
             xtal_hz: DEFAULT_XTAL_HZ,
+            irq,
         })
     }
 }
@@ -67,6 +76,7 @@ pub struct BridgePort<SPI> {
     uart: Sc16is752<SPI>,
     read_timeout: Duration,
     idle_wait: Duration,
+    irq: Option<Box<dyn EdgeSource>>,
 }
 
 fn io_error<E: core::fmt::Debug>(e: super::Error<E>) -> io::Error {
@@ -88,7 +98,27 @@ impl<SPI: SpiDevice> BridgePort<SPI> {
             uart,
             read_timeout,
             idle_wait: Duration::from_micros(500),
+            irq: None,
         })
+    }
+
+    /// Waits on the chip's IRQ line (falling edges) instead of polling RXLVL.
+    pub fn with_irq(mut self, irq: Box<dyn EdgeSource>) -> Self {
+        self.irq = Some(irq);
+        self
+    }
+
+    /// Blocks until the IRQ fires or `left` passes; polls briefly without IRQ.
+    fn wait_for_data(&mut self, left: Duration) {
+        match self.irq.as_mut() {
+            Some(irq) => {
+                if let Err(e) = irq.wait_edge(left) {
+                    eprintln!("piflow: warning: SC16IS752 IRQ line failed ({e}); polling instead");
+                    self.irq = None;
+                }
+            }
+            None => std::thread::sleep(self.idle_wait.min(left)),
+        }
     }
 
     /// The underlying driver (counters, levels).
@@ -108,13 +138,14 @@ impl<SPI: SpiDevice> io::Read for BridgePort<SPI> {
             if n > 0 {
                 return Ok(n);
             }
-            if Instant::now() >= deadline {
+            let now = Instant::now();
+            if now >= deadline {
                 return Err(io::Error::new(
                     io::ErrorKind::TimedOut,
                     "no data from SC16IS752",
                 ));
             }
-            std::thread::sleep(self.idle_wait);
+            self.wait_for_data(deadline - now);
         }
     }
 }
@@ -161,5 +192,59 @@ pub fn open_spidev(
         .build();
     spi.configure(&options)
         .map_err(|e| io::Error::other(format!("{}: {e:?}", spec.spidev)))?;
-    BridgePort::open(spi, spec.channel, spec.xtal_hz, spec.baud, read_timeout)
+    let port = BridgePort::open(spi, spec.channel, spec.xtal_hz, spec.baud, read_timeout)?;
+    Ok(match &spec.irq {
+        Some(line) => port.with_irq(crate::sensors::linux::open_edges(
+            line,
+            crate::sensors::linux::Edge::Falling,
+        )?),
+        None => port,
+    })
+}
+
+/// Opens `/dev/spidevB.S` through rppal (mode 0, 4 MHz) as an SC16IS752 byte stream.
+#[cfg(all(feature = "rpi", not(feature = "linux-hal")))]
+pub fn open_spidev(
+    spec: &BridgeSpec,
+    read_timeout: Duration,
+) -> io::Result<BridgePort<rppal::spi::SimpleHalSpiDevice>> {
+    use rppal::spi::{Bus, Mode, SlaveSelect, Spi};
+    let bad = || {
+        io::Error::other(format!(
+            "{}: expected /dev/spidevB.S with B 0-6, S 0-2",
+            spec.spidev
+        ))
+    };
+    let (bus, select) = spec
+        .spidev
+        .strip_prefix("/dev/spidev")
+        .and_then(|rest| rest.split_once('.'))
+        .ok_or_else(bad)?;
+    let bus = match bus {
+        "0" => Bus::Spi0,
+        "1" => Bus::Spi1,
+        "2" => Bus::Spi2,
+        "3" => Bus::Spi3,
+        "4" => Bus::Spi4,
+        "5" => Bus::Spi5,
+        "6" => Bus::Spi6,
+        _ => return Err(bad()),
+    };
+    let select = match select {
+        "0" => SlaveSelect::Ss0,
+        "1" => SlaveSelect::Ss1,
+        "2" => SlaveSelect::Ss2,
+        _ => return Err(bad()),
+    };
+    let spi = Spi::new(bus, select, SPI_CLOCK_HZ, Mode::Mode0)
+        .map_err(|e| io::Error::other(format!("{}: {e}", spec.spidev)))?;
+    let device = rppal::spi::SimpleHalSpiDevice::new(spi);
+    let port = BridgePort::open(device, spec.channel, spec.xtal_hz, spec.baud, read_timeout)?;
+    Ok(match &spec.irq {
+        Some(line) => port.with_irq(crate::sensors::linux::open_edges(
+            line,
+            crate::sensors::linux::Edge::Falling,
+        )?),
+        None => port,
+    })
 }

@@ -222,6 +222,53 @@ fn the_port_waits_on_the_irq_line() {
 }
 
 #[test]
+fn split_halves_work_from_two_threads_and_the_reader_stops() {
+    let model = Sc16is752Model::new(DEFAULT_XTAL_HZ);
+    let port = BridgePort::open(
+        model.clone(),
+        Channel::A,
+        DEFAULT_XTAL_HZ,
+        921_600,
+        Duration::from_millis(100),
+    )
+    .unwrap();
+    let stop = Arc::new(AtomicBool::new(false));
+    let (mut reader, mut writer) = port.split(stop.clone());
+    let wire = {
+        let (model, stop) = (model.clone(), stop.clone());
+        std::thread::spawn(move || {
+            // Loop back: whatever is sent comes back in.
+            while !stop.load(Ordering::Relaxed) {
+                let before = model.sent(0).len();
+                model.transmit(0, 16);
+                let sent = model.sent(0);
+                model.receive(0, &sent[before..]);
+                std::thread::sleep(Duration::from_micros(300));
+            }
+        })
+    };
+    let message: Vec<u8> = (0..600u32).map(|i| (i % 253) as u8).collect();
+    let sender = std::thread::spawn(move || {
+        for chunk in message.chunks(100) {
+            assert_eq!(writer.write(chunk).unwrap(), chunk.len());
+        }
+        message
+    });
+    let mut received = Vec::new();
+    let mut buf = [0u8; 64];
+    let deadline = std::time::Instant::now() + Duration::from_secs(5);
+    while received.len() < 600 && std::time::Instant::now() < deadline {
+        let n = reader.read(&mut buf).unwrap();
+        received.extend_from_slice(&buf[..n]);
+    }
+    let message = sender.join().unwrap();
+    assert_eq!(received, message);
+    stop.store(true, Ordering::Relaxed);
+    assert_eq!(reader.read(&mut buf).unwrap(), 0);
+    wire.join().unwrap();
+}
+
+#[test]
 fn link_specifications_parse_with_defaults_and_clear_errors() {
     let spec = BridgeSpec::parse("sc16is752:/dev/spidev1.0").unwrap();
     assert_eq!(

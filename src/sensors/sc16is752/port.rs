@@ -5,6 +5,8 @@ use super::{Channel, Sc16is752, DEFAULT_XTAL_HZ};
 use crate::sensors::linux::{EdgeSource, GpioLine};
 use embedded_hal::spi::SpiDevice;
 use std::io;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// Default baud rate of the link (PX4Flow's USART default).
@@ -247,4 +249,108 @@ pub fn open_spidev(
         )?),
         None => port,
     })
+}
+
+/// Receiving half of a split [`BridgePort`]: blocks until data arrives and
+/// returns `Ok(0)` once `stop` is set.
+pub struct BridgeReader<SPI> {
+    uart: Arc<Mutex<Sc16is752<SPI>>>,
+    irq: Option<Box<dyn EdgeSource>>,
+    idle_wait: Duration,
+    stop: Arc<AtomicBool>,
+}
+
+/// Sending half of a split [`BridgePort`]: each `write` sends the whole
+/// buffer (or fails after the port's timeout with the TX FIFO stuck full).
+pub struct BridgeWriter<SPI> {
+    uart: Arc<Mutex<Sc16is752<SPI>>>,
+    idle_wait: Duration,
+    timeout: Duration,
+}
+
+/// Longest a reader waits for the IRQ before looking at the stop flag.
+const STOP_POLL: Duration = Duration::from_millis(100);
+
+impl<SPI: SpiDevice> BridgePort<SPI> {
+    /// Splits into a reader and a writer for separate threads; they share
+    /// the SPI device through a mutex held only for single transfers.
+    pub fn split(self, stop: Arc<AtomicBool>) -> (BridgeReader<SPI>, BridgeWriter<SPI>) {
+        let uart = Arc::new(Mutex::new(self.uart));
+        (
+            BridgeReader {
+                uart: uart.clone(),
+                irq: self.irq,
+                idle_wait: self.idle_wait,
+                stop,
+            },
+            BridgeWriter {
+                uart,
+                idle_wait: self.idle_wait,
+                timeout: self.read_timeout,
+            },
+        )
+    }
+}
+
+fn poisoned() -> io::Error {
+    io::Error::other("SC16IS752 port poisoned by a panic")
+}
+
+impl<SPI: SpiDevice> io::Read for BridgeReader<SPI> {
+    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        while !self.stop.load(Ordering::Relaxed) && !buf.is_empty() {
+            let n = self
+                .uart
+                .lock()
+                .map_err(|_| poisoned())?
+                .read(buf)
+                .map_err(io_error)?;
+            if n > 0 {
+                return Ok(n);
+            }
+            match self.irq.as_mut() {
+                Some(irq) => {
+                    if let Err(e) = irq.wait_edge(STOP_POLL) {
+                        eprintln!(
+                            "piflow: warning: SC16IS752 IRQ line failed ({e}); polling instead"
+                        );
+                        self.irq = None;
+                    }
+                }
+                None => std::thread::sleep(self.idle_wait),
+            }
+        }
+        Ok(0)
+    }
+}
+
+impl<SPI: SpiDevice> io::Write for BridgeWriter<SPI> {
+    fn write(&mut self, data: &[u8]) -> io::Result<usize> {
+        let mut sent = 0;
+        let mut deadline = Instant::now() + self.timeout;
+        while sent < data.len() {
+            let n = self
+                .uart
+                .lock()
+                .map_err(|_| poisoned())?
+                .write(&data[sent..])
+                .map_err(io_error)?;
+            if n > 0 {
+                sent += n;
+                deadline = Instant::now() + self.timeout;
+            } else if Instant::now() >= deadline {
+                return Err(io::Error::new(
+                    io::ErrorKind::TimedOut,
+                    "SC16IS752 TX FIFO stays full",
+                ));
+            } else {
+                std::thread::sleep(self.idle_wait);
+            }
+        }
+        Ok(data.len())
+    }
+
+    fn flush(&mut self) -> io::Result<()> {
+        Ok(())
+    }
 }

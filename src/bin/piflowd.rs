@@ -39,6 +39,15 @@ struct Cli {
     /// Parameter override NAME=VALUE, repeatable (not persisted).
     #[arg(long = "set", value_name = "NAME=VALUE")]
     set: Vec<String>,
+    /// HRLV-EZ4 sonar on this serial device (9600 8N1), e.g. /dev/ttyAMA0;
+    /// replaces the frame source's range (SONAR_* parameters apply).
+    #[arg(long, value_name = "TTY")]
+    sonar: Option<String>,
+    /// L3GD20H gyro: `i2c:BUS[:GPIO]` with INT2 on GPIO (polled without);
+    /// replaces the frame source's gyro (GYRO_* parameters apply; needs a
+    /// build with --features rpi or linux-hal).
+    #[arg(long, value_name = "SPEC")]
+    gyro: Option<String>,
 }
 
 static STOP: AtomicBool = AtomicBool::new(false);
@@ -67,12 +76,15 @@ fn main() -> ExitCode {
         None => None,
     };
     install_signal_handlers();
+    piflow::system::rt::lock_memory();
     let overrides = Overrides {
         source: cli.source,
         links: cli.links,
         data_dir: cli.data_dir,
         duration,
         params: cli.set,
+        sonar: cli.sonar,
+        gyro: cli.gyro,
     };
     loop {
         let mut notices = Vec::new();

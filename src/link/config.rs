@@ -7,6 +7,8 @@
 //! source = "replay:/data/dataset"
 //! links = ["serial:/dev/ttySC0:115200"]
 //! data_dir = "/data"
+//! sonar = "/dev/ttyAMA0"
+//! gyro = "i2c:1:24"
 //!
 //! [params]
 //! BFLOW_RATE = 20
@@ -22,6 +24,7 @@ use serde::Deserialize;
 use super::transport::LinkUrl;
 use crate::camera::SourceSpec;
 use crate::params::{Params, Store, StoreError};
+use crate::sensors::inputs::{GyroSpec, SensorSpec};
 
 /// The TOML config file, as written.
 #[derive(Clone, Debug, Default, Deserialize)]
@@ -33,6 +36,10 @@ pub struct ConfigFile {
     pub links: Option<Vec<String>>,
     /// Directory of the persisted parameters.
     pub data_dir: Option<PathBuf>,
+    /// HRLV-EZ4 serial device (overrides the frame source's range).
+    pub sonar: Option<String>,
+    /// L3GD20H location, `i2c:BUS[:GPIO]` (overrides the frame source's gyro).
+    pub gyro: Option<String>,
     /// Parameter values by name.
     pub params: Option<toml::Table>,
 }
@@ -85,6 +92,10 @@ pub struct Overrides {
     pub duration: Option<Duration>,
     /// `--set NAME=VALUE`.
     pub params: Vec<String>,
+    /// `--sonar`.
+    pub sonar: Option<String>,
+    /// `--gyro`.
+    pub gyro: Option<String>,
 }
 
 /// Everything the daemon needs to run.
@@ -100,6 +111,8 @@ pub struct DaemonConfig {
     pub duration: Option<Duration>,
     /// The resolved parameters.
     pub params: Params,
+    /// Real sensors replacing the frame source's gyro and range.
+    pub sensors: SensorSpec,
 }
 
 /// The resolved configuration and the problems met on the way (each is
@@ -151,12 +164,27 @@ pub fn resolve(file: Option<&ConfigFile>, cli: &Overrides) -> (DaemonConfig, Vec
             Err(e) => warnings.push(e.to_string()),
         }
     }
+    let gyro = match cli.gyro.as_ref().or(file.gyro.as_ref()) {
+        Some(text) => match GyroSpec::parse(text) {
+            Ok(spec) => Some(spec),
+            Err(e) => {
+                warnings.push(e);
+                None
+            }
+        },
+        None => None,
+    };
+    let sensors = SensorSpec {
+        gyro,
+        sonar: cli.sonar.clone().or_else(|| file.sonar.clone()),
+    };
     let config = DaemonConfig {
         source,
         links,
         data_dir,
         duration: cli.duration,
         params,
+        sensors,
     };
     (config, warnings)
 }

@@ -30,6 +30,7 @@ use crate::motion::camera::{CameraModel, Intrinsics};
 use crate::motion::ransac::RansacConfig;
 use crate::odometry::{latest_range, Pipeline, PipelineConfig};
 use crate::params::{ParamId, Params, Store};
+use crate::sensors::inputs::SensorInputs;
 use crate::sensors::RangeSample;
 use crate::time::Micros;
 
@@ -152,8 +153,14 @@ pub fn run_with_source(
     )));
     let frames_stop = Arc::new(AtomicBool::new(false));
     let camera_alive = Arc::new(AtomicBool::new(source.is_some()));
+    let (sensors, sensor_notices) = SensorInputs::open(&config.sensors, params);
+    for n in &sensor_notices {
+        eprintln!("piflowd: {n}");
+        outbox.broadcast(&messages::statustext(MavSeverity::MAV_SEVERITY_WARNING, n));
+    }
     let frame_thread = source.map(|source| {
         let worker = FrameWorker {
+            sensors,
             source,
             pipeline_params: params.clone(),
             accumulator: Arc::clone(&accumulator),
@@ -335,6 +342,7 @@ impl ServiceLoop {
 /// The frame thread: source → pipeline → accumulator, in real time.
 struct FrameWorker {
     source: Box<dyn FrameSource>,
+    sensors: SensorInputs,
     pipeline_params: Params,
     accumulator: Arc<Mutex<FlowAccumulator>>,
     outbox: Outbox,
@@ -389,6 +397,15 @@ impl FrameWorker {
             if !sleep_until(frame.t_us, &self.stop) {
                 return;
             }
+            self.sensors.fill(&mut frame, &self.stop);
+            let outbox = &mut self.outbox;
+            self.sensors.health_changes(|text| {
+                eprintln!("piflowd: {text}");
+                outbox.broadcast(&messages::statustext(
+                    MavSeverity::MAV_SEVERITY_WARNING,
+                    text,
+                ));
+            });
             for g in &mut frame.gyro {
                 for (r, b) in g.rate.iter_mut().zip(bias) {
                     *r -= b;

@@ -15,6 +15,8 @@ pub mod gyro_source;
 #[cfg(feature = "std")]
 pub mod health;
 #[cfg(feature = "std")]
+pub mod inputs;
+#[cfg(feature = "std")]
 pub mod linux;
 #[cfg(feature = "std")]
 pub mod sonar_source;

@@ -529,6 +529,16 @@ impl L3gd20hModel {
     }
 }
 
+impl std::fmt::Debug for L3gd20hModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let chip = self.chip();
+        f.debug_struct("L3gd20hModel")
+            .field("address", &chip.address)
+            .field("produced", &chip.produced)
+            .finish()
+    }
+}
+
 impl ErrorType for L3gd20hModel {
     type Error = ModelBusError;
 }

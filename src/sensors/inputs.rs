@@ -1,0 +1,334 @@
+//! The daemon's real sensors as seen by its frame loop: the gyro and sonar
+//! threads are started from the parameters, and every frame gets the gyro
+//! samples bracketing its interval and the sonar readings since the last
+//! frame in place of whatever the frame source carried. A sensor that is
+//! missing or fails leaves the frame without gyro samples (gyro integrals
+//! NaN) or without readings (distance unknown after SONAR_TIMEOUT), and
+//! each change of state is reported once.
+
+use crate::camera::SensorFrame;
+use crate::params::{ParamId, Params};
+use crate::sensors::gyro_buffer::GyroBuffer;
+use crate::sensors::gyro_source::{spawn_gyro, BiasSource, GyroHandle, GyroSourceConfig};
+use crate::sensors::health::HealthWatch;
+use crate::sensors::hrlv::{AlphaBetaGains, FilterMode};
+use crate::sensors::l3gd20h::model::L3gd20hModel;
+use crate::sensors::l3gd20h::{self, FullScale, Odr};
+use crate::sensors::linux::GpioLine;
+use crate::sensors::sonar_source::{spawn_sonar, SonarHandle, SonarSourceConfig};
+use crate::sensors::GyroSample;
+use crate::system::rt::{monotonic_us, ThreadRt};
+use crate::time::Micros;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+/// Which real sensors the daemon uses (none: the frame source's own data).
+#[derive(Clone, Debug, Default)]
+pub struct SensorSpec {
+    /// The L3GD20H.
+    pub gyro: Option<GyroSpec>,
+    /// Serial device of the HRLV-EZ4, e.g. `/dev/ttyAMA0`.
+    pub sonar: Option<String>,
+}
+
+/// Where the L3GD20H is.
+#[derive(Clone, Debug)]
+pub enum GyroSpec {
+    /// On `/dev/i2c-<bus>`, INT2 on a GPIO line (None: polled). Needs a
+    /// build with the `rpi` or `linux-hal` feature.
+    I2c {
+        /// I2C bus number.
+        bus: u8,
+        /// INT2 line.
+        int2: Option<GpioLine>,
+    },
+    /// The register-level chip model (tests and demonstrations).
+    Model(L3gd20hModel),
+}
+
+impl GyroSpec {
+    /// Parses `i2c:BUS[:GPIO]` or `i2c:BUS:/dev/gpiochipK:GPIO`.
+    pub fn parse(text: &str) -> Result<GyroSpec, String> {
+        let usage =
+            || format!("gyro '{text}': expected i2c:BUS[:GPIO] or i2c:BUS:/dev/gpiochipK:GPIO");
+        let rest = text.strip_prefix("i2c:").ok_or_else(usage)?;
+        let (bus, int2) = match rest.split_once(':') {
+            Some((bus, line)) => (
+                bus,
+                Some(GpioLine::parse(line).map_err(|e| format!("gyro '{text}': {e}"))?),
+            ),
+            None => (rest, None),
+        };
+        let bus = bus.parse::<u8>().map_err(|_| usage())?;
+        Ok(GyroSpec::I2c { bus, int2 })
+    }
+}
+
+/// Frames waiting for the gyro wait at most this long beyond the FIFO batch interval.
+const GYRO_WAIT_MARGIN_US: Micros = 5_000;
+
+struct GyroInput {
+    handle: GyroHandle,
+    buffer: GyroBuffer,
+    scratch: Box<[GyroSample]>,
+    t_prev: Option<Micros>,
+    max_wait_us: Micros,
+    watch: HealthWatch,
+}
+
+struct SonarInput {
+    handle: SonarHandle,
+    last_t: Option<Micros>,
+    watch: HealthWatch,
+}
+
+/// The real sensors of a running daemon.
+#[derive(Default)]
+pub struct SensorInputs {
+    gyro: Option<GyroInput>,
+    sonar: Option<SonarInput>,
+}
+
+impl SensorInputs {
+    /// Starts the sensors `spec` names (and the parameters enable); returns
+    /// them with the problems met, each to be reported.
+    pub fn open(spec: &SensorSpec, params: &Params) -> (SensorInputs, Vec<String>) {
+        let mut notices = Vec::new();
+        let mut inputs = SensorInputs::default();
+        if let Some(gyro) = &spec.gyro {
+            if params.int(ParamId::GyroEnable) != 0 {
+                match start_gyro(gyro, params) {
+                    Ok(input) => inputs.gyro = Some(input),
+                    Err(e) => notices.push(format!("gyro: {e}")),
+                }
+            }
+        }
+        if let Some(device) = &spec.sonar {
+            if params.int(ParamId::SonarEnable) != 0 {
+                match spawn_sonar(sonar_config(device, params)) {
+                    Ok(handle) => {
+                        inputs.sonar = Some(SonarInput {
+                            handle,
+                            last_t: None,
+                            watch: HealthWatch::new("sonar"),
+                        })
+                    }
+                    Err(e) => notices.push(format!("sonar: {e}")),
+                }
+            }
+        }
+        (inputs, notices)
+    }
+
+    /// Replaces the frame's gyro and range data with the real sensors'
+    /// (only for the sensors configured). Waits briefly, never for I/O, for
+    /// the gyro to cover the frame's end.
+    pub fn fill(&mut self, frame: &mut SensorFrame, stop: &AtomicBool) {
+        if let Some(gyro) = &mut self.gyro {
+            gyro.fill(frame, stop);
+        }
+        if let Some(sonar) = &mut self.sonar {
+            frame.range.clear();
+            if let Some(reading) = sonar.handle.current(monotonic_us()) {
+                if sonar.last_t != Some(reading.t_us) {
+                    sonar.last_t = Some(reading.t_us);
+                    // Cannot fail: the vector was just cleared.
+                    let _ = frame.range.push(reading);
+                }
+            }
+        }
+    }
+
+    /// Reports each change of a sensor's state once ("gyro lost", "gyro back", …).
+    pub fn health_changes(&mut self, mut report: impl FnMut(&str)) {
+        if let Some(gyro) = &mut self.gyro {
+            if let Some(text) = gyro.watch.check(gyro.handle.status().health.get()) {
+                report(&text);
+            }
+        }
+        if let Some(sonar) = &mut self.sonar {
+            if let Some(text) = sonar.watch.check(sonar.handle.status().health.get()) {
+                report(&text);
+            }
+        }
+    }
+}
+
+impl GyroInput {
+    fn fill(&mut self, frame: &mut SensorFrame, stop: &AtomicBool) {
+        let t_cur = frame.t_us;
+        let deadline = monotonic_us() + self.max_wait_us;
+        self.handle.drain_into(&mut self.buffer);
+        while self.buffer.newest_us().is_none_or(|t| t < t_cur)
+            && monotonic_us() < deadline
+            && !stop.load(Ordering::Relaxed)
+        {
+            std::thread::sleep(Duration::from_micros(500));
+            self.handle.drain_into(&mut self.buffer);
+        }
+        frame.gyro.clear();
+        frame.gyro_present = true;
+        frame.temperature_c = self.handle.status().temperature_c();
+        if let Some(t_prev) = self.t_prev.filter(|&t| t < t_cur) {
+            let window = self.buffer.window(t_prev, t_cur, &mut self.scratch);
+            if window.is_complete() && window.samples.len() <= frame.gyro.capacity() {
+                // Cannot fail: the length was checked against the capacity.
+                let _ = frame.gyro.extend_from_slice(window.samples);
+            }
+        }
+        self.t_prev = Some(t_cur);
+    }
+}
+
+fn start_gyro(spec: &GyroSpec, params: &Params) -> Result<GyroInput, String> {
+    let config = gyro_config(params);
+    let batch_us = (config.chip.watermark as f64 / config.chip.odr.hz() as f64 * 1e6) as Micros;
+    let handle = match spec {
+        GyroSpec::Model(model) => spawn_gyro(model.clone(), Some(model.int2(30)), config),
+        GyroSpec::I2c { bus, int2 } => spawn_i2c_gyro(*bus, int2.as_ref(), config),
+    }
+    .map_err(|e| e.to_string())?;
+    Ok(GyroInput {
+        handle,
+        buffer: GyroBuffer::new(3 * (1e6 / config.chip.odr.hz() as f64) as Micros),
+        scratch: vec![GyroSample::default(); crate::sensors::gyro_buffer::CAPACITY]
+            .into_boxed_slice(),
+        t_prev: None,
+        max_wait_us: batch_us + GYRO_WAIT_MARGIN_US,
+        watch: HealthWatch::new("gyro"),
+    })
+}
+
+#[cfg(any(feature = "rpi", feature = "linux-hal"))]
+fn spawn_i2c_gyro(
+    bus: u8,
+    int2: Option<&GpioLine>,
+    config: GyroSourceConfig,
+) -> std::io::Result<GyroHandle> {
+    crate::sensors::gyro_source::spawn_hardware_gyro(bus, int2, config)
+}
+
+#[cfg(not(any(feature = "rpi", feature = "linux-hal")))]
+fn spawn_i2c_gyro(
+    bus: u8,
+    _int2: Option<&GpioLine>,
+    _config: GyroSourceConfig,
+) -> std::io::Result<GyroHandle> {
+    Err(std::io::Error::other(format!(
+        "/dev/i2c-{bus}: this build has no hardware I2C (build with --features rpi or linux-hal)"
+    )))
+}
+
+/// Gyro thread settings from the parameters. A calibrated bias in
+/// GYRO_BIAS_* is subtracted by the frame loop; without one the bias is
+/// estimated at rest at start-up.
+pub fn gyro_config(params: &Params) -> GyroSourceConfig {
+    let stored =
+        [ParamId::GyroBiasX, ParamId::GyroBiasY, ParamId::GyroBiasZ].map(|p| params.f32(p));
+    let bias = if stored.iter().any(|&b| b != 0.0) {
+        BiasSource::Stored([0.0; 3])
+    } else {
+        BiasSource::AtRest {
+            samples: 800,
+            max_std_rad_s: 0.5f32.to_radians(),
+            fallback: [0.0; 3],
+        }
+    };
+    let address = if params.int(ParamId::GyroI2cAddr) == l3gd20h::ADDRESS_SA0_LOW as i64 {
+        l3gd20h::ADDRESS_SA0_LOW
+    } else {
+        l3gd20h::ADDRESS_SA0_HIGH
+    };
+    GyroSourceConfig {
+        chip: l3gd20h::Config {
+            address,
+            odr: Odr::nearest(params.f32(ParamId::GyroOdr)),
+            full_scale: FullScale::covering(params.f32(ParamId::GyroSensDps)),
+            ..l3gd20h::Config::default()
+        },
+        bias,
+        rt: thread_rt(
+            params.int(ParamId::ThrGyroCore),
+            params.int(ParamId::ThrGyroPrio),
+        ),
+        ..GyroSourceConfig::default()
+    }
+}
+
+/// Sonar thread settings from the parameters.
+pub fn sonar_config(device: &str, params: &Params) -> SonarSourceConfig {
+    let mut config = SonarSourceConfig::new(device);
+    config.filter = if params.int(ParamId::SonarFiltered) != 0 {
+        FilterMode::Median3AlphaBeta
+    } else {
+        FilterMode::Raw
+    };
+    config.gains = AlphaBetaGains {
+        l1: params.f32(ParamId::SonarKalL1),
+        l2: params.f32(ParamId::SonarKalL2),
+    };
+    config.timeout = Duration::from_millis(params.int(ParamId::SonarTimeout).max(0) as u64);
+    config.rt = thread_rt(-1, params.int(ParamId::ThrSonarPrio));
+    config
+}
+
+/// THR_*_CORE (−1: any) and THR_*_PRIO (0: not real-time) as a [`ThreadRt`].
+fn thread_rt(core: i64, priority: i64) -> ThreadRt {
+    ThreadRt {
+        core: usize::try_from(core).ok(),
+        fifo_priority: u8::try_from(priority).ok().filter(|&p| p > 0),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gyro_specs_parse() {
+        assert!(matches!(
+            GyroSpec::parse("i2c:1"),
+            Ok(GyroSpec::I2c { bus: 1, int2: None })
+        ));
+        match GyroSpec::parse("i2c:1:24").unwrap() {
+            GyroSpec::I2c { bus, int2 } => {
+                assert_eq!(bus, 1);
+                assert_eq!(int2.unwrap().line, 24);
+            }
+            GyroSpec::Model(_) => unreachable!("parsed as a model"),
+        }
+        assert!(GyroSpec::parse("spi:0").is_err());
+        assert!(GyroSpec::parse("i2c:x").is_err());
+        assert!(GyroSpec::parse("i2c:1:y").is_err());
+    }
+
+    #[test]
+    fn parameters_map_onto_the_sensor_settings() {
+        let mut params = Params::default();
+        params.set_text("GYRO_SENS_DPS", "2000").unwrap();
+        params.set_text("GYRO_ODR", "400").unwrap();
+        params.set_text("GYRO_I2C_ADDR", "106").unwrap();
+        params.set_text("THR_GYRO_CORE", "-1").unwrap();
+        params.set_text("THR_GYRO_PRIO", "70").unwrap();
+        let g = gyro_config(&params);
+        assert_eq!(g.chip.full_scale, FullScale::Dps2000);
+        assert_eq!(g.chip.odr, Odr::Hz400);
+        assert_eq!(g.chip.address, 0x6A);
+        assert_eq!(
+            g.rt,
+            ThreadRt {
+                core: None,
+                fifo_priority: Some(70)
+            }
+        );
+        assert!(matches!(g.bias, BiasSource::AtRest { .. }));
+        params.set_text("GYRO_BIAS_Y", "0.01").unwrap();
+        assert_eq!(gyro_config(&params).bias, BiasSource::Stored([0.0; 3]));
+
+        params.set_text("SONAR_FILTERED", "0").unwrap();
+        params.set_text("SONAR_TIMEOUT", "250").unwrap();
+        let s = sonar_config("/dev/ttyX", &params);
+        assert_eq!(s.filter, FilterMode::Raw);
+        assert_eq!(s.timeout, Duration::from_millis(250));
+    }
+}

@@ -278,7 +278,13 @@ fn link_specifications_parse_with_defaults_and_clear_errors() {
     assert_eq!(spec.irq, None);
     let spec = BridgeSpec::parse("sc16is752:/dev/spidev0.1:921600:B:24").unwrap();
     assert_eq!((spec.baud, spec.channel), (921_600, Channel::B));
-    assert_eq!(spec.irq.map(|l| l.line), Some(24));
+    assert_eq!(spec.irq.as_ref().map(|l| l.line), Some(24));
+    // Display gives back a specification that parses to the same thing.
+    assert_eq!(BridgeSpec::parse(&spec.to_string()).unwrap(), spec);
+    let spec = BridgeSpec::parse("sc16is752:/dev/spidev1.0:115200:A:/dev/gpiochip2:5").unwrap();
+    let irq = spec.irq.as_ref().unwrap();
+    assert_eq!((irq.chip.as_str(), irq.line), ("/dev/gpiochip2", 5));
+    assert_eq!(BridgeSpec::parse(&spec.to_string()).unwrap(), spec);
     for bad in [
         "serial:/dev/ttyS0",
         "sc16is752:",
@@ -294,4 +300,25 @@ fn link_specifications_parse_with_defaults_and_clear_errors() {
             "{bad}: {err}"
         );
     }
+}
+
+#[test]
+fn sc16is752_is_a_link_kind() {
+    use piflow::link::transport::{open, LinkUrl};
+    let url: LinkUrl = "sc16is752:/dev/spidev1.0:921600:B".parse().unwrap();
+    let LinkUrl::Sc16is752(spec) = &url else {
+        panic!("{url:?}");
+    };
+    assert_eq!((spec.baud, spec.channel), (921_600, Channel::B));
+    assert_eq!(url.to_string().parse::<LinkUrl>().unwrap(), url);
+    assert!("sc16is752:/dev/spidev1.0:fast".parse::<LinkUrl>().is_err());
+    // A missing spidev (or a build without SPI support) is an error, not a crash.
+    let missing: LinkUrl = "sc16is752:/dev/piflow-no-spidev9.9".parse().unwrap();
+    let err = open(&missing, 115_200, Arc::new(AtomicBool::new(false)))
+        .err()
+        .expect("cannot open");
+    assert!(
+        err.to_string().contains("/dev/piflow-no-spidev9.9"),
+        "{err}"
+    );
 }

@@ -17,6 +17,8 @@ use std::time::Duration;
 use nix::poll::{poll, PollFd, PollFlags, PollTimeout};
 use nix::sys::termios::{self, BaudRate, SetArg};
 
+use crate::sensors::sc16is752::port::{open_link, BridgeSpec};
+
 /// How often blocked reads look at the stop flag.
 const STOP_POLL: Duration = Duration::from_millis(100);
 
@@ -29,6 +31,9 @@ pub enum LinkUrl {
     UdpIn(String),
     /// `serial:/dev/ttyX[:BAUD]` — a tty in raw 8N1 mode.
     Serial(PathBuf, Option<u32>),
+    /// `sc16is752:/dev/spidevB.C[:BAUD[:A|B[:IRQ_GPIO]]]` — an SC16IS752
+    /// UART driven from user space over spidev (kernels without sc16is7xx).
+    Sc16is752(BridgeSpec),
 }
 
 /// A link URL that cannot be understood.
@@ -39,7 +44,7 @@ impl fmt::Display for UrlError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(
             f,
-            "bad link {:?}: expected udpout:HOST:PORT, udpin:HOST:PORT or serial:/dev/ttyX:BAUD",
+            "bad link {:?}: expected udpout:HOST:PORT, udpin:HOST:PORT, serial:/dev/ttyX:BAUD or sc16is752:/dev/spidevB.C[:BAUD[:A|B[:IRQ_GPIO]]]",
             self.0
         )
     }
@@ -77,6 +82,7 @@ impl std::str::FromStr for LinkUrl {
                     None => Ok(Self::Serial(PathBuf::from(rest), None)),
                 }
             }
+            "sc16is752" => BridgeSpec::parse(s).map(Self::Sc16is752).map_err(|_| err()),
             _ => Err(err()),
         }
     }
@@ -89,6 +95,7 @@ impl fmt::Display for LinkUrl {
             Self::UdpIn(a) => write!(f, "udpin:{a}"),
             Self::Serial(p, Some(b)) => write!(f, "serial:{}:{b}", p.display()),
             Self::Serial(p, None) => write!(f, "serial:{}", p.display()),
+            Self::Sc16is752(spec) => write!(f, "{spec}"),
         }
     }
 }
@@ -151,6 +158,7 @@ pub fn open(
             };
             Ok((Box::new(source), Box::new(TtySink(file))))
         }
+        LinkUrl::Sc16is752(spec) => open_link(spec, stop).map_err(fail),
     }
 }
 

@@ -55,11 +55,14 @@ pub struct GpioLine {
 }
 
 impl GpioLine {
-    /// Parses `N` (on `/dev/gpiochip0`) or `/dev/gpiochipK:N`.
+    /// The chip a bare line number refers to.
+    pub const DEFAULT_CHIP: &'static str = "/dev/gpiochip0";
+
+    /// Parses `N` (on [`GpioLine::DEFAULT_CHIP`]) or `/dev/gpiochipK:N`.
     pub fn parse(spec: &str) -> Result<GpioLine, String> {
         let (chip, line) = match spec.rsplit_once(':') {
             Some((chip, line)) => (chip.to_string(), line),
-            None => ("/dev/gpiochip0".to_string(), spec),
+            None => (Self::DEFAULT_CHIP.to_string(), spec),
         };
         let line = line
             .parse::<u32>()

@@ -36,7 +36,7 @@ impl BridgeSpec {
         let rest = spec
             .strip_prefix("sc16is752:")
             .ok_or_else(|| format!("'{spec}' is not an sc16is752: link"))?;
-        let mut parts = rest.split(':');
+        let mut parts = rest.splitn(4, ':');
         let spidev = parts.next().filter(|p| !p.is_empty()).ok_or_else(|| {
             format!("'{spec}': missing spidev path (sc16is752:/dev/spidevB.C[:BAUD[:A|B]])")
         })?;
@@ -57,9 +57,6 @@ impl BridgeSpec {
             None => None,
             Some(line) => Some(GpioLine::parse(line).map_err(|e| format!("'{spec}': IRQ: {e}"))?),
         };
-        if let Some(extra) = parts.next() {
-            return Err(format!("'{spec}': unexpected '{extra}'"));
-        }
         super::divisor_for(DEFAULT_XTAL_HZ, baud).map_err(|_| {
             format!("'{spec}': baud {baud} not reachable from a 14.7456 MHz crystal")
         })?;
@@ -353,4 +350,41 @@ impl<SPI: SpiDevice> io::Write for BridgeWriter<SPI> {
     fn flush(&mut self) -> io::Result<()> {
         Ok(())
     }
+}
+
+impl std::fmt::Display for BridgeSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let channel = match self.channel {
+            Channel::A => "A",
+            Channel::B => "B",
+        };
+        write!(f, "sc16is752:{}:{}:{channel}", self.spidev, self.baud)?;
+        match &self.irq {
+            Some(irq) if irq.chip == GpioLine::DEFAULT_CHIP => write!(f, ":{}", irq.line)?,
+            Some(irq) => write!(f, ":{}:{}", irq.chip, irq.line)?,
+            None => {}
+        }
+        Ok(())
+    }
+}
+
+/// The two halves of a MAVLink link over the bridge.
+pub type LinkHalves = (Box<dyn io::Read + Send>, Box<dyn io::Write + Send>);
+
+/// Opens the bridge described by `spec` as a link: the reader returns
+/// `Ok(0)` once `stop` is set.
+#[cfg(any(feature = "rpi", feature = "linux-hal"))]
+pub fn open_link(spec: &BridgeSpec, stop: Arc<AtomicBool>) -> io::Result<LinkHalves> {
+    let port = open_spidev(spec, Duration::from_millis(500))?;
+    let (reader, writer) = port.split(stop);
+    Ok((Box::new(reader), Box::new(writer)))
+}
+
+/// Opens the bridge described by `spec` as a link (needs SPI support).
+#[cfg(not(any(feature = "rpi", feature = "linux-hal")))]
+pub fn open_link(spec: &BridgeSpec, _stop: Arc<AtomicBool>) -> io::Result<LinkHalves> {
+    Err(io::Error::other(format!(
+        "{}: this build has no SPI support (build with --features rpi or linux-hal)",
+        spec.spidev
+    )))
 }

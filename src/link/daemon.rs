@@ -30,6 +30,7 @@ use crate::motion::camera::{CameraModel, Intrinsics};
 use crate::motion::ransac::RansacConfig;
 use crate::odometry::{latest_range, Pipeline, PipelineConfig};
 use crate::params::{ParamId, Params, Store};
+use crate::sensors::inputs::SensorInputs;
 use crate::sensors::RangeSample;
 use crate::time::Micros;
 
@@ -154,8 +155,21 @@ pub fn run_with_source(
     )));
     let frames_stop = Arc::new(AtomicBool::new(false));
     let camera_alive = Arc::new(AtomicBool::new(source.is_some()));
+    let (sensors, sensor_notices) = SensorInputs::open(&config.sensors, params);
+    for n in &sensor_notices {
+        eprintln!("piflowd: {n}");
+        notify(&mut outbox, MavSeverity::MAV_SEVERITY_WARNING, n);
+    }
+    // Real sensors report their own state changes; the data watch covers
+    // the sensors that come with the frame source.
+    let data_watch = (
+        config.sensors.gyro.is_none(),
+        config.sensors.sonar.is_none(),
+    );
     let frame_thread = source.map(|source| {
         let worker = FrameWorker {
+            sensors,
+            data_watch,
             source,
             pipeline_params: params.clone(),
             accumulator: Arc::clone(&accumulator),
@@ -336,6 +350,9 @@ impl ServiceLoop {
 /// The frame thread: source → pipeline → accumulator, in real time.
 struct FrameWorker {
     source: Box<dyn FrameSource>,
+    sensors: SensorInputs,
+    /// Whether the frame data's gyro / range are watched for gaps.
+    data_watch: (bool, bool),
     pipeline_params: Params,
     accumulator: Arc<Mutex<FlowAccumulator>>,
     outbox: Outbox,
@@ -362,7 +379,12 @@ impl FrameWorker {
             p.f32(ParamId::GyroBiasZ),
         ];
         let range_timeout = p.int(ParamId::SonarTimeout) as Micros * 1_000;
-        let mut watch = SensorWatch::new(use_gyro, use_sonar, range_timeout);
+        let (watch_gyro, watch_sonar) = self.data_watch;
+        let mut watch = SensorWatch::new(
+            use_gyro && watch_gyro,
+            use_sonar && watch_sonar,
+            range_timeout,
+        );
         while !self.stop.load(Ordering::Relaxed) {
             match self.source.next_frame(&mut frame) {
                 Ok(true) => {}
@@ -391,6 +413,12 @@ impl FrameWorker {
             if !sleep_until(frame.t_us, &self.stop) {
                 return;
             }
+            self.sensors.fill(&mut frame, &self.stop);
+            let outbox = &mut self.outbox;
+            self.sensors.health_changes(|text| {
+                eprintln!("piflowd: {text}");
+                notify(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
+            });
             for g in &mut frame.gyro {
                 for (r, b) in g.rate.iter_mut().zip(bias) {
                     *r -= b;

@@ -1,0 +1,310 @@
+//! The system log: every line goes to the console (stderr) and, once the
+//! data partition is mounted, to a size-bounded, rotated file on it.
+//!
+//! Lines logged before a file is attached are kept (up to a bound) and
+//! written to the file when it is attached, so the boot is on record too.
+
+use std::fmt;
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+/// How serious a line is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Level {
+    Info,
+    Warn,
+    Error,
+}
+
+impl fmt::Display for Level {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Level::Info => "info",
+            Level::Warn => "warn",
+            Level::Error => "error",
+        })
+    }
+}
+
+/// A log file that is renamed to `NAME.1` (`NAME.1` → `NAME.2`, …) when it
+/// would grow past `max_bytes`, keeping `keep` old files: the log never
+/// takes more than `(keep + 1) · max_bytes` of the data partition.
+#[derive(Debug)]
+pub struct RotatingFile {
+    path: PathBuf,
+    max_bytes: u64,
+    keep: u32,
+    file: File,
+    size: u64,
+}
+
+impl RotatingFile {
+    /// Opens (appends to) `path`.
+    pub fn open(path: &Path, max_bytes: u64, keep: u32) -> std::io::Result<Self> {
+        let file = OpenOptions::new().create(true).append(true).open(path)?;
+        let size = file.metadata()?.len();
+        Ok(Self {
+            path: path.to_path_buf(),
+            max_bytes,
+            keep,
+            file,
+            size,
+        })
+    }
+
+    /// Appends one line (a newline is added), rotating first if needed.
+    pub fn write_line(&mut self, line: &str) -> std::io::Result<()> {
+        let length = line.len() as u64 + 1;
+        if self.size > 0 && self.size + length > self.max_bytes {
+            self.rotate()?;
+        }
+        self.file.write_all(line.as_bytes())?;
+        self.file.write_all(b"\n")?;
+        self.size += length;
+        Ok(())
+    }
+
+    /// Flushes the file to the storage device.
+    pub fn sync(&self) -> std::io::Result<()> {
+        self.file.sync_data()
+    }
+
+    fn numbered(&self, n: u32) -> PathBuf {
+        let mut name = self.path.as_os_str().to_owned();
+        name.push(format!(".{n}"));
+        PathBuf::from(name)
+    }
+
+    fn rotate(&mut self) -> std::io::Result<()> {
+        self.file.sync_data()?;
+        if self.keep == 0 {
+            self.file.set_len(0)?;
+        } else {
+            for n in (1..self.keep).rev() {
+                let from = self.numbered(n);
+                if from.exists() {
+                    std::fs::rename(&from, self.numbered(n + 1))?;
+                }
+            }
+            std::fs::rename(&self.path, self.numbered(1))?;
+            self.file = OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&self.path)?;
+        }
+        self.size = 0;
+        Ok(())
+    }
+}
+
+/// Lines kept in memory until a file is attached.
+const EARLY_LINES: usize = 512;
+
+struct Sink {
+    /// `/dev/kmsg` once [`use_kernel_log`] succeeded; stderr before.
+    kernel_log: Option<File>,
+    file: Option<RotatingFile>,
+    early: Vec<String>,
+    file_errors: u64,
+}
+
+static SINK: Mutex<Sink> = Mutex::new(Sink {
+    kernel_log: None,
+    file: None,
+    early: Vec::new(),
+    file_errors: 0,
+});
+
+fn with_sink<R>(f: impl FnOnce(&mut Sink) -> R) -> R {
+    let mut guard = SINK.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    f(&mut guard)
+}
+
+/// Seconds since boot (CLOCK_MONOTONIC), the time stamp of every line.
+fn uptime_seconds() -> f64 {
+    nix::time::clock_gettime(nix::time::ClockId::CLOCK_MONOTONIC)
+        .map(|t| t.tv_sec() as f64 + t.tv_nsec() as f64 * 1e-9)
+        .unwrap_or(0.0)
+}
+
+/// Warnings and errors not yet taken by [`take_notices`].
+const NOTICES: usize = 32;
+
+static PENDING_NOTICES: Mutex<Vec<String>> = Mutex::new(Vec::new());
+
+/// Logs one line at `level`. Warnings and errors are also kept as notices
+/// for the daemon to forward (as MAVLink STATUSTEXT).
+pub fn log(level: Level, message: &str) {
+    let line = format!("[{:10.3}] piflowd {level}: {message}", uptime_seconds());
+    if level != Level::Info {
+        let mut notices = PENDING_NOTICES
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner());
+        if notices.len() < NOTICES {
+            notices.push(message.to_string());
+        }
+    }
+    with_sink(|sink| {
+        to_console(sink.kernel_log.as_mut(), level, message, &line);
+        to_file(sink, line);
+    });
+}
+
+/// The console line: through the kernel log (the kernel prints it on its
+/// console without ever blocking the caller) or on stderr.
+fn to_console(kernel_log: Option<&mut File>, level: Level, message: &str, line: &str) {
+    match kernel_log {
+        Some(kmsg) => {
+            let priority = match level {
+                Level::Info => 6,
+                Level::Warn => 4,
+                Level::Error => 3,
+            };
+            // One write is one kernel log record; a lost console line is not worth an error.
+            let _ = kmsg.write_all(format!("<{priority}>piflowd {level}: {message}").as_bytes());
+        }
+        None => eprintln!("{line}"),
+    }
+}
+
+fn to_file(sink: &mut Sink, line: String) {
+    let written = match sink.file.as_mut() {
+        Some(file) => file.write_line(&line).is_ok(),
+        None => {
+            if sink.early.len() < EARLY_LINES {
+                sink.early.push(line);
+            }
+            true
+        }
+    };
+    if !written {
+        sink.file_errors += 1;
+    }
+}
+
+/// Sends console lines through `/dev/kmsg` from now on (for PID 1: a
+/// serial console that stalls must not block it), with the kernel's rate
+/// limit for user messages lifted.
+pub fn use_kernel_log() -> std::io::Result<()> {
+    let kmsg = OpenOptions::new().write(true).open("/dev/kmsg")?;
+    std::fs::write("/proc/sys/kernel/printk_devkmsg", "on\n")?;
+    with_sink(|sink| sink.kernel_log = Some(kmsg));
+    Ok(())
+}
+
+/// Logs an informational line.
+pub fn info(message: &str) {
+    log(Level::Info, message);
+}
+
+/// Logs a warning.
+pub fn warn(message: &str) {
+    log(Level::Warn, message);
+}
+
+/// Logs an error.
+pub fn error(message: &str) {
+    log(Level::Error, message);
+}
+
+/// From now on, lines also go to `file`; the lines logged so far are
+/// written to it first.
+pub fn attach_file(mut file: RotatingFile) {
+    with_sink(|sink| {
+        for line in sink.early.drain(..) {
+            if file.write_line(&line).is_err() {
+                sink.file_errors += 1;
+            }
+        }
+        sink.file = Some(file);
+    });
+}
+
+/// Flushes the log file to storage (before a reboot).
+pub fn sync() {
+    with_sink(|sink| {
+        if let Some(file) = sink.file.as_ref() {
+            if file.sync().is_err() {
+                sink.file_errors += 1;
+            }
+        }
+    });
+}
+
+/// Takes the warnings and errors logged since the last call (oldest first).
+pub fn take_notices() -> Vec<String> {
+    std::mem::take(
+        &mut *PENDING_NOTICES
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner()),
+    )
+}
+
+/// Lines that could not be written to the log file.
+pub fn file_errors() -> u64 {
+    with_sink(|sink| sink.file_errors)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rotation_bounds_the_total_size_and_keeps_the_newest_lines() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("piflowd.log");
+        let mut log = RotatingFile::open(&path, 100, 2).unwrap();
+        for i in 0..100 {
+            log.write_line(&format!("line {i:04}")).unwrap();
+        }
+        let size = |p: &Path| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0);
+        for p in [path.clone(), log.numbered(1), log.numbered(2)] {
+            assert!(size(&p) <= 100, "{} is {} bytes", p.display(), size(&p));
+        }
+        assert!(!log.numbered(3).exists());
+        let newest = std::fs::read_to_string(&path).unwrap();
+        assert!(newest.ends_with("line 0099\n"), "{newest:?}");
+        let older = std::fs::read_to_string(log.numbered(1)).unwrap();
+        let first_of_newest = newest.lines().next().unwrap();
+        let last_of_older = older.lines().last().unwrap();
+        assert!(
+            last_of_older < first_of_newest,
+            "{last_of_older} / {first_of_newest}"
+        );
+    }
+
+    #[test]
+    fn reopening_appends_and_counts_existing_bytes() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("log");
+        RotatingFile::open(&path, 30, 1)
+            .unwrap()
+            .write_line("0123456789")
+            .unwrap();
+        let mut again = RotatingFile::open(&path, 30, 1).unwrap();
+        again.write_line("abcdefghij").unwrap();
+        assert_eq!(
+            std::fs::read_to_string(&path).unwrap(),
+            "0123456789\nabcdefghij\n"
+        );
+        again.write_line("klmnopqrst").unwrap();
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "klmnopqrst\n");
+        assert_eq!(
+            std::fs::read_to_string(again.numbered(1)).unwrap(),
+            "0123456789\nabcdefghij\n"
+        );
+    }
+
+    #[test]
+    fn keep_zero_truncates_in_place() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("log");
+        let mut log = RotatingFile::open(&path, 12, 0).unwrap();
+        log.write_line("aaaaaaaaaa").unwrap();
+        log.write_line("bbbbbbbbbb").unwrap();
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "bbbbbbbbbb\n");
+        assert!(!log.numbered(1).exists());
+    }
+}

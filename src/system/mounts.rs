@@ -1,0 +1,305 @@
+//! File systems PID 1 mounts: the kernel's pseudo file systems, the boot
+//! partition (read-only) and the data partition (read-write, checked, and
+//! recreated from a pristine template when blank or unreadable).
+//!
+//! There is no `fsck` on the image. The data partition's check is the
+//! kernel's: mounting ext4 validates the superblock and metadata checksums
+//! and replays the journal; a write probe then proves it is writable. A
+//! partition that fails either is overwritten with the empty ext4 image
+//! kept on the root (`data.template`), which squashfs stores compressed.
+
+use super::config::{DataPartition, Partition};
+use nix::errno::Errno;
+use nix::mount::{mount, umount2, MntFlags, MsFlags};
+use std::fmt;
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// A mount that failed.
+#[derive(Debug)]
+pub struct MountError {
+    pub what: String,
+    pub target: PathBuf,
+    pub errno: Errno,
+}
+
+impl fmt::Display for MountError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "mounting {} on {}: {}",
+            self.what,
+            self.target.display(),
+            self.errno
+        )
+    }
+}
+
+impl std::error::Error for MountError {}
+
+fn mount_one(
+    source: &str,
+    target: &Path,
+    fstype: &str,
+    flags: MsFlags,
+    data: &str,
+) -> Result<(), MountError> {
+    let data = (!data.is_empty()).then_some(data);
+    mount(Some(source), target, Some(fstype), flags, data).map_err(|errno| MountError {
+        what: format!("{source} ({fstype})"),
+        target: target.to_path_buf(),
+        errno,
+    })
+}
+
+/// Whether something is mounted on `target` (per /proc/self/mounts).
+pub fn is_mounted(target: &Path) -> bool {
+    let Ok(table) = std::fs::read_to_string("/proc/self/mounts") else {
+        return false;
+    };
+    let target = target.to_string_lossy();
+    table
+        .lines()
+        .any(|line| line.split_whitespace().nth(1) == Some(target.as_ref()))
+}
+
+/// Mounts /proc, /sys, /dev (devtmpfs), /tmp and /run; ones already
+/// mounted (e.g. /dev carried over from the first stage) are kept.
+pub fn mount_kernel_filesystems() -> Vec<MountError> {
+    let secure = MsFlags::MS_NOSUID | MsFlags::MS_NODEV | MsFlags::MS_NOEXEC;
+    let table: [(&str, &str, &str, MsFlags, &str); 5] = [
+        ("proc", "/proc", "proc", secure, ""),
+        ("sysfs", "/sys", "sysfs", secure, ""),
+        (
+            "devtmpfs",
+            "/dev",
+            "devtmpfs",
+            MsFlags::MS_NOSUID,
+            "mode=0755",
+        ),
+        ("tmpfs", "/tmp", "tmpfs", secure, "mode=1777,size=16m"),
+        ("tmpfs", "/run", "tmpfs", secure, "mode=0755,size=4m"),
+    ];
+    let mut errors = Vec::new();
+    for (source, target, fstype, flags, data) in table {
+        let target = Path::new(target);
+        // /proc is checked through itself, so it is mounted first.
+        if target != Path::new("/proc") && is_mounted(target) {
+            continue;
+        }
+        match mount_one(source, target, fstype, flags, data) {
+            Ok(()) => {}
+            Err(error) if error.errno == Errno::EBUSY => {}
+            Err(error) => errors.push(error),
+        }
+    }
+    errors
+}
+
+/// Waits until `device` exists (devtmpfs creates nodes as drivers probe).
+pub fn wait_for_device(device: &Path, timeout: Duration) -> bool {
+    let deadline = Instant::now() + timeout;
+    while !device.exists() {
+        if Instant::now() >= deadline {
+            return false;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    true
+}
+
+/// Mounts the boot partition read-only.
+pub fn mount_boot(boot: &Partition) -> Result<(), MountError> {
+    let flags = MsFlags::MS_RDONLY | MsFlags::MS_NOSUID | MsFlags::MS_NODEV | MsFlags::MS_NOEXEC;
+    mount_one(
+        &boot.device.to_string_lossy(),
+        &boot.mount_point,
+        &boot.fstype,
+        flags,
+        &boot.options,
+    )
+}
+
+/// How the data partition came up.
+#[derive(Debug, PartialEq, Eq)]
+pub enum DataState {
+    /// Mounted and writable as it was.
+    Mounted,
+    /// It was blank or unreadable (the reason) and was recreated empty.
+    Recreated(String),
+    /// It could not be used even after recreating it (the reason): data
+    /// lives in RAM until the next boot.
+    InRam(String),
+}
+
+/// Why the data partition was not usable as it was.
+#[derive(Debug)]
+enum Unusable {
+    /// Worth recreating: no or a damaged file system.
+    Damaged(String),
+    /// Recreating would not help (device missing, driver missing).
+    Absent(String),
+}
+
+fn data_flags() -> MsFlags {
+    MsFlags::MS_NOATIME | MsFlags::MS_NOSUID | MsFlags::MS_NODEV | MsFlags::MS_NOEXEC
+}
+
+fn try_data(data: &DataPartition) -> Result<(), Unusable> {
+    let part = &data.partition;
+    let options = if part.options.is_empty() {
+        "errors=remount-ro"
+    } else {
+        part.options.as_str()
+    };
+    match mount_one(
+        &part.device.to_string_lossy(),
+        &part.mount_point,
+        &part.fstype,
+        data_flags(),
+        options,
+    ) {
+        Ok(()) => {}
+        Err(e)
+            if matches!(
+                e.errno,
+                Errno::ENOENT | Errno::ENXIO | Errno::ENODEV | Errno::ENOTBLK
+            ) =>
+        {
+            return Err(Unusable::Absent(e.to_string()))
+        }
+        Err(e) => return Err(Unusable::Damaged(e.to_string())),
+    }
+    if let Err(error) = write_probe(&part.mount_point) {
+        let _ = umount2(&part.mount_point, MntFlags::MNT_DETACH);
+        return Err(Unusable::Damaged(format!(
+            "{} is mounted but not writable: {error}",
+            part.device.display()
+        )));
+    }
+    Ok(())
+}
+
+/// Writes, syncs and removes a small file: proves the file system takes writes.
+fn write_probe(dir: &Path) -> std::io::Result<()> {
+    let path = dir.join(".write-probe");
+    let mut file = File::create(&path)?;
+    file.write_all(b"piflow")?;
+    file.sync_all()?;
+    std::fs::remove_file(&path)?;
+    File::open(dir)?.sync_all()
+}
+
+/// Overwrites `device` with the template image.
+pub fn write_template(template: &Path, device: &Path) -> std::io::Result<u64> {
+    let mut source = File::open(template)?;
+    let length = source.metadata()?.len();
+    let mut target = OpenOptions::new().write(true).open(device)?;
+    let capacity = std::io::Seek::seek(&mut target, std::io::SeekFrom::End(0))?;
+    if capacity != 0 && capacity < length {
+        return Err(std::io::Error::other(format!(
+            "template is {length} bytes but {} has only {capacity}",
+            device.display()
+        )));
+    }
+    std::io::Seek::rewind(&mut target)?;
+    let written = std::io::copy(&mut source, &mut target)?;
+    target.sync_all()?;
+    Ok(written)
+}
+
+/// Mounts the data partition; recreates it when blank or damaged; as the
+/// last resort mounts a tmpfs in its place so the sensor keeps working.
+pub fn mount_data(data: &DataPartition, wait: Duration) -> DataState {
+    let part = &data.partition;
+    let reason = if !wait_for_device(&part.device, wait) {
+        Unusable::Absent(format!("{} did not appear", part.device.display()))
+    } else {
+        match try_data(data) {
+            Ok(()) => return DataState::Mounted,
+            Err(unusable) => unusable,
+        }
+    };
+    let reason = match reason {
+        Unusable::Absent(reason) => reason,
+        Unusable::Damaged(reason) => match write_template(&data.template, &part.device) {
+            Err(error) => format!(
+                "{reason}; recreating from {} failed: {error}",
+                data.template.display()
+            ),
+            Ok(_) => match try_data(data) {
+                Ok(()) => return DataState::Recreated(reason),
+                Err(Unusable::Absent(again) | Unusable::Damaged(again)) => {
+                    format!("{reason}; still unusable after recreating it: {again}")
+                }
+            },
+        },
+    };
+    let ram = mount_one(
+        "tmpfs",
+        &part.mount_point,
+        "tmpfs",
+        data_flags(),
+        "mode=0755,size=8m",
+    );
+    match ram {
+        Ok(()) => DataState::InRam(reason),
+        Err(error) => DataState::InRam(format!("{reason}; {error}")),
+    }
+}
+
+/// Flushes and detaches the data partition before a reboot or power-off.
+pub fn release_data(mount_point: &Path) {
+    nix::unistd::sync();
+    if umount2(mount_point, MntFlags::empty()).is_err() {
+        let _ = mount(
+            None::<&str>,
+            mount_point,
+            None::<&str>,
+            MsFlags::MS_REMOUNT | MsFlags::MS_RDONLY,
+            None::<&str>,
+        );
+    }
+    nix::unistd::sync();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn template_is_copied_and_synced() {
+        let dir = tempfile::tempdir().unwrap();
+        let template = dir.path().join("data.ext4");
+        let device = dir.path().join("device");
+        let image: Vec<u8> = (0..10_000u32).map(|i| (i % 251) as u8).collect();
+        std::fs::write(&template, &image).unwrap();
+        std::fs::write(&device, vec![0xEEu8; 12_000]).unwrap();
+        assert_eq!(write_template(&template, &device).unwrap(), 10_000);
+        let written = std::fs::read(&device).unwrap();
+        assert_eq!(&written[..10_000], &image[..]);
+        assert_eq!(written.len(), 12_000);
+    }
+
+    #[test]
+    fn template_larger_than_the_device_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let template = dir.path().join("data.ext4");
+        let device = dir.path().join("device");
+        std::fs::write(&template, vec![1u8; 2000]).unwrap();
+        std::fs::write(&device, vec![0u8; 1000]).unwrap();
+        let error = write_template(&template, &device).unwrap_err().to_string();
+        assert!(error.contains("only 1000"), "{error}");
+        assert_eq!(std::fs::read(&device).unwrap(), vec![0u8; 1000]);
+    }
+
+    #[test]
+    fn write_probe_leaves_nothing_behind() {
+        let dir = tempfile::tempdir().unwrap();
+        write_probe(dir.path()).unwrap();
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+        assert!(write_probe(&dir.path().join("missing")).is_err());
+    }
+}

@@ -1,0 +1,87 @@
+#!/bin/sh
+# Builds the emulated-board SD image, target/qemu/images/piflow-rpi3.img,
+# with the production layout (boot vfat, squashfs root, ext4 data) from the
+# static cross-built piflowd, the board files and overlays, and Debian's
+# arm64 kernel (its drivers are modules, loaded by piflowd; the SD card and
+# squashfs drivers by piflowd's first stage in a tiny initramfs).
+#   build-image.sh PIFLOWD [DATASET_DIR]
+set -eu
+
+piflowd=${1:?usage: build-image.sh PIFLOWD [DATASET_DIR]}
+dataset=${2:-}
+repo=$(cd "$(dirname "$0")/../.." && pwd)
+out=${QEMU_OUT:-$repo/target/qemu}
+here="$repo/tests/qemu"
+board="$repo/board/raspberrypi3"
+
+release=$("$here/fetch-kernel.sh" "$out/kernel")
+kroot="$out/kernel/root"
+images="$out/images"
+rootfs="$out/rootfs"
+initramfs="$out/initramfs"
+rm -rf "$rootfs" "$initramfs" "$images"
+mkdir -p "$images"
+
+# copy_modules DEST NAME...: NAME and its dependencies, then modules.dep.
+copy_modules() {
+    dest=$1
+    shift
+    for name in "$@"; do
+        modprobe -d "$kroot" -S "$release" --show-depends "$name" | while read -r kind path _; do
+            [ "$kind" = insmod ] || continue
+            rel=${path#"$kroot"/}
+            mkdir -p "$dest/$(dirname "$rel")"
+            cp "$path" "$dest/$rel"
+        done
+    done
+    cp "$kroot/lib/modules/$release/modules.builtin" "$kroot/lib/modules/$release/modules.order" \
+        "$dest/lib/modules/$release/"
+    depmod -b "$dest" "$release"
+}
+
+# toml_list FILE KEY: the strings of a one-line TOML array.
+toml_list() {
+    sed -n "s/^$2 *= *\[\(.*\)\].*/\1/p" "$1" | tr -d '",'
+}
+
+# The root file system.
+mkdir -p "$rootfs"
+cp -a "$repo/overlays/rootfs/." "$rootfs/"
+install -D -m 0755 "$piflowd" "$rootfs/sbin/piflowd"
+case "$(file -b "$piflowd")" in
+    *ARM,*) arm-linux-gnueabihf-strip "$rootfs/sbin/piflowd" ;;
+    *aarch64*) aarch64-linux-gnu-strip "$rootfs/sbin/piflowd" ;;
+esac
+cp "$here/system.toml" "$rootfs/etc/piflow/system.toml"
+# shellcheck disable=SC2046
+copy_modules "$rootfs" $(toml_list "$here/system.toml" modules)
+if [ -n "$dataset" ]; then
+    mkdir -p "$rootfs/usr/share/piflow"
+    cp -r "$dataset" "$rootfs/usr/share/piflow/dataset"
+fi
+"$board/post-build.sh" "$rootfs"
+mksquashfs "$rootfs" "$images/rootfs.squashfs" -noappend -all-root -comp xz -quiet >/dev/null
+
+# The first stage: piflowd as /init plus the SD-card and squashfs drivers.
+mkdir -p "$initramfs/etc/piflow" "$initramfs/dev" "$initramfs/proc" "$initramfs/sys" "$initramfs/newroot"
+cp "$rootfs/sbin/piflowd" "$initramfs/init"
+cp "$here/stage1.toml" "$initramfs/etc/piflow/stage1.toml"
+# shellcheck disable=SC2046
+copy_modules "$initramfs" $(toml_list "$here/stage1.toml" modules)
+mknod -m 600 "$initramfs/dev/console" c 5 1
+(cd "$initramfs" && find . | LC_ALL=C sort | cpio -o -H newc --quiet -R 0:0) | gzip -9 > "$images/initramfs.gz"
+
+# Kernel (gzip-compressed arm64 Image) and the device tree QEMU's raspi3b matches.
+cp "$kroot/boot/vmlinuz-$release" "$images/Image.gz"
+cp "$kroot/usr/lib/linux-image-$release/broadcom/bcm2837-rpi-3-b.dtb" "$images/"
+
+TARGET_DIR="$rootfs" CMDLINE="$here/cmdline.txt" BOOT_EXTRA="$images/Image.gz $images/initramfs.gz" \
+    "$board/post-image.sh" "$images" > "$out/post-image.log" 2>&1 || { cat "$out/post-image.log" >&2; exit 1; }
+
+# QEMU wants an SD card whose size is a power of two.
+img="$images/piflow-rpi3.img"
+size=$(stat -c %s "$img")
+card=1048576
+while [ "$card" -lt "$size" ]; do card=$((card * 2)); done
+truncate -s "$card" "$img"
+echo "$img ($((card / 1048576)) MiB, kernel $release)"

@@ -5,7 +5,7 @@ PYTHON := $(VENV)/bin/python
 OUT ?= out
 PIFLOW := target/release/piflow
 
-.PHONY: run test build setup venv check unit interop
+.PHONY: run test build setup venv check unit interop cross image qemu-image qemu qemu-test
 
 ## make run: a simulated squares flight on grass through the whole pipeline.
 run: build
@@ -16,7 +16,7 @@ build:
 	$(CARGO) build --release
 
 ## make test: install what the tests need, then run all of them.
-test: setup check unit interop
+test: setup check unit interop qemu-test
 
 setup: venv
 
@@ -36,3 +36,39 @@ unit:
 
 interop: build venv
 	$(PYTHON) -m pytest -q tests/interop
+
+## The SD image (see the README's "The SD-card image").
+CROSS_TARGETS := armv7-unknown-linux-gnueabihf aarch64-unknown-linux-gnu
+PIFLOWD_ARMV7 := target/cross/armv7-unknown-linux-gnueabihf/release/piflowd
+QEMU_IMAGES := target/qemu/images
+BUILDROOT_OUT ?= $(CURDIR)/build/buildroot
+
+## make cross: static piflowd for the Pi (armv7, production) and aarch64.
+cross:
+	tests/qemu/install-deps.sh cross
+	CARGO=$(CARGO) tests/qemu/cross-build.sh $(CROSS_TARGETS)
+
+## make image BUILDROOT=/path/to/buildroot-2025.11.x: production piflow-rpi3.img.
+image:
+	@if [ -z "$(BUILDROOT)" ] || [ ! -f "$(BUILDROOT)/Makefile" ]; then \
+		echo "make image: BUILDROOT must name a Buildroot 2025.11.x source tree," \
+		     "e.g. make image BUILDROOT=~/buildroot-2025.11.1 (the build downloads sources: it needs internet)" >&2; \
+		exit 1; fi
+	$(MAKE) -C "$(BUILDROOT)" O="$(BUILDROOT_OUT)" BR2_EXTERNAL="$(CURDIR)/buildroot" piflow_rpi3_defconfig
+	$(MAKE) -C "$(BUILDROOT_OUT)"
+	cp "$(BUILDROOT_OUT)/images/piflow-rpi3.img" piflow-rpi3.img
+	@echo "piflow-rpi3.img: write it to an SD card (see README)"
+
+## make qemu-image: the same layout for QEMU's raspi3b, from Debian parts.
+qemu-image:
+	tests/qemu/install-deps.sh qemu
+	CARGO=$(CARGO) tests/qemu/cross-build.sh armv7-unknown-linux-gnueabihf
+	tests/qemu/build-image.sh $(PIFLOWD_ARMV7)
+
+## make qemu: boot the emulated board interactively (Ctrl-A X quits).
+qemu: qemu-image
+	tests/qemu/run.sh $(QEMU_IMAGES)
+
+## make qemu-test: boot tests on the emulated board (pymavlink on the UART).
+qemu-test: qemu-image venv
+	$(PYTHON) -m pytest -q tests/qemu

@@ -271,7 +271,10 @@ args = ["--link", "serial:/dev/ttyAMA0:115200"]
         assert!(error.contains("system.toml line 4:"), "{error}");
         std::fs::write(&path, "# comment\nmodules = [\n").unwrap();
         let error = load::<SystemConfig>(&path).unwrap_err().to_string();
-        assert!(error.contains("line 2") && error.contains("unclosed"), "{error}");
+        assert!(
+            error.contains("line 2") && error.contains("unclosed"),
+            "{error}"
+        );
         std::fs::write(&path, "colour = 1\n").unwrap();
         let error = load::<SystemConfig>(&path).unwrap_err().to_string();
         assert!(

@@ -37,6 +37,8 @@ pub fn request_power_off() {
 
 /// How long devices may take to appear after their driver is loaded.
 const DEVICE_WAIT: Duration = Duration::from_secs(5);
+/// How often the log file is flushed to the data partition.
+const LOG_SYNC_PERIOD: Duration = Duration::from_secs(5);
 /// How long workers get to save their state when the system goes down.
 const STOP_GRACE: Duration = Duration::from_secs(5);
 
@@ -90,9 +92,6 @@ impl Pid1 {
     pub fn boot() -> Self {
         let mount_errors = mounts::mount_kernel_filesystems();
         ensure_console();
-        if let Err(error) = log::use_kernel_log() {
-            log::warn(&format!("/dev/kmsg: {error}; logging to stderr"));
-        }
         log::info("running as PID 1");
         for error in mount_errors {
             log::error(&error.to_string());
@@ -137,8 +136,13 @@ impl Pid1 {
     /// workers to save their state and end before the system goes down.
     pub fn supervise(mut self, mut workers: Supervisor, stop: Arc<AtomicBool>) -> ! {
         let tick = self.tick();
+        let mut last_log_sync = Instant::now();
         loop {
             self.feed_watchdog();
+            if last_log_sync.elapsed() >= LOG_SYNC_PERIOD {
+                log::sync();
+                last_log_sync = Instant::now();
+            }
             if let Some(mode) = self.wait_for_signal(tick) {
                 self.go_down(mode, &mut workers, &stop);
             }

@@ -103,16 +103,16 @@ impl RotatingFile {
 const EARLY_LINES: usize = 512;
 
 struct Sink {
-    /// `/dev/kmsg` once [`use_kernel_log`] succeeded; stderr before.
-    kernel_log: Option<File>,
     file: Option<RotatingFile>,
+    /// Lines written to the file since the last [`sync`].
+    unsynced: bool,
     early: Vec<String>,
     file_errors: u64,
 }
 
 static SINK: Mutex<Sink> = Mutex::new(Sink {
-    kernel_log: None,
     file: None,
+    unsynced: false,
     early: Vec::new(),
     file_errors: 0,
 });
@@ -146,32 +146,19 @@ pub fn log(level: Level, message: &str) {
             notices.push(message.to_string());
         }
     }
+    // Under the lock, so lines from different threads are not interleaved.
     with_sink(|sink| {
-        to_console(sink.kernel_log.as_mut(), level, message, &line);
+        eprintln!("{line}");
         to_file(sink, line);
     });
 }
 
-/// The console line: through the kernel log (the kernel prints it on its
-/// console without ever blocking the caller) or on stderr.
-fn to_console(kernel_log: Option<&mut File>, level: Level, message: &str, line: &str) {
-    match kernel_log {
-        Some(kmsg) => {
-            let priority = match level {
-                Level::Info => 6,
-                Level::Warn => 4,
-                Level::Error => 3,
-            };
-            // One write is one kernel log record; a lost console line is not worth an error.
-            let _ = kmsg.write_all(format!("<{priority}>piflowd {level}: {message}").as_bytes());
-        }
-        None => eprintln!("{line}"),
-    }
-}
-
 fn to_file(sink: &mut Sink, line: String) {
     let written = match sink.file.as_mut() {
-        Some(file) => file.write_line(&line).is_ok(),
+        Some(file) => {
+            sink.unsynced = true;
+            file.write_line(&line).is_ok()
+        }
         None => {
             if sink.early.len() < EARLY_LINES {
                 sink.early.push(line);
@@ -182,16 +169,6 @@ fn to_file(sink: &mut Sink, line: String) {
     if !written {
         sink.file_errors += 1;
     }
-}
-
-/// Sends console lines through `/dev/kmsg` from now on (for PID 1: a
-/// serial console that stalls must not block it), with the kernel's rate
-/// limit for user messages lifted.
-pub fn use_kernel_log() -> std::io::Result<()> {
-    let kmsg = OpenOptions::new().write(true).open("/dev/kmsg")?;
-    std::fs::write("/proc/sys/kernel/printk_devkmsg", "on\n")?;
-    with_sink(|sink| sink.kernel_log = Some(kmsg));
-    Ok(())
 }
 
 /// Logs an informational line.
@@ -219,12 +196,18 @@ pub fn attach_file(mut file: RotatingFile) {
             }
         }
         sink.file = Some(file);
+        sink.unsynced = true;
     });
 }
 
-/// Flushes the log file to storage (before a reboot).
+/// Flushes the log file to storage if lines were written since the last
+/// call (PID 1 calls this periodically and before a reboot, so a power cut
+/// loses at most the last few seconds of log).
 pub fn sync() {
     with_sink(|sink| {
+        if !std::mem::take(&mut sink.unsynced) {
+            return;
+        }
         if let Some(file) = sink.file.as_ref() {
             if file.sync().is_err() {
                 sink.file_errors += 1;

@@ -76,9 +76,6 @@ fn switch_to_root() -> Result<std::convert::Infallible, StageError> {
         ),
     )?;
     super::init::ensure_console();
-    if let Err(error) = log::use_kernel_log() {
-        log::warn(&format!("/dev/kmsg: {error}; logging to stderr"));
-    }
     log::info("first stage: loading the root file system's drivers");
 
     let settings: Stage1Config =

@@ -119,6 +119,7 @@ class Board:
 
     # --- console ---------------------------------------------------------
     def console(self):
+        """Everything the kernel console (and so PID 1's log) printed so far."""
         if self.console_path is None or not self.console_path.exists():
             return ""
         return self.console_path.read_bytes().decode("utf-8", "replace")
@@ -128,7 +129,9 @@ class Board:
         regex = re.compile(pattern)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            match = regex.search(self.console())
+            text = self.console()
+            # only whole lines: the console file may end in the middle of one
+            match = regex.search(text[: text.rfind("\n") + 1])
             if match:
                 return match
             if self.qemu is not None and self.qemu.poll() is not None:

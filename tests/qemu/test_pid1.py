@@ -1,0 +1,71 @@
+"""piflowd as PID 1 on the emulated board: mounts, data partition, log."""
+
+import re
+import subprocess
+import time
+
+PID1 = r"piflowd info: running as PID 1"
+MOUNTS = r"piflowd info: mounts: ([^\r\n]*)"
+
+
+def mount_table(board):
+    line = board.wait_console(MOUNTS).group(1)
+    table = {}
+    for entry in line.split():
+        point, rest = entry.split("=", 1)
+        fstype, mode = rest.rsplit(":", 1)
+        table[point] = (fstype, mode)
+    return table
+
+
+def test_piflowd_is_pid1_and_mounts_everything(board):
+    board.boot()
+    board.wait_console(PID1)
+    table = mount_table(board)
+    assert table["/"] == ("squashfs", "ro"), "root must be the read-only squashfs"
+    assert table["/boot"] == ("vfat", "ro")
+    assert table["/data"] == ("ext4", "rw")
+    assert table["/proc"][0] == "proc"
+    assert table["/sys"][0] == "sysfs"
+    assert table["/dev"][0] == "devtmpfs"
+    assert table["/tmp"] == ("tmpfs", "rw")
+    assert table["/run"] == ("tmpfs", "rw")
+    console = board.console()
+    assert "first stage: /dev/mmcblk0p2 mounted read-only" in console
+    assert "Kernel panic" not in console
+
+
+def read_data_file(board, name):
+    """A file from the data partition (ext4) after a power cut, read offline:
+    a copy of the partition is checked with e2fsck (which replays the
+    journal, as the kernel would at the next mount) and read with debugfs."""
+    start, size = board.partition(3)
+    part = board.workdir / "data.ext4"
+    with open(board.sd, "rb") as src, open(part, "wb") as dst:
+        src.seek(start)
+        dst.write(src.read(size))
+    check = subprocess.run(["e2fsck", "-fy", str(part)], capture_output=True, text=True)
+    # 0: clean; 1: journal replayed or trivia fixed. Anything else is damage.
+    assert check.returncode in (0, 1), check.stdout + check.stderr
+    out = subprocess.run(["debugfs", "-R", f"cat /{name}", str(part)],
+                         capture_output=True, check=True)
+    return out.stdout.decode("utf-8", "replace")
+
+
+def test_blank_data_partition_is_recreated_and_then_persists(board):
+    board.blank_partition(3)
+    board.boot()
+    board.wait_console(r"data partition RECREATED: .*")
+    assert mount_table(board)["/data"] == ("ext4", "rw")
+    # The log reaches the recreated partition within the log flush period.
+    time.sleep(8)
+    board.power_cut()
+    log = read_data_file(board, "piflowd.log")
+    assert re.search(r"data partition RECREATED", log), log[-2000:]
+    board.boot()
+    board.wait_console(r"data partition /dev/mmcblk0p3 mounted read-write on /data")
+    assert "RECREATED" not in board.console()
+    time.sleep(8)
+    board.power_cut()
+    log = read_data_file(board, "piflowd.log")
+    assert len(re.findall(r"running as PID 1", log)) == 2, "the log spans both boots"

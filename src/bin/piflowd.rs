@@ -1,20 +1,119 @@
 //! `piflowd`: the sensor daemon (PID 1 on the image, an ordinary process elsewhere).
-use clap::Parser;
-use piflow::system::supervisor::{RestartPolicy, Supervisor, WorkerBody};
-use piflow::system::{self, log, Pid1};
+use std::path::PathBuf;
+use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-/// piflow sensor daemon.
-#[derive(Parser, Clone)]
-#[command(version, about)]
-struct Cli {}
+use clap::Parser;
+use nix::sys::signal::{self, SigHandler, Signal};
+use piflow::link::{config, run_daemon, ConfigFile, Exit, Overrides};
+use piflow::system::supervisor::{RestartPolicy, Supervisor, WorkerBody};
+use piflow::system::{self, log, Pid1};
 
-/// Runs the daemon until `stop` is raised.
-fn run_daemon(_cli: &Cli, stop: &AtomicBool) -> Result<(), String> {
-    while !stop.load(Ordering::SeqCst) {
-        std::thread::sleep(Duration::from_millis(100));
+/// piflow sensor daemon: optical flow, gyro and distance over MAVLink.
+///
+/// Settings are taken, lowest to highest precedence, from the built-in
+/// defaults, the TOML config file (--config), the parameters persisted in
+/// --data-dir (written on every accepted PARAM_SET) and the command line
+/// (--set). `piflow param describe` lists every parameter.
+///
+/// As PID 1 (on the SD image) it first brings the system up and takes its
+/// command line from `/etc/piflow/system.toml` (`[daemon] args`).
+#[derive(Parser)]
+#[command(version, about, long_about)]
+struct Cli {
+    /// TOML config file: `source`, `links`, `data_dir` and a `[params]` table.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Frame source: `sim:TRAJECTORY[,texture=X,noise=L,seed=N,altitude=M,fps=F,size=WxH,duration=S]`
+    /// (squares, circles, hover-yaw, flight) runs the simulated rig in real
+    /// time; `replay:DIR` plays a recorded dataset in a loop.
+    #[arg(long, value_name = "SOURCE")]
+    source: Option<String>,
+    /// MAVLink link, repeatable: `udpout:HOST:PORT`, `udpin:HOST:PORT`,
+    /// `serial:/dev/ttyX[:BAUD]`. Every link gets every message; requests
+    /// are answered on the link they came from.
+    #[arg(long = "link", value_name = "URL")]
+    links: Vec<String>,
+    /// Directory of the persisted parameters (params.txt).
+    #[arg(long, value_name = "DIR")]
+    data_dir: Option<PathBuf>,
+    /// Stop after this many seconds (default: run until SIGINT/SIGTERM).
+    #[arg(long, value_name = "S")]
+    duration: Option<f64>,
+    /// Parameter override NAME=VALUE, repeatable (not persisted).
+    #[arg(long = "set", value_name = "NAME=VALUE")]
+    set: Vec<String>,
+}
+
+impl Cli {
+    fn overrides(&self) -> Result<Overrides, String> {
+        let duration = match self.duration {
+            Some(s) if s.is_finite() && s > 0.0 => Some(Duration::from_secs_f64(s)),
+            Some(s) => {
+                return Err(format!(
+                    "--duration {s}: expected a positive number of seconds"
+                ))
+            }
+            None => None,
+        };
+        Ok(Overrides {
+            source: self.source.clone(),
+            links: self.links.clone(),
+            data_dir: self.data_dir.clone(),
+            duration,
+            params: self.set.clone(),
+        })
+    }
+
+    /// Loads the config file and runs the daemon once; `notices` are sent
+    /// as STATUSTEXT besides the configuration's own warnings.
+    fn run_once(
+        &self,
+        overrides: &Overrides,
+        mut notices: Vec<String>,
+        stop: &AtomicBool,
+    ) -> Result<Exit, String> {
+        let file = self
+            .config
+            .as_ref()
+            .and_then(|path| match ConfigFile::load(path) {
+                Ok(f) => Some(f),
+                Err(e) => {
+                    notices.push(format!("config ignored: {e}"));
+                    None
+                }
+            });
+        let (daemon_config, warnings) = config::resolve(file.as_ref(), overrides);
+        notices.extend(warnings);
+        run_daemon(&daemon_config, &notices, stop).map_err(|e| e.to_string())
+    }
+}
+
+static STOP: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: nix::libc::c_int) {
+    STOP.store(true, Ordering::Relaxed);
+}
+
+fn install_signal_handlers() {
+    for sig in [Signal::SIGINT, Signal::SIGTERM] {
+        // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+        if let Err(e) = unsafe { signal::signal(sig, SigHandler::Handler(on_signal)) } {
+            eprintln!("piflowd: cannot handle {sig}: {e}");
+        }
+    }
+}
+
+/// The daemon as PID 1's worker: a commanded reboot or shutdown goes to
+/// PID 1, which flushes and unmounts before resetting the board.
+fn daemon_worker(cli: &Cli, overrides: &Overrides, stop: &AtomicBool) -> Result<(), String> {
+    let notices = log::take_notices();
+    match cli.run_once(overrides, notices, stop)? {
+        Exit::Reboot => system::request_reboot(),
+        Exit::Shutdown => system::request_power_off(),
+        Exit::Stopped | Exit::Elapsed => {}
     }
     Ok(())
 }
@@ -23,18 +122,19 @@ fn run_daemon(_cli: &Cli, stop: &AtomicBool) -> Result<(), String> {
 fn run_as_init() -> ! {
     let pid1 = Pid1::boot();
     let args = std::iter::once("piflowd".to_string()).chain(pid1.daemon_args().iter().cloned());
-    let cli = match Cli::try_parse_from(args) {
-        Ok(cli) => cli,
-        Err(error) => {
-            log::error(&format!(
-                "daemon arguments in the system configuration: {error}; using none"
-            ));
-            Cli::parse_from(["piflowd"])
-        }
-    };
+    let cli = Cli::try_parse_from(args).unwrap_or_else(|error| {
+        log::error(&format!(
+            "daemon arguments in the system configuration: {error}; using none"
+        ));
+        Cli::parse_from(["piflowd"])
+    });
+    let overrides = cli.overrides().unwrap_or_else(|error| {
+        log::error(&format!("daemon arguments: {error}; ignoring them"));
+        Overrides::default()
+    });
     let stop = Arc::new(AtomicBool::new(false));
     let worker_stop = Arc::clone(&stop);
-    let body: WorkerBody = Arc::new(move || run_daemon(&cli, &worker_stop));
+    let body: WorkerBody = Arc::new(move || daemon_worker(&cli, &overrides, &worker_stop));
     let mut workers = Supervisor::new(RestartPolicy::default());
     if let Err(error) = workers.spawn("daemon", body) {
         log::error(&format!("starting the daemon thread: {error}"));
@@ -42,7 +142,7 @@ fn run_as_init() -> ! {
     pid1.supervise(workers, stop)
 }
 
-fn main() {
+fn main() -> ExitCode {
     if system::stage1::is_stage1() {
         system::stage1::run();
     }
@@ -50,9 +150,25 @@ fn main() {
         run_as_init();
     }
     let cli = Cli::parse();
-    let stop = AtomicBool::new(false);
-    if let Err(error) = run_daemon(&cli, &stop) {
-        eprintln!("piflowd: {error}");
-        std::process::exit(1);
+    let overrides = match cli.overrides() {
+        Ok(overrides) => overrides,
+        Err(error) => {
+            eprintln!("piflowd: {error}");
+            return ExitCode::FAILURE;
+        }
+    };
+    install_signal_handlers();
+    loop {
+        match cli.run_once(&overrides, Vec::new(), &STOP) {
+            Ok(Exit::Reboot) if !STOP.load(Ordering::Relaxed) => {
+                eprintln!("piflowd: restarting");
+                continue;
+            }
+            Ok(_) => return ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("piflowd: {e}");
+                return ExitCode::FAILURE;
+            }
+        }
     }
 }

@@ -60,10 +60,13 @@ image:
 	@echo "piflow-rpi3.img: write it to an SD card (see README)"
 
 ## make qemu-image: the same layout for QEMU's raspi3b, from Debian parts.
-qemu-image:
+QEMU_DATASET := target/qemu/dataset
+qemu-image: build
 	tests/qemu/install-deps.sh qemu
 	CARGO=$(CARGO) tests/qemu/cross-build.sh armv7-unknown-linux-gnueabihf
-	tests/qemu/build-image.sh $(PIFLOWD_ARMV7)
+	@test -f $(QEMU_DATASET)/meta.json || \
+		$(PIFLOW) sim --trajectory squares --texture grass --duration 20 --out $(QEMU_DATASET)
+	tests/qemu/build-image.sh $(PIFLOWD_ARMV7) $(QEMU_DATASET)
 
 ## make qemu: boot the emulated board interactively (Ctrl-A X quits).
 qemu: qemu-image

@@ -288,13 +288,22 @@ pub fn open_tty(path: &std::path::Path, baud: u32) -> io::Result<File> {
         .open(path)?;
     let mut tio = termios::tcgetattr(file.as_fd()).map_err(io::Error::from)?;
     termios::cfmakeraw(&mut tio);
-    termios::cfsetspeed(&mut tio, rate).map_err(io::Error::from)?;
+    set_speed(&mut tio, rate);
     tio.control_flags |= termios::ControlFlags::CLOCAL | termios::ControlFlags::CREAD;
     tio.control_flags &= !(termios::ControlFlags::CRTSCTS | termios::ControlFlags::CSTOPB);
     tio.control_chars[termios::SpecialCharacterIndices::VMIN as usize] = 0;
     tio.control_chars[termios::SpecialCharacterIndices::VTIME as usize] = 0;
     termios::tcsetattr(file.as_fd(), SetArg::TCSANOW, &tio).map_err(io::Error::from)?;
     Ok(file)
+}
+
+/// Sets input and output speed in the control flags, as glibc's cfsetspeed
+/// does on Linux. (The libc crate binds cfsetspeed on 32-bit ARM glibc to
+/// the versioned symbol `cfsetspeed@GLIBC_2.4`, which the fully static
+/// image build cannot link.)
+fn set_speed(tio: &mut termios::Termios, rate: BaudRate) {
+    tio.control_flags &= !(termios::ControlFlags::CBAUD | termios::ControlFlags::CIBAUD);
+    tio.control_flags |= termios::ControlFlags::from_bits_retain(rate as nix::libc::tcflag_t);
 }
 
 /// Reads a tty, waking every [`STOP_POLL`] to look at the stop flag.
@@ -378,5 +387,19 @@ mod tests {
     fn unsupported_baud_is_an_error() {
         assert!(baud_rate(12345).is_err());
         assert!(baud_rate(115200).is_ok());
+    }
+
+    #[test]
+    fn speed_set_in_the_flags_is_what_the_kernel_reports() {
+        let pty = nix::pty::openpty(None, None).unwrap();
+        for baud in [9600, 57600, 115_200, 921_600] {
+            let rate = baud_rate(baud).unwrap();
+            let mut tio = termios::tcgetattr(pty.slave.as_fd()).unwrap();
+            set_speed(&mut tio, rate);
+            termios::tcsetattr(pty.slave.as_fd(), SetArg::TCSANOW, &tio).unwrap();
+            let back = termios::tcgetattr(pty.slave.as_fd()).unwrap();
+            assert_eq!(termios::cfgetospeed(&back), rate, "{baud}");
+            assert_eq!(termios::cfgetispeed(&back), rate, "{baud}");
+        }
     }
 }

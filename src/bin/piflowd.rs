@@ -2,11 +2,14 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 use clap::Parser;
 use nix::sys::signal::{self, SigHandler, Signal};
 use piflow::link::{config, run_daemon, ConfigFile, Exit, Overrides};
+use piflow::system::supervisor::{RestartPolicy, Supervisor, WorkerBody};
+use piflow::system::{self, log, Pid1};
 
 /// piflow sensor daemon: optical flow, gyro and distance over MAVLink.
 ///
@@ -14,6 +17,9 @@ use piflow::link::{config, run_daemon, ConfigFile, Exit, Overrides};
 /// defaults, the TOML config file (--config), the parameters persisted in
 /// --data-dir (written on every accepted PARAM_SET) and the command line
 /// (--set). `piflow param describe` lists every parameter.
+///
+/// As PID 1 (on the SD image) it first brings the system up and takes its
+/// command line from `/etc/piflow/system.toml` (`[daemon] args`).
 #[derive(Parser)]
 #[command(version, about, long_about)]
 struct Cli {
@@ -50,6 +56,52 @@ struct Cli {
     gyro: Option<String>,
 }
 
+impl Cli {
+    fn overrides(&self) -> Result<Overrides, String> {
+        let duration = match self.duration {
+            Some(s) if s.is_finite() && s > 0.0 => Some(Duration::from_secs_f64(s)),
+            Some(s) => {
+                return Err(format!(
+                    "--duration {s}: expected a positive number of seconds"
+                ))
+            }
+            None => None,
+        };
+        Ok(Overrides {
+            source: self.source.clone(),
+            links: self.links.clone(),
+            data_dir: self.data_dir.clone(),
+            duration,
+            params: self.set.clone(),
+            sonar: self.sonar.clone(),
+            gyro: self.gyro.clone(),
+        })
+    }
+
+    /// Loads the config file and runs the daemon once; `notices` are sent
+    /// as STATUSTEXT besides the configuration's own warnings.
+    fn run_once(
+        &self,
+        overrides: &Overrides,
+        mut notices: Vec<String>,
+        stop: &AtomicBool,
+    ) -> Result<Exit, String> {
+        let file = self
+            .config
+            .as_ref()
+            .and_then(|path| match ConfigFile::load(path) {
+                Ok(f) => Some(f),
+                Err(e) => {
+                    notices.push(format!("config ignored: {e}"));
+                    None
+                }
+            });
+        let (daemon_config, warnings) = config::resolve(file.as_ref(), overrides);
+        notices.extend(warnings);
+        run_daemon(&daemon_config, &notices, stop).map_err(|e| e.to_string())
+    }
+}
+
 static STOP: AtomicBool = AtomicBool::new(false);
 
 extern "C" fn on_signal(_: nix::libc::c_int) {
@@ -65,43 +117,61 @@ fn install_signal_handlers() {
     }
 }
 
+/// The daemon as PID 1's worker: a commanded reboot or shutdown goes to
+/// PID 1, which flushes and unmounts before resetting the board.
+fn daemon_worker(cli: &Cli, overrides: &Overrides, stop: &AtomicBool) -> Result<(), String> {
+    let notices = log::take_notices();
+    match cli.run_once(overrides, notices, stop)? {
+        Exit::Reboot => system::request_reboot(),
+        Exit::Shutdown => system::request_power_off(),
+        Exit::Stopped | Exit::Elapsed => {}
+    }
+    Ok(())
+}
+
+/// As PID 1: bring the system up, then keep the daemon running forever.
+fn run_as_init() -> ! {
+    let pid1 = Pid1::boot();
+    let args = std::iter::once("piflowd".to_string()).chain(pid1.daemon_args().iter().cloned());
+    let cli = Cli::try_parse_from(args).unwrap_or_else(|error| {
+        log::error(&format!(
+            "daemon arguments in the system configuration: {error}; using none"
+        ));
+        Cli::parse_from(["piflowd"])
+    });
+    let overrides = cli.overrides().unwrap_or_else(|error| {
+        log::error(&format!("daemon arguments: {error}; ignoring them"));
+        Overrides::default()
+    });
+    let stop = Arc::new(AtomicBool::new(false));
+    let worker_stop = Arc::clone(&stop);
+    let body: WorkerBody = Arc::new(move || daemon_worker(&cli, &overrides, &worker_stop));
+    let mut workers = Supervisor::new(RestartPolicy::default());
+    if let Err(error) = workers.spawn("daemon", body) {
+        log::error(&format!("starting the daemon thread: {error}"));
+    }
+    pid1.supervise(workers, stop)
+}
+
 fn main() -> ExitCode {
+    if system::stage1::is_stage1() {
+        system::stage1::run();
+    }
+    if system::is_pid1() {
+        run_as_init();
+    }
     let cli = Cli::parse();
-    let duration = match cli.duration {
-        Some(s) if s.is_finite() && s > 0.0 => Some(Duration::from_secs_f64(s)),
-        Some(s) => {
-            eprintln!("piflowd: --duration {s}: expected a positive number of seconds");
+    let overrides = match cli.overrides() {
+        Ok(overrides) => overrides,
+        Err(error) => {
+            eprintln!("piflowd: {error}");
             return ExitCode::FAILURE;
         }
-        None => None,
     };
     install_signal_handlers();
     piflow::system::rt::lock_memory();
-    let overrides = Overrides {
-        source: cli.source,
-        links: cli.links,
-        data_dir: cli.data_dir,
-        duration,
-        params: cli.set,
-        sonar: cli.sonar,
-        gyro: cli.gyro,
-    };
     loop {
-        let mut notices = Vec::new();
-        let file = cli
-            .config
-            .as_ref()
-            .and_then(|path| match ConfigFile::load(path) {
-                Ok(f) => Some(f),
-                Err(e) => {
-                    notices.push(format!("config ignored: {e}"));
-                    None
-                }
-            });
-        let (daemon_config, warnings) = config::resolve(file.as_ref(), &overrides);
-        notices.extend(warnings);
-        let result = run_daemon(&daemon_config, &notices, &STOP);
-        match result {
+        match cli.run_once(&overrides, Vec::new(), &STOP) {
             Ok(Exit::Reboot) if !STOP.load(Ordering::Relaxed) => {
                 eprintln!("piflowd: restarting");
                 continue;

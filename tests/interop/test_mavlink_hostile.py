@@ -70,6 +70,8 @@ def test_hostile_input_is_counted_and_output_rate_holds(daemon_factory, datasets
     attacker.sendto(frame(param_read("SYS_ID")), target)
     got = replies(attacker, 0.5)
     assert any(m.get_type() == "PARAM_VALUE" and m.param_id == "SYS_ID" for m in got)
+    # Every link gets every message: the udpin link streams flow too.
+    assert any(m.get_type() == "OPTICAL_FLOW_RAD" for m in got)
 
     good = frame(param_read("BFLOW_RATE"))
     bad_crc = bytearray(good)
@@ -106,6 +108,7 @@ def test_hostile_input_is_counted_and_output_rate_holds(daemon_factory, datasets
     r = rate(msgs, t_start, t_end)
     print(f"OPTICAL_FLOW_RAD rate after the attack: {r:.1f} Hz")
     assert abs(r - 20.0) < 2.0, r
+    assert not [m for m in all_msgs if m.get_type() == "PARAM_VALUE"], "replies leaked to the other link"
     c = counters(all_msgs)
     print("counters:", c)
     assert c["RX_JUNK_B"] >= sent_junk * 0.95, (c["RX_JUNK_B"], sent_junk)

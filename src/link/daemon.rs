@@ -24,6 +24,7 @@ use super::config::DaemonConfig;
 use super::flow_window::FlowAccumulator;
 use super::hub::{Hub, Identity, Outbox, Sink};
 use super::messages::{self, FlowContext};
+use super::saver::{Persistence, Saver};
 use super::service::{ExitRequest, Service};
 use crate::camera::{self, FrameSource, SensorFrame};
 use crate::motion::camera::{CameraModel, Intrinsics};
@@ -148,8 +149,14 @@ pub fn run_with_source(
             outbox.broadcast(&m);
         }
     }
-    let store = config.data_dir.as_ref().map(Store::new);
-    let mut service = Service::new(params.clone(), store, identity);
+    let persistence = config.data_dir.as_ref().map(|dir| {
+        let mut reports = hub.outbox();
+        Persistence::Async(Saver::start(Store::new(dir), move |text| {
+            eprintln!("piflowd: {text}");
+            notify(&mut reports, MavSeverity::MAV_SEVERITY_WARNING, text);
+        }))
+    });
+    let mut service = Service::new(params.clone(), persistence, identity);
     let accumulator = Arc::new(Mutex::new(FlowAccumulator::new(
         params.int(ParamId::FlowMinQual) as u8,
     )));
@@ -202,6 +209,8 @@ pub fn run_with_source(
         // A panicked frame thread has already reported through the camera flag.
         let _ = t.join();
     }
+    // Dropping the service writes any pending save before returning.
+    drop(service);
     if matches!(exit, Exit::Reboot | Exit::Shutdown) {
         thread::sleep(EXIT_FLUSH);
     }

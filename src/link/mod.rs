@@ -3,7 +3,8 @@
 //! Data flow: estimates → [`flow_window`] (integration over one output
 //! period) → [`messages`] → [`hub`] (per-link queues and threads) →
 //! [`transport`] (UDP, serial). Requests come back through the hub to the
-//! [`service`] (parameter protocol, commands). [`daemon`] ties it together
+//! [`service`] (parameter protocol, commands), which persists through
+//! [`saver`]. [`daemon`] ties it together
 //! with the frame source; [`config`] resolves what it runs with; [`client`]
 //! is the small ground station of `piflow param`.
 
@@ -13,6 +14,7 @@ pub mod daemon;
 pub mod flow_window;
 pub mod hub;
 pub mod messages;
+pub mod saver;
 pub mod service;
 pub mod transport;
 

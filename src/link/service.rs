@@ -23,7 +23,8 @@ use mavlink::{MavHeader, Message};
 
 use super::hub::{Identity, Inbound, Sink};
 use super::messages;
-use crate::params::{self, ParamError, ParamId, Params, Store, COUNT, TABLE};
+use super::saver::Persistence;
+use crate::params::{self, ParamError, ParamId, Params, COUNT, TABLE};
 
 /// Why the daemon should leave its main loop.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -44,7 +45,7 @@ struct ListStream {
 /// Parameter and command service state.
 pub struct Service {
     params: Params,
-    store: Option<Store>,
+    persistence: Option<Persistence>,
     identity: Arc<Identity>,
     streams: Vec<ListStream>,
     exit: Option<ExitRequest>,
@@ -52,11 +53,11 @@ pub struct Service {
 }
 
 impl Service {
-    /// A service over `params`, persisting to `store` if given.
-    pub fn new(params: Params, store: Option<Store>, identity: Arc<Identity>) -> Self {
+    /// A service over `params`, persisting through `persistence` if given.
+    pub fn new(params: Params, persistence: Option<Persistence>, identity: Arc<Identity>) -> Self {
         let service = Self {
             params,
-            store,
+            persistence,
             identity,
             streams: Vec::new(),
             exit: None,
@@ -227,8 +228,8 @@ impl Service {
     }
 
     fn autosave(&mut self, link: usize, sink: &mut dyn Sink) {
-        if let Some(store) = &self.store {
-            if let Err(e) = store.save(&self.params) {
+        if let Some(persistence) = &self.persistence {
+            if let Err(e) = persistence.autosave(&self.params) {
                 eprintln!("piflowd: {e}");
                 warn(sink, link, &format!("save failed: {e}"));
             }
@@ -262,12 +263,17 @@ impl Service {
     }
 
     fn storage(&mut self, link: usize, action: f32, sink: &mut dyn Sink) -> MavResult {
-        let Some(store) = self.store.clone() else {
+        let action = action as i32;
+        if !matches!(action, 0 | 1 | 2 | 4) {
+            return MavResult::MAV_RESULT_DENIED;
+        }
+        // Taken out for the duration, so that the values can change meanwhile.
+        let Some(persistence) = self.persistence.take() else {
             warn(sink, link, "no data directory: storage unavailable");
             return MavResult::MAV_RESULT_FAILED;
         };
-        let outcome = match action as i32 {
-            0 => match store.load() {
+        let outcome = match action {
+            0 => match persistence.load() {
                 Ok(Some((loaded, notes))) => {
                     for n in notes {
                         warn(sink, link, &n);
@@ -276,15 +282,15 @@ impl Service {
                     Ok(())
                 }
                 Ok(None) => Err("nothing stored".to_string()),
-                Err(e) => Err(e.to_string()),
+                Err(e) => Err(e),
             },
-            1 => store.save(&self.params).map_err(|e| e.to_string()),
-            2 | 4 => {
+            1 => persistence.save(&self.params),
+            _ => {
                 self.replace_writable(&Params::default());
-                store.save(&self.params).map_err(|e| e.to_string())
+                persistence.save(&self.params)
             }
-            _ => return MavResult::MAV_RESULT_DENIED,
         };
+        self.persistence = Some(persistence);
         match outcome {
             Ok(()) => MavResult::MAV_RESULT_ACCEPTED,
             Err(e) => {
@@ -373,6 +379,7 @@ fn ack(sink: &mut dyn Sink, link: usize, to: &MavHeader, command: MavCmd, result
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::params::Store;
     use mavlink::dialects::common::{
         COMMAND_LONG_DATA, PARAM_REQUEST_LIST_DATA, PARAM_REQUEST_READ_DATA, PARAM_SET_DATA,
     };
@@ -392,7 +399,12 @@ mod tests {
     }
 
     fn service(store: Option<Store>) -> Service {
-        Service::new(Params::default(), store, Arc::new(Identity::new(0, 0)))
+        let persistence = store.map(Persistence::Sync);
+        Service::new(
+            Params::default(),
+            persistence,
+            Arc::new(Identity::new(0, 0)),
+        )
     }
 
     fn inbound(link: usize, message: MavMessage) -> Inbound {

@@ -203,8 +203,9 @@ def test_latency_frame_to_message(daemon_factory, datasets):
     print(f"LATENCY frame->OPTICAL_FLOW_RAD over UDP: mean {mean / 1000:.1f} ms, "
           f"median {lat[len(lat) // 2] / 1000:.1f} ms, p95 {p95 / 1000:.1f} ms, max {lat[-1] / 1000:.1f} ms (n={len(lat)})")
     assert all(v >= 0 for v in lat), "message older than its frame timestamp"
-    # Bounded by one output period (50 ms) plus processing.
-    assert p95 < 80_000, p95
+    # Each message carries the newest frame: at most one frame interval
+    # (33 ms at 30 fps) plus processing, with margin for a loaded machine.
+    assert p95 < 60_000, p95
 
 
 def test_simulated_rig_in_real_time(daemon_factory):

@@ -100,6 +100,13 @@ pub struct PipelineConfig {
     /// After a failed frame the position keeps moving with the last good
     /// velocity for at most this long since that measurement.
     pub hold_max_us: Micros,
+    /// Time constant (s) of the online gyro bias estimate (see
+    /// [`GyroBias`]); `None` turns the online estimate off (for a gyro
+    /// calibrated beforehand, or motion that keeps turning one way).
+    pub gyro_bias_tau_s: Option<f32>,
+    /// A gyro bias known beforehand (rad/s, e.g. from a calibration at
+    /// rest); the online estimate starts from it instead of from scratch.
+    pub gyro_bias: Option<[f32; 3]>,
 }
 
 impl Default for PipelineConfig {
@@ -117,21 +124,91 @@ impl Default for PipelineConfig {
             max_interval_us: 500_000,
             tilt_leak_s: 2.0,
             hold_max_us: 100_000,
+            gyro_bias_tau_s: Some(30.0),
+            gyro_bias: None,
         }
     }
 }
 
-/// The latest valid range reading at `t_us`: taken at or before `t_us` and
-/// not older than `timeout_us`. `readings` must be sorted by time; invalid
-/// distances (not finite or not positive) are skipped.
+/// Readings that vote on the latest one in [`latest_range`].
+const RANGE_VOTERS: usize = 3;
+
+/// The range to use at `t_us`: the latest valid reading taken at or before
+/// `t_us` and not older than `timeout_us`, unless it disagrees with the
+/// median of the last three valid readings in that window (by more than
+/// 10 % + 5 cm): then the median. This drops the isolated outliers of
+/// ultrasonic sensors (a late echo, a max-range reading) without the lag a
+/// plain median adds. `readings` must be sorted by time; invalid distances
+/// (not finite or not positive) are skipped.
 pub fn latest_range(readings: &[RangeSample], t_us: Micros, timeout_us: Micros) -> Option<f32> {
     let upto = readings.partition_point(|r| r.t_us <= t_us);
-    readings[..upto]
+    let mut recent = [0.0f32; RANGE_VOTERS];
+    let mut n = 0;
+    for r in readings[..upto]
         .iter()
         .rev()
         .take_while(|r| t_us - r.t_us <= timeout_us)
-        .find(|r| r.distance_m.is_finite() && r.distance_m > 0.0)
-        .map(|r| r.distance_m)
+        .filter(|r| r.distance_m.is_finite() && r.distance_m > 0.0)
+        .take(RANGE_VOTERS)
+    {
+        recent[n] = r.distance_m;
+        n += 1;
+    }
+    let latest = *recent.first().filter(|_| n > 0)?;
+    if n < RANGE_VOTERS {
+        return Some(latest);
+    }
+    recent.sort_unstable_by(f32::total_cmp);
+    let median = recent[RANGE_VOTERS / 2];
+    if libm::fabsf(latest - median) <= 0.1 * median + 0.05 {
+        Some(latest)
+    } else {
+        Some(median)
+    }
+}
+
+/// Online estimate of the constant gyro bias.
+///
+/// Roll and pitch of a vehicle stay within a few degrees, so over a long
+/// window their true rates average to zero: the mean of the measured x/y
+/// rates is their bias. About the optical axis the image measures the
+/// rotation itself, so the z bias is the mean of gyro minus image yaw rate.
+/// The mean runs over a window growing from the first frame up to
+/// `tau_s`, then forgets exponentially with that time constant. While the
+/// window is shorter than [`BIAS_TRUST_S`] the correction is scaled down in
+/// proportion: a mean over a fraction of a wobble period says more about
+/// the wobble than about the bias.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct GyroBias {
+    /// The running mean (rad/s).
+    mean: [f32; 3],
+    /// Time (s) behind each axis' mean, at most the time constant.
+    weight_s: [f32; 3],
+}
+
+/// Window length (s) from which the online bias estimate is fully trusted.
+pub const BIAS_TRUST_S: f32 = 2.0;
+
+impl GyroBias {
+    /// A bias known beforehand, trusted as a full window.
+    pub fn known(value: [f32; 3], tau_s: f32) -> Self {
+        Self {
+            mean: value,
+            weight_s: [tau_s.max(BIAS_TRUST_S); 3],
+        }
+    }
+
+    /// The bias to correct with (rad/s).
+    pub fn value(&self) -> [f32; 3] {
+        core::array::from_fn(|i| self.mean[i] * (self.weight_s[i] / BIAS_TRUST_S).min(1.0))
+    }
+
+    /// Adds the observation `rate` (rad/s) of `axis` over `dt` seconds.
+    fn observe(&mut self, axis: usize, rate: f32, dt: f32, tau_s: f32) {
+        let w = (self.weight_s[axis] + dt).min(tau_s.max(dt));
+        self.mean[axis] += dt / w * (rate - self.mean[axis]);
+        self.weight_s[axis] = w;
+    }
 }
 
 /// Metric motion measured over one interval.
@@ -154,6 +231,7 @@ pub struct Pipeline {
     yaw: f32,
     position: [f32; 2],
     last_motion: Option<Motion>,
+    bias: GyroBias,
 }
 
 impl Pipeline {
@@ -167,7 +245,15 @@ impl Pipeline {
             yaw: 0.0,
             position: [0.0; 2],
             last_motion: None,
+            bias: config.gyro_bias.map_or(GyroBias::default(), |b| {
+                GyroBias::known(b, config.gyro_bias_tau_s.unwrap_or(BIAS_TRUST_S))
+            }),
         }
+    }
+
+    /// The current gyro bias estimate (rad/s).
+    pub fn gyro_bias(&self) -> [f32; 3] {
+        self.bias.value()
     }
 
     /// The settings.
@@ -199,7 +285,7 @@ impl Pipeline {
             return self.fail(est, FrameStatus::BadInterval);
         };
         let dt = dt_us as f32 * 1e-6;
-        let rotation = gyro::integrate(gyro, t_prev_us, t_us, self.config.gyro_extrapolation_us);
+        let rotation = self.integrate_gyro(gyro, t_prev_us, t_us, dt);
         est.gyro_rad = rotation.map(|r| r.angle);
         self.update_tilt(rotation.as_ref(), dt);
         let range = range_m.filter(|r| r.is_finite() && *r > 0.0);
@@ -217,6 +303,11 @@ impl Pipeline {
         est.scale = fit.model.scale();
         est.inliers = fit.inliers.min(usize::from(u16::MAX)) as u16;
         est.yaw_rate = -phi / dt;
+        if let (Some(r), Some(tau)) = (rotation, self.config.gyro_bias_tau_s) {
+            // `r` is bias-corrected: what is left about z is bias error.
+            let rate = self.bias.value()[2] + r.angle[2] / dt - est.yaw_rate;
+            self.bias.observe(2, rate, dt, tau);
+        }
         est.flow_rad = flow_angles(&fit, &derotation, focal);
         self.yaw = wrap_angle(self.yaw - phi);
         est.yaw = self.yaw;
@@ -239,6 +330,25 @@ impl Pipeline {
         est.position = self.position;
         est.quality = self.quality(&fit);
         est
+    }
+
+    /// Updates the roll/pitch bias estimate with the interval's mean rates
+    /// and integrates the bias-corrected gyro.
+    fn integrate_gyro(
+        &mut self,
+        gyro: &[GyroSample],
+        t0: Micros,
+        t1: Micros,
+        dt: f32,
+    ) -> Option<IntervalRotation> {
+        let margin = self.config.gyro_extrapolation_us;
+        let raw = gyro::integrate(gyro, t0, t1, margin, [0.0; 3])?;
+        if let Some(tau) = self.config.gyro_bias_tau_s {
+            for axis in 0..2 {
+                self.bias.observe(axis, raw.angle[axis] / dt, dt, tau);
+            }
+        }
+        gyro::integrate(gyro, t0, t1, margin, self.bias.value())
     }
 
     /// Undistorts and derotates the field into the scratch buffers and runs

@@ -107,8 +107,21 @@ fn run(
     frames: usize,
     corrupt: impl Fn(usize, &mut MotionField),
 ) -> (Vec<piflow::odometry::Estimate>, Pose) {
+    run_biased(config, start, motion, frames, Vector3::zeros(), corrupt).0
+}
+
+/// [`run`] with a gyro reading `bias` on top of the true rates; also
+/// returns the pipeline's final bias estimate.
+fn run_biased(
+    config: PipelineConfig,
+    start: Pose,
+    motion: Motion,
+    frames: usize,
+    bias: Vector3<f32>,
+    corrupt: impl Fn(usize, &mut MotionField),
+) -> ((Vec<piflow::odometry::Estimate>, Pose), [f32; 3]) {
     let cam = config.camera;
-    let samples = gyro(motion.rate, DT_US * frames as u64 + DT_US);
+    let samples = gyro(motion.rate + bias, DT_US * frames as u64 + DT_US);
     let mut pipeline = Pipeline::new(config);
     let mut pose = start;
     let mut out = Vec::new();
@@ -123,10 +136,22 @@ fn run(
         out.push(pipeline.process(&f, t0, t0 + DT_US, &samples, Some(range)));
         pose = next;
     }
-    (out, pose)
+    ((out, pose), pipeline.gyro_bias())
 }
 
+/// A calibrated gyro: no bias, no online bias estimate (the motions here
+/// keep turning one way, which the estimate would take for bias).
 fn config() -> PipelineConfig {
+    PipelineConfig {
+        camera: camera(),
+        gyro_bias: Some([0.0; 3]),
+        gyro_bias_tau_s: None,
+        ..PipelineConfig::default()
+    }
+}
+
+/// The default online gyro bias estimate.
+fn learning() -> PipelineConfig {
     PipelineConfig {
         camera: camera(),
         ..PipelineConfig::default()
@@ -261,6 +286,64 @@ fn translation_with_wobble_is_measured_on_a_tilted_camera() {
     let e = est.last().unwrap();
     let err = (e.velocity[0] - v.x).hypot(e.velocity[1] - v.y);
     assert!(err < 0.02 * 1.3, "{:?} vs {v:?}", e.velocity);
+}
+
+#[test]
+fn gyro_bias_is_learnt_and_removed() {
+    // 1–2 °/s of bias per axis, as an uncalibrated L3GD20H shows.
+    let bias = Vector3::new(0.03, -0.02, 0.015);
+    let motion = still([0.3, 0.1, 0.0], [0.0, 0.0, 0.2]);
+    let ((est, _), learnt) = run_biased(
+        learning(),
+        Pose::level(0.46, 0.0),
+        motion,
+        120,
+        bias,
+        |_, _| {},
+    );
+    for (l, b) in learnt.iter().zip(bias.iter()) {
+        assert!((l - b).abs() < 2e-4, "learnt {learnt:?} vs {bias:?}");
+    }
+    let last = est.last().unwrap();
+    let g = last.gyro_rad.unwrap();
+    assert!(
+        g[0].abs() < 1e-5 && g[1].abs() < 1e-5,
+        "corrected gyro {g:?}"
+    );
+    assert!((g[2] - 0.2 * DT_US as f32 * 1e-6).abs() < 1e-5, "{g:?}");
+    // Without the correction 0.03 rad/s would bias the velocity by ~0.014 m/s.
+    let yaw = last.yaw;
+    let v = UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, yaw))
+        .inverse_transform_vector(&motion.velocity);
+    assert!(
+        (last.velocity[0] - v.x).abs() < 2e-3 && (last.velocity[1] - v.y).abs() < 2e-3,
+        "{:?} vs {v:?}",
+        last.velocity
+    );
+}
+
+#[test]
+fn a_known_gyro_bias_is_used_from_the_first_frame() {
+    let bias = Vector3::new(0.03, -0.02, 0.0);
+    let known = PipelineConfig {
+        gyro_bias: Some(bias.into()),
+        ..learning()
+    };
+    let ((est, _), _) = run_biased(
+        known,
+        Pose::level(0.46, 0.0),
+        still([0.3, 0.0, 0.0], [0.0; 3]),
+        2,
+        bias,
+        |_, _| {},
+    );
+    let g = est[0].gyro_rad.unwrap();
+    assert!(g[0].abs() < 1e-6 && g[1].abs() < 1e-6, "{g:?}");
+    assert!(
+        (est[0].velocity[0] - 0.3).abs() < 2e-3,
+        "{:?}",
+        est[0].velocity
+    );
 }
 
 #[test]
@@ -422,4 +505,18 @@ fn latest_range_respects_the_timeout() {
     assert_eq!(latest_range(&readings, 900_000, 500_000), None);
     assert_eq!(latest_range(&readings, 700_000, 500_000), Some(0.7));
     assert_eq!(latest_range(&[], 700_000, 500_000), None);
+}
+
+#[test]
+fn latest_range_rejects_an_isolated_outlier_without_lag() {
+    let at = |t_us: u64, distance_m: f32| RangeSample { t_us, distance_m };
+    // A max-range echo between good readings is replaced by the median.
+    let spike = [at(0, 0.46), at(100_000, 0.461), at(200_000, 5.0)];
+    assert_eq!(latest_range(&spike, 210_000, 500_000), Some(0.461));
+    // A genuine climb is followed at once.
+    let climb = [at(0, 1.0), at(100_000, 1.03), at(200_000, 1.06)];
+    assert_eq!(latest_range(&climb, 210_000, 500_000), Some(1.06));
+    // A real step (e.g. flying over a box) wins once it is confirmed.
+    let step = [at(0, 1.0), at(100_000, 0.6), at(200_000, 0.6)];
+    assert_eq!(latest_range(&step, 210_000, 500_000), Some(0.6));
 }

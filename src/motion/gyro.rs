@@ -45,7 +45,7 @@ fn rate_at(gyro: &[GyroSample], t: Micros) -> Vector3<f32> {
     sample(after - 1) * (1.0 - w) + sample(after) * w
 }
 
-/// Integrates the gyro over exactly `[t0, t1]`.
+/// Integrates the gyro rates minus `bias` (rad/s) over exactly `[t0, t1]`.
 ///
 /// `gyro` must be sorted by time and should cover the interval; the rates
 /// are interpolated linearly at the interval ends and between samples, and
@@ -57,6 +57,7 @@ pub fn integrate(
     t0: Micros,
     t1: Micros,
     max_extrapolation_us: Micros,
+    bias: [f32; 3],
 ) -> Option<IntervalRotation> {
     let (first, last) = (gyro.first()?, gyro.last()?);
     if t1 <= t0
@@ -67,13 +68,14 @@ pub fn integrate(
     }
     let mut angle = Vector3::zeros();
     let mut rotation = UnitQuaternion::identity();
+    let bias = Vector3::from(bias);
     let mut t_a = t0;
-    let mut rate_a = rate_at(gyro, t0);
+    let mut rate_a = rate_at(gyro, t0) - bias;
     let start = gyro.partition_point(|s| s.t_us <= t0);
     let inner = gyro[start..].iter().take_while(|s| s.t_us < t1);
     for (t_b, rate_b) in inner
-        .map(|s| (s.t_us, Vector3::from(s.rate)))
-        .chain(core::iter::once((t1, rate_at(gyro, t1))))
+        .map(|s| (s.t_us, Vector3::from(s.rate) - bias))
+        .chain(core::iter::once((t1, rate_at(gyro, t1) - bias)))
     {
         let step = (rate_a + rate_b) * (0.5 * (t_b - t_a) as f32 * 1e-6);
         angle += step;
@@ -156,7 +158,7 @@ mod tests {
     #[test]
     fn constant_rate_integrates_exactly_over_a_partial_interval() {
         let gyro = samples(|_| [0.5, -1.0, 2.0], 100_000, 1250);
-        let r = integrate(&gyro, 10_300, 43_633, 0).unwrap();
+        let r = integrate(&gyro, 10_300, 43_633, 0, [0.0; 3]).unwrap();
         let dt = 33_333e-6;
         assert!((r.angle[0] - 0.5 * dt).abs() < 1e-6);
         assert!((r.angle[1] + dt).abs() < 1e-6);
@@ -169,7 +171,7 @@ mod tests {
         // linear interpolation whatever the sample phase.
         let gyro = samples(|t| [3.0 * t as f32, 0.0, 0.0], 200_000, 1250);
         let (t0, t1) = (50_777u64, 84_111u64);
-        let r = integrate(&gyro, t0, t1, 0).unwrap();
+        let r = integrate(&gyro, t0, t1, 0, [0.0; 3]).unwrap();
         let (a, b) = (t0 as f64 * 1e-6, t1 as f64 * 1e-6);
         let expect = 1.5 * (b * b - a * a);
         assert!(
@@ -180,12 +182,20 @@ mod tests {
     }
 
     #[test]
+    fn bias_is_removed() {
+        let gyro = samples(|_| [0.5, -1.0, 2.0], 100_000, 1250);
+        let r = integrate(&gyro, 10_000, 60_000, 0, [0.5, -1.0, 1.0]).unwrap();
+        assert!(r.angle[0].abs() < 1e-7 && r.angle[1].abs() < 1e-7);
+        assert!((r.angle[2] - 0.05).abs() < 1e-6);
+    }
+
+    #[test]
     fn coverage_is_required() {
         let gyro = samples(|_| [0.0; 3], 10_000, 1250);
-        assert!(integrate(&gyro, 5_000, 40_000, 2_000).is_none());
-        assert!(integrate(&gyro, 5_000, 11_000, 2_000).is_some());
-        assert!(integrate(&gyro, 5_000, 5_000, 2_000).is_none());
-        assert!(integrate(&[], 0, 1_000, 2_000).is_none());
+        assert!(integrate(&gyro, 5_000, 40_000, 2_000, [0.0; 3]).is_none());
+        assert!(integrate(&gyro, 5_000, 11_000, 2_000, [0.0; 3]).is_some());
+        assert!(integrate(&gyro, 5_000, 5_000, 2_000, [0.0; 3]).is_none());
+        assert!(integrate(&[], 0, 1_000, 2_000, [0.0; 3]).is_none());
     }
 
     #[test]

@@ -141,30 +141,58 @@ const RANGE_VOTERS: usize = 3;
 /// plain median adds. `readings` must be sorted by time; invalid distances
 /// (not finite or not positive) are skipped.
 pub fn latest_range(readings: &[RangeSample], t_us: Micros, timeout_us: Micros) -> Option<f32> {
+    latest_range_reading(readings, t_us, timeout_us).map(|r| r.distance_m)
+}
+
+/// [`latest_range`] with the time of the reading it picked.
+pub fn latest_range_reading(
+    readings: &[RangeSample],
+    t_us: Micros,
+    timeout_us: Micros,
+) -> Option<RangeSample> {
     let upto = readings.partition_point(|r| r.t_us <= t_us);
-    let mut recent = [0.0f32; RANGE_VOTERS];
+    let mut recent = [RangeSample::default(); RANGE_VOTERS];
     let mut n = 0;
     for r in readings[..upto]
         .iter()
         .rev()
         .take_while(|r| t_us - r.t_us <= timeout_us)
-        .filter(|r| r.distance_m.is_finite() && r.distance_m > 0.0)
+        .filter(|r| valid_range(r.distance_m))
         .take(RANGE_VOTERS)
     {
-        recent[n] = r.distance_m;
+        recent[n] = *r;
         n += 1;
     }
     let latest = *recent.first().filter(|_| n > 0)?;
     if n < RANGE_VOTERS {
         return Some(latest);
     }
-    recent.sort_unstable_by(f32::total_cmp);
+    recent.sort_unstable_by(|a, b| a.distance_m.total_cmp(&b.distance_m));
     let median = recent[RANGE_VOTERS / 2];
-    if libm::fabsf(latest - median) <= 0.1 * median + 0.05 {
+    let tolerance = 0.1 * median.distance_m + 0.05;
+    if libm::fabsf(latest.distance_m - median.distance_m) <= tolerance {
         Some(latest)
     } else {
         Some(median)
     }
+}
+
+fn valid_range(d: f32) -> bool {
+    d.is_finite() && d > 0.0
+}
+
+/// Largest image scale change per frame used to carry the range forward.
+const MAX_FRAME_LOG_SCALE: f32 = 0.2;
+
+/// The last range reading, carried forward to later frames with the image
+/// scale change (the camera-to-ground distance shrinks by `1/s` when the
+/// image grows by `s`): this removes the lag of a 10 Hz sonar while the
+/// height changes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct RangeAnchor {
+    reading: RangeSample,
+    /// ln(distance now / distance at the reading).
+    log_change: f32,
 }
 
 /// Online estimate of the constant gyro bias.
@@ -232,6 +260,7 @@ pub struct Pipeline {
     position: [f32; 2],
     last_motion: Option<Motion>,
     bias: GyroBias,
+    range: Option<RangeAnchor>,
 }
 
 impl Pipeline {
@@ -248,6 +277,7 @@ impl Pipeline {
             bias: config.gyro_bias.map_or(GyroBias::default(), |b| {
                 GyroBias::known(b, config.gyro_bias_tau_s.unwrap_or(BIAS_TRUST_S))
             }),
+            range: None,
         }
     }
 
@@ -265,7 +295,7 @@ impl Pipeline {
     ///
     /// `field` holds the correspondences (raw pixels), `gyro` samples
     /// around the interval (sorted; interpolated to its ends), `range_m` the
-    /// distance along the optical axis, if known (see [`latest_range`]).
+    /// distance along the optical axis at `t_us`, if known.
     pub fn process(
         &mut self,
         field: &MotionField,
@@ -273,6 +303,21 @@ impl Pipeline {
         t_us: Micros,
         gyro: &[GyroSample],
         range_m: Option<f32>,
+    ) -> Estimate {
+        let reading = range_m.map(|distance_m| RangeSample { t_us, distance_m });
+        self.process_reading(field, t_prev_us, t_us, gyro, reading)
+    }
+
+    /// [`Pipeline::process`] with the latest range reading and its time
+    /// (see [`latest_range_reading`]): a reading taken before `t_us` is
+    /// carried forward with the image scale change.
+    pub fn process_reading(
+        &mut self,
+        field: &MotionField,
+        t_prev_us: Micros,
+        t_us: Micros,
+        gyro: &[GyroSample],
+        reading: Option<RangeSample>,
     ) -> Estimate {
         let interval = t_us.checked_sub(t_prev_us).filter(|&dt| dt > 0);
         let mut est = Estimate {
@@ -288,13 +333,17 @@ impl Pipeline {
         let rotation = self.integrate_gyro(gyro, t_prev_us, t_us, dt);
         est.gyro_rad = rotation.map(|r| r.angle);
         self.update_tilt(rotation.as_ref(), dt);
-        let range = range_m.filter(|r| r.is_finite() && *r > 0.0);
-        est.distance_m = range.map(|r| r * self.tilt_rotation().transform_vector(&Vector3::z()).z);
+        let reading = reading.filter(|r| valid_range(r.distance_m));
 
         let derotation = rotation
             .as_ref()
             .map_or(Derotation::identity(), Derotation::new);
-        let fit = match self.fit(field, &derotation) {
+        let fit = self.fit(field, &derotation);
+        let scale = fit.as_ref().map_or(1.0, |f| f.model.scale());
+        let range = self.carry_range(reading, t_prev_us, t_us, scale);
+        let level = self.tilt_rotation().transform_vector(&Vector3::z()).z;
+        est.distance_m = range.map(|r| r * level);
+        let fit = match fit {
             Ok(fit) => fit,
             Err(status) => return self.fail(est, status),
         };
@@ -330,6 +379,41 @@ impl Pipeline {
         est.position = self.position;
         est.quality = self.quality(&fit);
         est
+    }
+
+    /// The range along the optical axis at `t1`: `reading` carried forward
+    /// from its time with the image scale change `scale` of the interval
+    /// `[t0, t1]` (and of earlier intervals since the reading).
+    fn carry_range(
+        &mut self,
+        reading: Option<RangeSample>,
+        t0: Micros,
+        t1: Micros,
+        scale: f32,
+    ) -> Option<f32> {
+        let Some(reading) = reading else {
+            self.range = None;
+            return None;
+        };
+        let change = (-libm::logf(scale)).clamp(-MAX_FRAME_LOG_SCALE, MAX_FRAME_LOG_SCALE);
+        let change = if change.is_finite() { change } else { 0.0 };
+        let anchor = match self.range {
+            Some(a) if a.reading == reading => RangeAnchor {
+                log_change: a.log_change + change,
+                ..a
+            },
+            _ => {
+                // Only the part of this interval after the reading counts.
+                let after = t1.saturating_sub(reading.t_us.max(t0)) as f32;
+                let fraction = after / t1.saturating_sub(t0).max(1) as f32;
+                RangeAnchor {
+                    reading,
+                    log_change: change * fraction.clamp(0.0, 1.0),
+                }
+            }
+        };
+        self.range = Some(anchor);
+        Some(reading.distance_m * libm::expf(anchor.log_change))
     }
 
     /// Updates the roll/pitch bias estimate with the interval's mean rates

@@ -6,7 +6,7 @@ use nalgebra::{UnitQuaternion, Vector3};
 use piflow::flow::cme::{self, CmeFrame};
 use piflow::flow::{FlowVector, MotionField};
 use piflow::motion::CameraModel;
-use piflow::odometry::{latest_range, FrameStatus, Pipeline, PipelineConfig};
+use piflow::odometry::{latest_range, latest_range_reading, FrameStatus, Pipeline, PipelineConfig};
 use piflow::sensors::{GyroSample, RangeSample};
 
 const DT_US: u64 = 33_333;
@@ -519,4 +519,44 @@ fn latest_range_rejects_an_isolated_outlier_without_lag() {
     // A real step (e.g. flying over a box) wins once it is confirmed.
     let step = [at(0, 1.0), at(100_000, 0.6), at(200_000, 0.6)];
     assert_eq!(latest_range(&step, 210_000, 500_000), Some(0.6));
+}
+
+#[test]
+fn a_stale_range_reading_is_carried_forward_with_the_image_scale() {
+    // Descending at 0.4 m/s from 1 m while moving sideways; the only sonar
+    // reading is from the first frame time.
+    let cam = camera();
+    let motion = still([0.5, 0.0, 0.4], [0.0; 3]);
+    let mut pipeline = Pipeline::new(config());
+    let samples = gyro(Vector3::zeros(), 1_000_000);
+    let reading = RangeSample {
+        t_us: 0,
+        distance_m: 1.0,
+    };
+    let mut pose = Pose::level(1.0, 0.0);
+    for k in 0..8u64 {
+        let next = pose.advance(&motion, DT_US as f32 * 1e-6);
+        let f = field(&cam, &pose, &next);
+        let e = pipeline.process_reading(&f, k * DT_US, (k + 1) * DT_US, &samples, Some(reading));
+        let height = -next.position.z;
+        let d = e.distance_m.unwrap();
+        assert!(
+            (d - height).abs() < 2e-3,
+            "frame {k}: distance {d} vs {height}"
+        );
+        assert!(
+            (e.velocity[0] - 0.5).abs() < 5e-3,
+            "frame {k}: {:?}",
+            e.velocity
+        );
+        pose = next;
+    }
+    // The plain call takes the range as current: no carrying forward.
+    let mut plain = Pipeline::new(config());
+    let a = Pose::level(0.8, 0.0);
+    let b = a.advance(&motion, DT_US as f32 * 1e-6);
+    let e = plain.process(&field(&cam, &a, &b), 0, DT_US, &samples, Some(0.9));
+    assert_eq!(e.distance_m, Some(0.9));
+    let readings = [reading];
+    assert_eq!(latest_range_reading(&readings, 10, 500_000), Some(reading));
 }

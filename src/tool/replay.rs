@@ -11,7 +11,7 @@ use crate::dataset::{Dataset, DatasetError};
 use crate::flow::cme::{self, CmeError, ImvFile, Selection};
 use crate::flow::MotionField;
 use crate::motion::{CameraModel, Intrinsics};
-use crate::odometry::{latest_range, Estimate, Pipeline, PipelineConfig};
+use crate::odometry::{latest_range_reading, Estimate, Pipeline, PipelineConfig};
 use crate::sensors::{GyroSample, RangeSample};
 use crate::time::Micros;
 
@@ -232,10 +232,10 @@ pub fn replay(
     for (frame, buffer) in imv.frames().enumerate().skip(1) {
         let (t0, t1) = (rec.frame_times[frame - 1], rec.frame_times[frame]);
         let gyro = gyro_window(rec.gyro, t0, t1);
-        let range = latest_range(rec.range, t1, config.range_timeout_us);
+        let range = latest_range_reading(rec.range, t1, config.range_timeout_us);
         let start = Instant::now();
         let selection = cme::select(&buffer, config.max_sad, &mut field);
-        let estimate = pipeline.process(&field, t0, t1, gyro, range);
+        let estimate = pipeline.process_reading(&field, t0, t1, gyro, range);
         let elapsed_us = start.elapsed().as_secs_f64() * 1e6;
         rows.push(ReplayRow {
             frame,

@@ -353,7 +353,7 @@ impl Pipeline {
         est.inliers = fit.inliers.min(usize::from(u16::MAX)) as u16;
         est.yaw_rate = -phi / dt;
         if let (Some(r), Some(tau)) = (rotation, self.config.gyro_bias_tau_s) {
-            // `r` is bias-corrected: what is left about z is bias error.
+            // `r` is corrected with the bias so far: add it back.
             let rate = self.bias.value()[2] + r.angle[2] / dt - est.yaw_rate;
             self.bias.observe(2, rate, dt, tau);
         }
@@ -416,8 +416,8 @@ impl Pipeline {
         Some(reading.distance_m * libm::expf(anchor.log_change))
     }
 
-    /// Updates the roll/pitch bias estimate with the interval's mean rates
-    /// and integrates the bias-corrected gyro.
+    /// Integrates the gyro corrected with the bias estimate so far, then
+    /// updates the roll/pitch bias estimate with the interval's mean rates.
     fn integrate_gyro(
         &mut self,
         gyro: &[GyroSample],
@@ -425,14 +425,16 @@ impl Pipeline {
         t1: Micros,
         dt: f32,
     ) -> Option<IntervalRotation> {
+        let bias = self.bias.value();
         let margin = self.config.gyro_extrapolation_us;
-        let raw = gyro::integrate(gyro, t0, t1, margin, [0.0; 3])?;
+        let corrected = gyro::integrate(gyro, t0, t1, margin, bias)?;
         if let Some(tau) = self.config.gyro_bias_tau_s {
             for axis in 0..2 {
-                self.bias.observe(axis, raw.angle[axis] / dt, dt, tau);
+                let raw_rate = corrected.angle[axis] / dt + bias[axis];
+                self.bias.observe(axis, raw_rate, dt, tau);
             }
         }
-        gyro::integrate(gyro, t0, t1, margin, self.bias.value())
+        Some(corrected)
     }
 
     /// Undistorts and derotates the field into the scratch buffers and runs

@@ -67,7 +67,7 @@ pub fn integrate(
         return None;
     }
     let mut angle = Vector3::zeros();
-    let mut rotation = UnitQuaternion::identity();
+    let mut rotation = Quaternion::identity();
     let bias = Vector3::from(bias);
     let mut t_a = t0;
     let mut rate_a = rate_at(gyro, t0) - bias;
@@ -79,14 +79,24 @@ pub fn integrate(
     {
         let step = (rate_a + rate_b) * (0.5 * (t_b - t_a) as f32 * 1e-6);
         angle += step;
-        rotation *= UnitQuaternion::from_scaled_axis(step);
+        rotation *= small_rotation(&step);
         t_a = t_b;
         rate_a = rate_b;
     }
     Some(IntervalRotation {
         angle: angle.into(),
-        rotation,
+        rotation: UnitQuaternion::from_quaternion(rotation),
     })
+}
+
+/// `exp(θ/2)` for a small rotation vector θ (one gyro sample period, well
+/// under 0.1 rad): series to third order, not normalized (the caller
+/// normalizes the product once).
+fn small_rotation(theta: &Vector3<f32>) -> Quaternion<f32> {
+    let t2 = theta.norm_squared();
+    let w = 1.0 - t2 / 8.0;
+    let v = theta * (0.5 - t2 / 48.0);
+    Quaternion::new(w, v.x, v.y, v.z)
 }
 
 /// Splits `q = swing · twist`, with `twist` a rotation about the optical
@@ -178,6 +188,20 @@ mod tests {
             (r.angle[0] as f64 - expect).abs() < 1e-6,
             "{} vs {expect}",
             r.angle[0]
+        );
+    }
+
+    #[test]
+    fn many_small_steps_compose_like_one_exact_rotation() {
+        // A constant rate about a fixed axis: the product of the steps is
+        // the exact rotation of the total angle.
+        let gyro = samples(|_| [2.0, -1.5, 3.0], 200_000, 1250);
+        let r = integrate(&gyro, 0, 150_000, 0, [0.0; 3]).unwrap();
+        let exact = UnitQuaternion::from_scaled_axis(Vector3::new(2.0, -1.5, 3.0) * 0.15);
+        assert!(
+            r.rotation.angle_to(&exact) < 1e-5,
+            "{}",
+            r.rotation.angle_to(&exact)
         );
     }
 

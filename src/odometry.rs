@@ -429,9 +429,8 @@ impl Pipeline {
         let margin = self.config.gyro_extrapolation_us;
         let corrected = gyro::integrate(gyro, t0, t1, margin, bias)?;
         if let Some(tau) = self.config.gyro_bias_tau_s {
-            for axis in 0..2 {
-                let raw_rate = corrected.angle[axis] / dt + bias[axis];
-                self.bias.observe(axis, raw_rate, dt, tau);
+            for (axis, (angle, b)) in corrected.angle.iter().zip(bias).take(2).enumerate() {
+                self.bias.observe(axis, angle / dt + b, dt, tau);
             }
         }
         Some(corrected)

@@ -8,7 +8,7 @@
 
 use nalgebra::{UnitQuaternion, Vector3};
 
-use crate::flow::MotionField;
+use crate::flow::{MotionField, MAX_VECTORS};
 use crate::motion::camera::UndistortMap;
 use crate::motion::gyro::{self, Derotation, IntervalRotation};
 use crate::motion::{CameraModel, Fit, Ransac, RansacConfig};
@@ -239,6 +239,35 @@ impl GyroBias {
     }
 }
 
+/// Undistorted current-frame points by field index. Block-matching sources
+/// (CME) give the same block centres every frame, so each is undistorted
+/// once.
+#[derive(Clone, Debug, Default)]
+struct CentreCache {
+    /// (raw pixel, normalized ideal point) per field index.
+    entries: heapless::Vec<([f32; 2], [f32; 2]), MAX_VECTORS>,
+}
+
+impl CentreCache {
+    /// The undistorted `raw`, the point at `index` of the field.
+    fn undistort(&mut self, index: usize, raw: [f32; 2], map: &UndistortMap) -> [f32; 2] {
+        match self.entries.get_mut(index) {
+            Some((key, ideal)) if *key == raw => *ideal,
+            Some(entry) => {
+                *entry = (raw, map.undistort(raw));
+                entry.1
+            }
+            None => {
+                let ideal = map.undistort(raw);
+                // Indices arrive in order, so `index == len` here; a field
+                // never exceeds the capacity.
+                let _ = self.entries.push((raw, ideal));
+                ideal
+            }
+        }
+    }
+}
+
 /// Metric motion measured over one interval.
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Motion {
@@ -253,6 +282,7 @@ struct Motion {
 pub struct Pipeline {
     config: PipelineConfig,
     undistort: UndistortMap,
+    centres: CentreCache,
     ransac: Ransac,
     /// Tilt of the camera from level as a rotation vector in body x/y (rad).
     tilt: [f32; 2],
@@ -269,6 +299,7 @@ impl Pipeline {
         Self {
             config,
             undistort: UndistortMap::new(config.camera),
+            centres: CentreCache::default(),
             ransac: Ransac::new(config.ransac),
             tilt: [0.0; 2],
             yaw: 0.0,
@@ -443,14 +474,16 @@ impl Pipeline {
         if field.vectors.is_empty() {
             return Err(FrameStatus::NoMotionInfo);
         }
-        self.undistort.prepare(field.width, field.height);
+        if self.undistort.prepare(field.width, field.height) {
+            self.centres.entries.clear();
+        }
         let map = &self.undistort;
         let focal = self.config.camera.focal();
         let scaled = |p: [f32; 2]| [p[0] * focal, p[1] * focal];
         self.ransac.clear();
-        for v in &field.vectors {
+        for (i, v) in field.vectors.iter().enumerate() {
             let prev = derotation.apply(map.undistort(v.prev));
-            let cur = map.undistort(v.cur);
+            let cur = self.centres.undistort(i, v.cur, map);
             if !(prev[0].is_finite() && prev[1].is_finite()) {
                 continue;
             }

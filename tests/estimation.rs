@@ -560,3 +560,31 @@ fn a_stale_range_reading_is_carried_forward_with_the_image_scale() {
     let readings = [reading];
     assert_eq!(latest_range_reading(&readings, 10, 500_000), Some(reading));
 }
+
+#[test]
+fn point_order_does_not_matter() {
+    // Block centres are cached by index: a field in another order must
+    // still give the same motion.
+    let cam = camera();
+    let a = Pose::level(0.6, 0.0);
+    let b = a.advance(
+        &still([0.2, -0.3, 0.0], [0.0, 0.0, 0.4]),
+        DT_US as f32 * 1e-6,
+    );
+    let f = field(&cam, &a, &b);
+    let mut reversed = f.clone();
+    reversed.vectors.reverse();
+    let samples = gyro(Vector3::zeros(), 200_000);
+    let mut pipeline = Pipeline::new(config());
+    let e1 = pipeline.process(&f, 0, DT_US, &samples, Some(0.6));
+    let e2 = pipeline.process(&reversed, DT_US, 2 * DT_US, &samples, Some(0.6));
+    for (x, y) in e1.velocity.iter().zip(e2.velocity) {
+        assert!(
+            (x - y).abs() < 1e-4,
+            "{:?} vs {:?}",
+            e1.velocity,
+            e2.velocity
+        );
+    }
+    assert!((e1.yaw_rate - e2.yaw_rate).abs() < 1e-3);
+}

@@ -151,10 +151,11 @@ impl UndistortMap {
     }
 
     /// Builds the map for `width`×`height` frames unless it already has
-    /// that size. Frames too large for the capacity leave the map empty.
-    pub fn prepare(&mut self, width: u32, height: u32) {
+    /// that size; `true` when it was (re)built. Frames too large for the
+    /// capacity leave the map empty.
+    pub fn prepare(&mut self, width: u32, height: u32) -> bool {
         if self.size == (width, height) {
-            return;
+            return false;
         }
         self.size = (width, height);
         self.nodes.clear();
@@ -162,7 +163,7 @@ impl UndistortMap {
         let (cols, rows) = (span(width), span(height));
         if cols * rows > MAP_CAPACITY {
             (self.cols, self.rows) = (0, 0);
-            return;
+            return true;
         }
         (self.cols, self.rows) = (cols, rows);
         for r in 0..rows {
@@ -174,6 +175,7 @@ impl UndistortMap {
                 let _ = self.nodes.push(self.camera.undistort(pixel));
             }
         }
+        true
     }
 
     /// Raw pixel → normalized ideal coordinates.

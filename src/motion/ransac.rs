@@ -22,6 +22,13 @@ pub struct RansacConfig {
     pub min_separation: f32,
     /// Seed of the sampler; the same seed gives the same result.
     pub seed: u64,
+    /// Half the resolution step of the vectors (px), if they are quantized
+    /// (CME: 2-px steps → 1). The final fit then treats each vector as
+    /// "somewhere within ± this" instead of exact (see
+    /// [`Ransac::fit_pushed`]).
+    pub quantization: Option<f32>,
+    /// Rounds of the quantization-aware refinement.
+    pub quantization_rounds: u32,
 }
 
 impl Default for RansacConfig {
@@ -33,6 +40,8 @@ impl Default for RansacConfig {
             refinements: 3,
             min_separation: 32.0,
             seed: 0x5eed_f10e,
+            quantization: Some(1.0),
+            quantization_rounds: 8,
         }
     }
 }
@@ -120,6 +129,9 @@ struct Pairs {
     qy: Vec<f32, MAX_VECTORS>,
     /// 1 for inliers of the current model, 0 otherwise (and for padding).
     weight: Vec<f32, MAX_VECTORS>,
+    /// Targets moved within the quantization box towards the model.
+    ax: Vec<f32, MAX_VECTORS>,
+    ay: Vec<f32, MAX_VECTORS>,
     /// Number of real pairs (the rest is padding).
     len: usize,
 }
@@ -242,11 +254,55 @@ impl Pairs {
         (count.iter().sum::<f32>() as usize, ss.iter().sum())
     }
 
+    /// Moves every target to the point of its box `q ± half_step` (per
+    /// component) nearest to the prediction of `m`.
+    fn adjust_targets(&mut self, m: &Similarity, half_step: f32) {
+        self.ax.clear();
+        self.ay.clear();
+        let _ = self.ax.resize(self.px.len(), 0.0);
+        let _ = self.ay.resize(self.px.len(), 0.0);
+        let columns = self
+            .px
+            .iter()
+            .zip(&self.py)
+            .zip(self.qx.iter().zip(&self.qy));
+        for (((px, py), (qx, qy)), (ax, ay)) in
+            columns.zip(self.ax.iter_mut().zip(self.ay.iter_mut()))
+        {
+            let ex = m.a * px - m.b * py + m.tx - qx;
+            let ey = m.b * px + m.a * py + m.ty - qy;
+            *ax = qx + ex.clamp(-half_step, half_step);
+            *ay = qy + ey.clamp(-half_step, half_step);
+        }
+    }
+
+    /// The translation that best maps the weighted points onto targets
+    /// `tx`, `ty` with the rotation and scale of `m`.
+    fn translation_to(&self, m: &Similarity, tx: &[f32], ty: &[f32]) -> Option<[f32; 2]> {
+        let (mut sw, mut sx, mut sy) = ([0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES]);
+        let columns = self
+            .px
+            .chunks_exact(LANES)
+            .zip(self.py.chunks_exact(LANES))
+            .zip(tx.chunks_exact(LANES).zip(ty.chunks_exact(LANES)))
+            .zip(self.weight.chunks_exact(LANES));
+        for (((px, py), (qx, qy)), w) in columns {
+            for l in 0..LANES {
+                sw[l] += w[l];
+                sx[l] += w[l] * (qx[l] - (m.a * px[l] - m.b * py[l]));
+                sy[l] += w[l] * (qy[l] - (m.b * px[l] + m.a * py[l]));
+            }
+        }
+        let n: f32 = sw.iter().sum();
+        (n >= 1.0).then(|| [sx.iter().sum::<f32>() / n, sy.iter().sum::<f32>() / n])
+    }
+
     /// Weighted least-squares similarity (two passes: centroids, then the
     /// centred cross terms). `None` for fewer than two distinct points.
     fn refit(&self) -> Option<Similarity> {
+        let blocks = || self.blocks();
         let mut sums = [[0.0f32; LANES]; 5];
-        for ([px, py, qx, qy], w) in self.blocks() {
+        for ([px, py, qx, qy], w) in blocks() {
             for l in 0..LANES {
                 sums[0][l] += w[l];
                 sums[1][l] += w[l] * px[l];
@@ -261,7 +317,7 @@ impl Pairs {
         }
         let (mpx, mpy, mqx, mqy) = (spx / sw, spy / sw, sqx / sw, sqy / sw);
         let mut cross = [[0.0f32; LANES]; 3];
-        for ([px, py, qx, qy], w) in self.blocks() {
+        for ([px, py, qx, qy], w) in blocks() {
             for l in 0..LANES {
                 let (x, y) = (px[l] - mpx, py[l] - mpy);
                 let (u, v) = (qx[l] - mqx, qy[l] - mqy);
@@ -369,6 +425,9 @@ impl Ransac {
                 break;
             }
         }
+        if let Some(half_step) = self.config.quantization {
+            model = self.dequantize(model, half_step);
+        }
         Some(Fit {
             model,
             inliers,
@@ -376,6 +435,30 @@ impl Ransac {
             iterations,
             rms: libm::sqrtf(ss / inliers.max(1) as f32),
         })
+    }
+
+    /// Quantization-aware refinement of the translation on the inliers:
+    /// each measured target only says the true one lies within
+    /// `± half_step`. Alternately moves the targets to the nearest point of
+    /// their box and refits the translation, which walks it into the set
+    /// consistent with every box. Where the true displacement varies over
+    /// the field (lens distortion, perspective, rotation) the boxes pin the
+    /// translation down below the step size, removing part of the bias
+    /// rounding leaves in a plain least-squares fit. Rotation and scale
+    /// stay with the plain fit: measured on the simulated rig, refining
+    /// them this way made them worse.
+    fn dequantize(&mut self, mut model: Similarity, half_step: f32) -> Similarity {
+        for _ in 0..self.config.quantization_rounds {
+            self.pairs.adjust_targets(&model, half_step);
+            let pairs = &self.pairs;
+            match pairs.translation_to(&model, &pairs.ax, &pairs.ay) {
+                // Only the translation: rotation and scale stay with the
+                // plain fit, which is the less biased for them.
+                Some(t) => (model.tx, model.ty) = (t[0], t[1]),
+                None => break,
+            }
+        }
+        model
     }
 
     /// Hypothesis search; returns the best minimal model by truncated
@@ -469,6 +552,43 @@ mod tests {
         assert_eq!(
             (0..900).filter(|&i| ransac.is_inlier(i)).count(),
             fit.inliers
+        );
+    }
+
+    #[test]
+    fn quantized_vectors_give_sub_step_translation() {
+        // CME-like: the previous-frame points come rounded to 2-px steps of
+        // displacement; a slight scale change spreads the displacements so
+        // the rounding differs across the field.
+        let (mut plain_err, mut aware_err) = (0.0, 0.0);
+        for k in 0..40 {
+            let t = [3.3 + 0.05 * k as f32, -1.7 + 0.03 * k as f32];
+            let truth = Similarity::from_parts(1.006, 0.0, t);
+            let (mut p, mut q) = (std::vec::Vec::new(), std::vec::Vec::new());
+            for i in 0..900 {
+                let c = [
+                    (i % 30) as f32 * 16.0 - 232.0,
+                    (i / 30) as f32 * 16.0 - 232.0,
+                ];
+                let exact = truth.apply_inverse(c).unwrap();
+                let step = |d: f32| (d / 2.0).round() * 2.0;
+                p.push([c[0] + step(exact[0] - c[0]), c[1] + step(exact[1] - c[1])]);
+                q.push(c);
+            }
+            let fit = |quantization| {
+                let config = RansacConfig {
+                    quantization,
+                    ..RansacConfig::default()
+                };
+                let m = Ransac::new(config).fit(&p, &q).unwrap().model;
+                (m.tx - t[0]).hypot(m.ty - t[1])
+            };
+            plain_err += fit(None);
+            aware_err += fit(Some(1.0));
+        }
+        assert!(
+            aware_err < 0.9 * plain_err,
+            "aware {aware_err} vs plain {plain_err}"
         );
     }
 

@@ -114,6 +114,10 @@ impl Fit {
     }
 }
 
+/// The quantization-aware refinement stops once the translation moves
+/// less than this (px).
+const DEQUANTIZE_TOLERANCE: f32 = 1e-3;
+
 /// Lanes of the inner loops (written so the compiler vectorizes them).
 const LANES: usize = 8;
 /// Offset of padding pairs from any model (ideal pixels): far beyond every
@@ -129,9 +133,6 @@ struct Pairs {
     qy: Vec<f32, MAX_VECTORS>,
     /// 1 for inliers of the current model, 0 otherwise (and for padding).
     weight: Vec<f32, MAX_VECTORS>,
-    /// Targets moved within the quantization box towards the model.
-    ax: Vec<f32, MAX_VECTORS>,
-    ay: Vec<f32, MAX_VECTORS>,
     /// Number of real pairs (the rest is padding).
     len: usize,
 }
@@ -254,43 +255,21 @@ impl Pairs {
         (count.iter().sum::<f32>() as usize, ss.iter().sum())
     }
 
-    /// Moves every target to the point of its box `q ± half_step` (per
-    /// component) nearest to the prediction of `m`.
-    fn adjust_targets(&mut self, m: &Similarity, half_step: f32) {
-        self.ax.clear();
-        self.ay.clear();
-        let _ = self.ax.resize(self.px.len(), 0.0);
-        let _ = self.ay.resize(self.px.len(), 0.0);
-        let columns = self
-            .px
-            .iter()
-            .zip(&self.py)
-            .zip(self.qx.iter().zip(&self.qy));
-        for (((px, py), (qx, qy)), (ax, ay)) in
-            columns.zip(self.ax.iter_mut().zip(self.ay.iter_mut()))
-        {
-            let ex = m.a * px - m.b * py + m.tx - qx;
-            let ey = m.b * px + m.a * py + m.ty - qy;
-            *ax = qx + ex.clamp(-half_step, half_step);
-            *ay = qy + ey.clamp(-half_step, half_step);
-        }
-    }
-
-    /// The translation that best maps the weighted points onto targets
-    /// `tx`, `ty` with the rotation and scale of `m`.
-    fn translation_to(&self, m: &Similarity, tx: &[f32], ty: &[f32]) -> Option<[f32; 2]> {
+    /// One round of the quantization-aware translation refit: moves every
+    /// target to the point of its box `q ± half_step` (per component)
+    /// nearest to the prediction of `m`, then returns the translation that
+    /// best maps the weighted points onto the moved targets with the
+    /// rotation and scale of `m`.
+    fn box_translation(&self, m: &Similarity, half_step: f32) -> Option<[f32; 2]> {
         let (mut sw, mut sx, mut sy) = ([0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES]);
-        let columns = self
-            .px
-            .chunks_exact(LANES)
-            .zip(self.py.chunks_exact(LANES))
-            .zip(tx.chunks_exact(LANES).zip(ty.chunks_exact(LANES)))
-            .zip(self.weight.chunks_exact(LANES));
-        for (((px, py), (qx, qy)), w) in columns {
+        for ([px, py, qx, qy], w) in self.blocks() {
             for l in 0..LANES {
+                let (rx, ry) = (m.a * px[l] - m.b * py[l], m.b * px[l] + m.a * py[l]);
+                let tx = qx[l] + (rx + m.tx - qx[l]).clamp(-half_step, half_step);
+                let ty = qy[l] + (ry + m.ty - qy[l]).clamp(-half_step, half_step);
                 sw[l] += w[l];
-                sx[l] += w[l] * (qx[l] - (m.a * px[l] - m.b * py[l]));
-                sy[l] += w[l] * (qy[l] - (m.b * px[l] + m.a * py[l]));
+                sx[l] += w[l] * (tx - rx);
+                sy[l] += w[l] * (ty - ry);
             }
         }
         let n: f32 = sw.iter().sum();
@@ -300,9 +279,8 @@ impl Pairs {
     /// Weighted least-squares similarity (two passes: centroids, then the
     /// centred cross terms). `None` for fewer than two distinct points.
     fn refit(&self) -> Option<Similarity> {
-        let blocks = || self.blocks();
         let mut sums = [[0.0f32; LANES]; 5];
-        for ([px, py, qx, qy], w) in blocks() {
+        for ([px, py, qx, qy], w) in self.blocks() {
             for l in 0..LANES {
                 sums[0][l] += w[l];
                 sums[1][l] += w[l] * px[l];
@@ -317,7 +295,7 @@ impl Pairs {
         }
         let (mpx, mpy, mqx, mqy) = (spx / sw, spy / sw, sqx / sw, sqy / sw);
         let mut cross = [[0.0f32; LANES]; 3];
-        for ([px, py, qx, qy], w) in blocks() {
+        for ([px, py, qx, qy], w) in self.blocks() {
             for l in 0..LANES {
                 let (x, y) = (px[l] - mpx, py[l] - mpy);
                 let (u, v) = (qx[l] - mqx, qy[l] - mqy);
@@ -447,14 +425,18 @@ impl Ransac {
     /// rounding leaves in a plain least-squares fit. Rotation and scale
     /// stay with the plain fit: measured on the simulated rig, refining
     /// them this way made them worse.
-    fn dequantize(&mut self, mut model: Similarity, half_step: f32) -> Similarity {
+    fn dequantize(&self, mut model: Similarity, half_step: f32) -> Similarity {
         for _ in 0..self.config.quantization_rounds {
-            self.pairs.adjust_targets(&model, half_step);
-            let pairs = &self.pairs;
-            match pairs.translation_to(&model, &pairs.ax, &pairs.ay) {
+            match self.pairs.box_translation(&model, half_step) {
                 // Only the translation: rotation and scale stay with the
                 // plain fit, which is the less biased for them.
-                Some(t) => (model.tx, model.ty) = (t[0], t[1]),
+                Some(t) => {
+                    let step = libm::fabsf(t[0] - model.tx) + libm::fabsf(t[1] - model.ty);
+                    (model.tx, model.ty) = (t[0], t[1]);
+                    if step < DEQUANTIZE_TOLERANCE {
+                        break;
+                    }
+                }
                 None => break,
             }
         }

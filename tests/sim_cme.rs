@@ -248,12 +248,23 @@ fn identical_frames_give_zero_vectors_and_sad() {
     assert!(v.iter().all(|&e| e == (0, 0, 0)));
 }
 
-/// Fraction of macroblocks (away from the border) whose CME vector is
-/// within 2 px of the true field between consecutive frames of a run.
-fn run_accuracy(scenario: &Scenario) -> f64 {
+/// A macroblock's CME entry beside the true field.
+#[derive(Clone, Debug)]
+struct Judged {
+    vector: (i8, i8),
+    sad: u16,
+    /// Within 2 px of the true field on both axes.
+    good: bool,
+}
+
+/// Every macroblock (away from the border, true motion inside the search
+/// range) of every frame of a run, judged against the exact field between
+/// consecutive frames: `frames[i][row][col]`, `None` where not judged.
+fn judge_run(scenario: &Scenario) -> Vec<Vec<Vec<Option<Judged>>>> {
     let mut rig = Rig::new(scenario).expect("rig");
     let camera = rig.intrinsics();
-    let (mut good, mut total) = (0usize, 0usize);
+    let (cols, _) = cme_grid(scenario.width, scenario.height);
+    let mut frames = Vec::new();
     let mut prev_t = None;
     while let Some((t, cme)) = rig.step().map(|s| (s.t_us, s.cme.to_vec())) {
         if let Some(pt) = prev_t {
@@ -264,49 +275,164 @@ fn run_accuracy(scenario: &Scenario) -> f64 {
                 &rig.pose_at(pt),
                 &rig.pose_at(t),
             );
-            for (e, t) in entries(&cme).iter().zip(&truth) {
-                if let Some((tx, ty)) = t {
-                    if tx.abs() < 62.0 && ty.abs() < 62.0 {
-                        total += 1;
-                        good += ((e.0 as f64 - tx).abs() <= 2.0 && (e.1 as f64 - ty).abs() <= 2.0)
-                            as usize;
-                    }
-                }
-            }
+            let judged: Vec<Option<Judged>> = entries(&cme)
+                .iter()
+                .zip(&truth)
+                .map(|(e, t)| {
+                    let (tx, ty) = (*t)?;
+                    (tx.abs() < 62.0 && ty.abs() < 62.0).then(|| Judged {
+                        vector: (e.0, e.1),
+                        sad: e.2,
+                        good: (e.0 as f64 - tx).abs() <= 2.0 && (e.1 as f64 - ty).abs() <= 2.0,
+                    })
+                })
+                .collect();
+            frames.push(judged.chunks(cols).map(<[_]>::to_vec).collect());
         }
         prev_t = Some(t);
     }
+    frames
+}
+
+/// Fraction of the judged macroblocks whose vector is within 2 px of the truth.
+fn good_fraction(frames: &[Vec<Vec<Option<Judged>>>]) -> f64 {
+    let judged = frames.iter().flatten().flatten().flatten();
+    let (good, total) = judged.fold((0, 0), |(g, t), j| (g + j.good as usize, t + 1));
     good as f64 / total as f64
 }
 
+fn run_scenario(trajectory: Trajectory, texture: &str, noise: NoiseLevel) -> Scenario {
+    Scenario {
+        trajectory,
+        texture: texture.parse().expect("texture"),
+        duration_s: 3.0,
+        noise,
+        width: 320,
+        height: 240,
+        ..Scenario::default()
+    }
+}
+
 #[test]
-fn vectors_follow_the_truth_along_whole_runs() {
+fn whole_runs_have_the_intended_share_of_wrong_vectors() {
+    // Without injected failures the search itself is nearly perfect; with
+    // them, the bad share is the hardware-like band of the noise level.
     let cases = [
-        (Trajectory::Squares, "grass", NoiseLevel::Nominal, 0.97),
-        (Trajectory::Circles, "gravel", NoiseLevel::Nominal, 0.97),
-        (Trajectory::Flight, "grass", NoiseLevel::Nominal, 0.97),
-        (Trajectory::HoverYaw, "procedural", NoiseLevel::Harsh, 0.9),
-        (Trajectory::Flight, "gravel", NoiseLevel::Harsh, 0.9),
+        (Trajectory::Squares, "grass", NoiseLevel::None, 0.0, 0.003),
+        (Trajectory::Flight, "gravel", NoiseLevel::None, 0.0, 0.003),
+        (
+            Trajectory::HoverYaw,
+            "procedural",
+            NoiseLevel::None,
+            0.0,
+            0.003,
+        ),
+        (
+            Trajectory::Squares,
+            "grass",
+            NoiseLevel::Nominal,
+            0.10,
+            0.15,
+        ),
+        (
+            Trajectory::Circles,
+            "gravel",
+            NoiseLevel::Nominal,
+            0.10,
+            0.15,
+        ),
+        (Trajectory::Flight, "grass", NoiseLevel::Nominal, 0.10, 0.15),
+        (
+            Trajectory::HoverYaw,
+            "procedural",
+            NoiseLevel::Harsh,
+            0.25,
+            0.30,
+        ),
+        (Trajectory::Flight, "gravel", NoiseLevel::Harsh, 0.25, 0.30),
     ];
-    for (trajectory, texture, noise, bound) in cases {
-        let scenario = Scenario {
-            trajectory,
-            texture: texture.parse().expect("texture"),
-            duration_s: 4.0,
-            noise,
-            width: 320,
-            height: 240,
-            ..Scenario::default()
-        };
-        let fraction = run_accuracy(&scenario);
+    for (trajectory, texture, noise, low, high) in cases {
+        let bad = 1.0 - good_fraction(&judge_run(&run_scenario(trajectory, texture, noise)));
         println!(
-            "{trajectory} {texture} {noise}: {:.1} % of blocks within 2 px",
-            100.0 * fraction
+            "{trajectory} {texture} {noise}: {:.1} % of blocks off by more than 2 px",
+            100.0 * bad
         );
         assert!(
-            fraction >= bound,
-            "{trajectory} on {texture}, {noise}: {fraction:.3} < {bound}"
+            (low..=high).contains(&bad),
+            "{trajectory} on {texture}, {noise}: bad share {bad:.3} outside {low}..{high}"
         );
+    }
+}
+
+#[test]
+fn failures_cluster_lock_on_zero_and_some_hide_behind_a_good_sad() {
+    let frames = judge_run(&run_scenario(
+        Trajectory::Squares,
+        "gravel",
+        NoiseLevel::Nominal,
+    ));
+    // Clusters: horizontally or vertically adjacent wrong blocks mostly
+    // share their vector (isolated wrong vectors almost never would).
+    let (mut adjacent, mut shared) = (0, 0);
+    for frame in &frames {
+        for (r, row) in frame.iter().enumerate() {
+            for (c, judged) in row.iter().enumerate() {
+                let Some(a) = judged.as_ref().filter(|j| !j.good) else {
+                    continue;
+                };
+                let right = row.get(c + 1).and_then(Option::as_ref);
+                let below = frame.get(r + 1).and_then(|next| next[c].as_ref());
+                for b in [right, below].into_iter().flatten().filter(|b| !b.good) {
+                    adjacent += 1;
+                    shared += (a.vector == b.vector) as usize;
+                }
+            }
+        }
+    }
+    println!("{shared}/{adjacent} adjacent wrong pairs share their vector");
+    assert!(shared >= 100, "too few clustered failures ({shared})");
+    assert!(shared * 100 >= adjacent * 60, "{shared}/{adjacent} shared");
+
+    // Zero lock-ins: wrong blocks reporting the zero vector (a uniformly
+    // drawn wrong vector is zero once in 65² draws).
+    let judged: Vec<&Judged> = frames.iter().flatten().flatten().flatten().collect();
+    let locked = judged
+        .iter()
+        .filter(|j| !j.good && j.vector == (0, 0))
+        .count();
+    println!("{locked}/{} blocks wrongly locked on zero", judged.len());
+    assert!(
+        locked * 200 >= judged.len(),
+        "too few zero lock-ins ({locked})"
+    );
+
+    // A SAD threshold above nearly all good matches removes a part of the
+    // wrong vectors, not all of them.
+    let mut good_sads: Vec<u16> = judged.iter().filter(|j| j.good).map(|j| j.sad).collect();
+    good_sads.sort_unstable();
+    let threshold = good_sads[good_sads.len() * 99 / 100];
+    let bad: Vec<&&Judged> = judged.iter().filter(|j| !j.good).collect();
+    let removed = bad.iter().filter(|j| j.sad > threshold).count() as f64 / bad.len() as f64;
+    println!(
+        "SAD > {threshold} (99th percentile of good matches) removes {:.1} % of the wrong vectors",
+        100.0 * removed
+    );
+    assert!(
+        (0.3..=0.9).contains(&removed),
+        "SAD threshold removes {removed:.3} of wrong vectors"
+    );
+}
+
+#[test]
+fn no_noise_means_no_injected_failures() {
+    // The rig at `none` gives exactly what the bare search gives on its frames.
+    let scenario = run_scenario(Trajectory::Flight, "gravel", NoiseLevel::None);
+    let mut rig = Rig::new(&scenario).expect("rig");
+    let mut bare = CmeEmulator::new(scenario.width, scenario.height);
+    let mut out = vec![0; bare.frame_bytes()];
+    while let Some(step) = rig.step() {
+        bare.process(step.frame, &mut out);
+        assert_eq!(step.cme, &out[..], "frame {}", step.index);
     }
 }
 

@@ -18,12 +18,32 @@
 //! 3. the result is checked at full resolution among its 3×3 even
 //!    neighbours and the full-resolution SAD is reported.
 //!
+//! The search alone finds the true displacement of nearly every textured
+//! block (≥ 99.7 % within 2 px on the simulated runs), far better than the
+//! hardware. With a [`CmeFaults`] model (see [`CmeEmulator::with_faults`];
+//! the rig takes it from the noise level) the output is made as imperfect
+//! as the VideoCore's: isolated wrong vectors, patches of blocks sharing a
+//! wrong vector and zero-vector lock-ins in weak texture, some of them with
+//! a SAD that looks like a good match (~12 % wrong vectors at `nominal`,
+//! ~28 % at `harsh`, none at `none`).
+//!
 //! Differences from the real VideoCore: the real encoder's search pattern,
 //! predictor set, cost (it adds a rate term for the vector), its treatment
 //! of frame borders and of sizes that are not multiples of 16 are not
 //! documented and are not reproduced; here frames are padded to whole
 //! macroblocks by edge replication and candidate blocks are clamped to stay
-//! inside the padded frame.
+//! inside the padded frame. Its failures are modelled statistically, not
+//! by their mechanism: their rates do not depend on the scene (except the
+//! zero lock-in's preference for weak texture), wrong vectors are uniform
+//! in the search range and do not feed back into the search's predictors.
+
+mod faults;
+
+pub use faults::{
+    CmeFaults, CLUSTER_SIDE, HIDDEN_SAD_PROBABILITY, HIDDEN_SAD_SCALE, TEXTURE_FLOOR,
+};
+
+use faults::{write_entry, FaultInjector};
 
 /// Search range of the hardware, full-resolution pixels.
 pub const MAX_DISPLACEMENT: i32 = 64;
@@ -158,6 +178,7 @@ pub struct CmeEmulator {
     /// This frame's vectors per macroblock, half-resolution units.
     next_vectors: Vec<[i32; 2]>,
     regional: [[i32; 2]; REGIONS * REGIONS],
+    faults: FaultInjector,
 }
 
 impl std::fmt::Debug for CmeEmulator {
@@ -166,12 +187,14 @@ impl std::fmt::Debug for CmeEmulator {
             .field("size", &(self.width, self.height))
             .field("grid", &(self.cols, self.rows))
             .field("has_prev", &self.has_prev)
+            .field("faults", &self.faults.faults())
             .finish_non_exhaustive()
     }
 }
 
 impl CmeEmulator {
-    /// An emulator for `width`×`height` frames (both ≥ 16).
+    /// An emulator for `width`×`height` frames (both ≥ 16), without
+    /// injected failures.
     pub fn new(width: u32, height: u32) -> Self {
         let (cols, rows) = cme_grid(width, height);
         let (pw, ph) = ((cols - 1) * 16, rows * 16);
@@ -186,7 +209,16 @@ impl CmeEmulator {
             vectors: vec![[0, 0]; (cols - 1) * rows],
             next_vectors: vec![[0, 0]; (cols - 1) * rows],
             regional: [[0, 0]; REGIONS * REGIONS],
+            faults: FaultInjector::new(CmeFaults::NONE, 0, 0),
         }
+    }
+
+    /// The same emulator with the hardware's failure modes injected at the
+    /// rates `faults`, drawn from `seed` (see [`CmeFaults`]).
+    pub fn with_faults(mut self, faults: CmeFaults, seed: u64) -> Self {
+        let blocks = (self.cols - 1) * self.rows;
+        self.faults = FaultInjector::new(faults, seed, blocks);
+        self
     }
 
     /// Size of one output buffer in bytes.
@@ -204,12 +236,10 @@ impl CmeEmulator {
             for by in 0..self.rows {
                 for bx in 0..self.cols - 1 {
                     let (v, sad) = self.search_block(bx, by);
-                    let entry = &mut out[(by * self.cols + bx) * 4..][..4];
-                    entry[0] = v[0] as i8 as u8;
-                    entry[1] = v[1] as i8 as u8;
-                    entry[2..4].copy_from_slice(&(sad.min(u16::MAX as u32) as u16).to_le_bytes());
+                    write_entry(out, self.cols, bx, by, v, sad);
                 }
             }
+            self.inject_faults(out);
             std::mem::swap(&mut self.vectors, &mut self.next_vectors);
         }
         std::mem::swap(&mut self.cur, &mut self.prev);
@@ -324,14 +354,21 @@ impl CmeEmulator {
         best
     }
 
+    /// Full-resolution SAD of block (bx, by) at the even displacement `d`
+    /// (kept inside the frame by the caller).
+    fn full_sad(&self, bx: usize, by: usize, d: [i32; 2]) -> u32 {
+        self.cur
+            .full
+            .sad(&self.prev.full, bx * 16, by * 16, d[0], d[1], 16)
+    }
+
     /// Checks the 3×3 even neighbours of a half-resolution result at full resolution.
     fn refine_full(&self, bx: usize, by: usize, half: [i32; 2]) -> ([i32; 2], u32) {
-        let (x, y) = (bx * 16, by * 16);
         let mut best = ([half[0] * 2, half[1] * 2], u32::MAX);
         for (dx, dy) in [(0, 0)].into_iter().chain(NEIGHBOURS) {
             let c = self.clamp_half(bx, by, [half[0] + dx, half[1] + dy]);
             let d = [c[0] * 2, c[1] * 2];
-            let sad = self.cur.full.sad(&self.prev.full, x, y, d[0], d[1], 16);
+            let sad = self.full_sad(bx, by, d);
             if sad < best.1 {
                 best = (d, sad);
             }

@@ -19,7 +19,7 @@ pub mod trajectory;
 
 pub use crate::dataset::TruthRow;
 pub use camera::CameraModel;
-pub use cme::{cme_frame_bytes, CmeEmulator};
+pub use cme::{cme_frame_bytes, CmeEmulator, CmeFaults};
 pub use sensors::{NoiseLevel, NoiseParams};
 pub use texture::TextureSpec;
 pub use trajectory::{Pose, Trajectory};
@@ -236,7 +236,7 @@ impl Rig {
         let interval_us = 1e6 / scenario.fps as f64 + 1.0;
         let gyro_per_frame = (interval_us / GYRO_PERIOD_US as f64).ceil() as usize + 9;
         let range_per_frame = (interval_us / SONAR_PERIOD_US as f64).ceil() as usize + 2;
-        let cme = CmeEmulator::new(w, h);
+        let cme = CmeEmulator::new(w, h).with_faults(params.cme_faults, scenario.seed);
         Ok(Rig {
             params,
             start: path.pose(0.0),

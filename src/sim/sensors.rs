@@ -1,5 +1,6 @@
 //! Noise levels and the gyro and sonar models of the simulated rig.
 
+use super::cme::CmeFaults;
 use super::rng::Rng;
 use super::trajectory::Pose;
 use crate::sensors::{GyroSample, RangeSample};
@@ -44,6 +45,7 @@ impl NoiseLevel {
                 sonar_sigma_m: 0.0,
                 sonar_dropout: 0.0,
                 sonar_outlier: 0.0,
+                cme_faults: CmeFaults::NONE,
             },
             Self::Nominal => NoiseParams {
                 image_sigma: 2.0,
@@ -56,6 +58,7 @@ impl NoiseLevel {
                 sonar_sigma_m: 0.002,
                 sonar_dropout: 0.01,
                 sonar_outlier: 0.005,
+                cme_faults: CmeFaults::NOMINAL,
             },
             Self::Harsh => NoiseParams {
                 image_sigma: 6.0,
@@ -68,6 +71,7 @@ impl NoiseLevel {
                 sonar_sigma_m: 0.005,
                 sonar_dropout: 0.05,
                 sonar_outlier: 0.03,
+                cme_faults: CmeFaults::HARSH,
             },
         }
     }
@@ -115,6 +119,8 @@ pub struct NoiseParams {
     pub sonar_dropout: f64,
     /// Probability that a sonar reading is an outlier.
     pub sonar_outlier: f64,
+    /// Failure modes of the VideoCore CME injected into the emulator.
+    pub cme_faults: CmeFaults,
 }
 
 /// Gyro output data rate, Hz.

@@ -2,8 +2,11 @@
 DIS dense optical flow computed on the same rendered frames.
 
 For every macroblock, the emulator's vector (current block -> its match in
-the previous frame, even pixels) must agree with the median DIS flow from
-the current to the previous frame over that block.
+the previous frame, even pixels) is compared with the median DIS flow from
+the current to the previous frame over that block. Without noise they must
+agree; with noise, the emulator injects the VideoCore's failure modes, and
+the share of disagreeing blocks must be that level's intended share of wrong
+vectors (10-15 % nominal, 25-30 % harsh, plus up to 2 % for DIS itself).
 """
 
 import json
@@ -46,12 +49,13 @@ def simulate(out, trajectory, texture, noise):
     return meta, imv.reshape(meta["frames"], rows, cols), cme_ms
 
 
-@pytest.mark.parametrize("trajectory,texture,noise", [
-    ("squares", "grass", "nominal"),
-    ("flight", "gravel", "nominal"),
-    ("hover-yaw", "procedural", "harsh"),
+@pytest.mark.parametrize("trajectory,texture,noise,low,high", [
+    ("circles", "gravel", "none", 0.97, 1.0),
+    ("squares", "grass", "nominal", 0.83, 0.90),
+    ("flight", "gravel", "nominal", 0.83, 0.90),
+    ("hover-yaw", "procedural", "harsh", 0.68, 0.75),
 ])
-def test_emulator_agrees_with_dis_flow(tmp_path, trajectory, texture, noise):
+def test_emulator_agrees_with_dis_flow(tmp_path, trajectory, texture, noise, low, high):
     meta, imv, cme_ms = simulate(tmp_path, trajectory, texture, noise)
     assert not imv[0].view(np.uint32).any(), "first frame carries no vectors"
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
@@ -80,7 +84,7 @@ def test_emulator_agrees_with_dis_flow(tmp_path, trajectory, texture, noise):
     print(f"{trajectory}/{texture}/{noise}: {agree}/{total} blocks agree with DIS; "
           f"CPU per frame: emulator {cme_ms:.2} ms, DIS {dis_ms:.2} ms (ratio {dis_ms / cme_ms:.1f})")
     assert total > 1000
-    assert agree / total >= 0.9, f"{agree}/{total} blocks agree with DIS"
+    assert low <= agree / total <= high, f"{agree}/{total} blocks agree with DIS"
 
 
 def similarity_residual(src, dst):

@@ -3,8 +3,8 @@
 //! A texture is laid on the ground at a physical scale (`texel_m` metres per
 //! texel). The plane is cut into square cells; each cell shows its own
 //! window of the texture, rotated by one of 256 angles, optionally mirrored
-//! and offset by a random sub-texel amount, all keyed on a hash of the cell
-//! and the seed. Neighbouring cells overlap by a blend band and are mixed
+//! and centred at a random point of the texture (16-bit resolution per
+//! axis), all keyed on a hash of the cell and the seed. Neighbouring cells overlap by a blend band and are mixed
 //! with smooth, variance-preserving weights, so there are neither seams nor
 //! two identical patches: a window repeats only if two cells draw the same
 //! angle, mirror and 16-bit offsets.
@@ -17,7 +17,7 @@ const BAND: f32 = 0.15;
 /// Number of distinct rotation angles.
 const ANGLES: usize = 256;
 
-/// Per-cell mapping from ground metres (relative to the cell centre) to texels.
+/// Per-cell affine mapping from world metres to texels.
 #[derive(Clone, Copy, Debug)]
 struct CellMap {
     m: [f32; 4],
@@ -35,6 +35,14 @@ pub struct CellCache {
 }
 
 impl CellCache {
+    /// A cache with room for `cells` cells before it has to grow.
+    pub fn with_capacity(cells: usize) -> Self {
+        Self {
+            maps: Vec::with_capacity(cells),
+            ..Self::default()
+        }
+    }
+
     #[inline]
     fn get(&self, ix: i32, iy: i32) -> Option<CellMap> {
         let (dx, dy) = (ix.wrapping_sub(self.ix0), iy.wrapping_sub(self.iy0));
@@ -56,7 +64,7 @@ pub struct LevelBlend {
 }
 
 /// An infinite, non-periodic textured plane.
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct Ground {
     texture: Texture,
     seed: u64,
@@ -64,6 +72,16 @@ pub struct Ground {
     cell_m: f32,
     window_radius: f32,
     rotations: Vec<[f32; 2]>,
+}
+
+impl std::fmt::Debug for Ground {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Ground")
+            .field("texture", &self.texture.size())
+            .field("texel_m", &self.texel_m)
+            .field("cell_m", &self.cell_m)
+            .finish_non_exhaustive()
+    }
 }
 
 impl Ground {
@@ -93,11 +111,6 @@ impl Ground {
     /// Metres per texel.
     pub fn texel_m(&self) -> f64 {
         self.texel_m as f64
-    }
-
-    /// Side of one ground cell in metres.
-    pub fn cell_m(&self) -> f64 {
-        self.cell_m as f64
     }
 
     /// Mean brightness of the texture (shown where a ray misses the ground).
@@ -191,6 +204,14 @@ impl Ground {
         let inv = 1.0 / self.cell_m;
         let wx = Self::axis_weights(x * inv);
         let wy = Self::axis_weights(y * inv);
+        let map_at = |ix: i32, iy: i32| cache.get(ix, iy).unwrap_or_else(|| self.cell_map(ix, iy));
+        if wx[0].1 == 1.0 && wy[0].1 == 1.0 {
+            // Inside a cell's core: one texture sample.
+            let map = map_at(wx[0].0, wy[0].0);
+            let u = map.centre[0] + map.m[0] * x + map.m[1] * y;
+            let v = map.centre[1] + map.m[2] * x + map.m[3] * y;
+            return self.sample_levels(u, v, blend);
+        }
         let mean = self.texture.mean;
         let (mut acc, mut norm) = (0.0f32, 0.0f32);
         for &(iy, wyv) in &wy {
@@ -202,7 +223,7 @@ impl Ground {
                 if w == 0.0 {
                     continue;
                 }
-                let map = cache.get(ix, iy).unwrap_or_else(|| self.cell_map(ix, iy));
+                let map = map_at(ix, iy);
                 let u = map.centre[0] + map.m[0] * x + map.m[1] * y;
                 let v = map.centre[1] + map.m[2] * x + map.m[3] * y;
                 acc += w * (self.sample_levels(u, v, blend) - mean);
@@ -215,6 +236,9 @@ impl Ground {
     #[inline]
     fn sample_levels(&self, u: f32, v: f32, blend: LevelBlend) -> f32 {
         let at = |level: &Level, index: usize| {
+            if index == 0 {
+                return level.bilinear(u, v);
+            }
             let scale = 1.0 / (1u32 << index) as f32;
             level.bilinear((u + 0.5) * scale - 0.5, (v + 0.5) * scale - 0.5)
         };

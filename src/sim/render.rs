@@ -3,11 +3,12 @@
 //! filtering.
 
 use super::camera::CameraModel;
-use super::ground::{CellCache, Ground};
+use super::ground::{CellCache, Ground, LevelBlend};
+use super::thread_cpu_seconds;
 use super::trajectory::Pose;
 
 /// Renders views of a [`Ground`] through a [`CameraModel`].
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct Renderer {
     camera: CameraModel,
     width: u32,
@@ -15,11 +16,37 @@ pub struct Renderer {
     rays: Vec<f32>,
     ground: Ground,
     cells: CellCache,
+    threads: usize,
+    worker_cpu_s: f64,
 }
+
+/// One pose's ray-casting parameters.
+struct View {
+    r: [[f32; 3]; 3],
+    px: f32,
+    py: f32,
+    alt: f32,
+    blend: LevelBlend,
+}
+
+/// Ground cells cached without reallocation: a 480×480 view sees ~200 at
+/// 3 m, ~1500 at 10 m.
+const CELLS_RESERVED: usize = 4096;
 
 /// Smallest z component (in the world) of a ray that still meets the ground;
 /// flatter rays show the texture mean (never reached by the trajectories).
 const MIN_RAY_Z: f32 = 0.05;
+
+impl std::fmt::Debug for Renderer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Renderer")
+            .field("camera", &self.camera)
+            .field("size", &(self.width, self.height))
+            .field("ground", &self.ground)
+            .field("threads", &self.threads)
+            .finish_non_exhaustive()
+    }
+}
 
 impl Renderer {
     /// Precomputes the undistorted ray of every pixel.
@@ -31,7 +58,9 @@ impl Renderer {
             height,
             rays,
             ground,
-            cells: CellCache::default(),
+            cells: CellCache::with_capacity(CELLS_RESERVED),
+            threads: 1,
+            worker_cpu_s: 0.0,
         }
     }
 
@@ -40,44 +69,91 @@ impl Renderer {
         &self.camera
     }
 
-    /// The ground.
-    pub fn ground(&self) -> &Ground {
-        &self.ground
-    }
-
-    /// Adds `weight` × the view from `pose` to `acc` (`width*height`, row-major).
-    pub fn accumulate(&mut self, pose: &Pose, weight: f32, acc: &mut [f32]) {
+    /// Ray-casts the view from `pose` into `out` (`width*height`, row-major,
+    /// brightness 0..255).
+    pub fn cast_view(&mut self, pose: &Pose, out: &mut [f32]) {
         let r = pose.rotation().map(|row| row.map(|v| v as f32));
         self.prepare_cells(pose, &r);
         // Footprint of one pixel on the ground, in texels, along the optical axis.
         let range = pose.altitude / (r[2][2] as f64).max(MIN_RAY_Z as f64);
-        let blend = self
-            .ground
-            .level_blend(range / (self.camera.fx * self.ground.texel_m()));
-        let (px, py, alt) = (pose.x as f32, pose.y as f32, pose.altitude as f32);
-        let mean = self.ground.mean();
-        for (out, ray) in acc.iter_mut().zip(self.rays.chunks_exact(2)) {
+        let texels_per_pixel = range / (self.camera.fx * self.ground.texel_m());
+        let view = View {
+            r,
+            px: pose.x as f32,
+            py: pose.y as f32,
+            alt: pose.altitude as f32,
+            blend: self.ground.level_blend(texels_per_pixel),
+        };
+        if self.threads <= 1 {
+            self.cast(&view, &self.rays, out);
+        } else {
+            self.worker_cpu_s += self.cast_parallel(&view, out);
+        }
+    }
+
+    /// [`cast`](Self::cast) with the rows split evenly between `threads`
+    /// scoped threads; returns their CPU time.
+    fn cast_parallel(&self, view: &View, out: &mut [f32]) -> f64 {
+        let rows_per_thread = (self.height as usize).div_ceil(self.threads);
+        let chunk = rows_per_thread * self.width as usize;
+        std::thread::scope(|scope| {
+            let workers: Vec<_> = out
+                .chunks_mut(chunk)
+                .zip(self.rays.chunks(2 * chunk))
+                .map(|(out, rays)| {
+                    scope.spawn(move || {
+                        let start = thread_cpu_seconds();
+                        self.cast(view, rays, out);
+                        thread_cpu_seconds() - start
+                    })
+                })
+                .collect();
+            workers
+                .into_iter()
+                .map(|w| {
+                    w.join()
+                        .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+                })
+                .sum()
+        })
+    }
+
+    /// CPU time spent so far by ray-casting worker threads, s.
+    pub fn worker_cpu_s(&self) -> f64 {
+        self.worker_cpu_s
+    }
+
+    /// Ray-casts the pixels whose rays are `rays` into `out`.
+    fn cast(&self, view: &View, rays: &[f32], out: &mut [f32]) {
+        let (r, mean) = (&view.r, self.ground.mean());
+        for (out, ray) in out.iter_mut().zip(rays.chunks_exact(2)) {
             let (xn, yn) = (ray[0], ray[1]);
             let dz = r[2][0] * xn + r[2][1] * yn + r[2][2];
             let value = if dz < MIN_RAY_Z {
                 mean
             } else {
-                let t = alt / dz;
-                let gx = px + t * (r[0][0] * xn + r[0][1] * yn + r[0][2]);
-                let gy = py + t * (r[1][0] * xn + r[1][1] * yn + r[1][2]);
-                self.ground.sample(&self.cells, gx, gy, blend)
+                let t = view.alt / dz;
+                let gx = view.px + t * (r[0][0] * xn + r[0][1] * yn + r[0][2]);
+                let gy = view.py + t * (r[1][0] * xn + r[1][1] * yn + r[1][2]);
+                self.ground.sample(&self.cells, gx, gy, view.blend)
             };
-            *out += weight * value;
+            *out = value;
         }
+    }
+
+    /// Spreads ray casting over `threads` threads (1: the calling thread
+    /// only, the default). With more, each frame spawns scoped threads, so
+    /// it allocates: meant for offline simulation.
+    pub fn set_threads(&mut self, threads: usize) {
+        self.threads = threads.max(1);
     }
 
     /// Renders the view from `pose` into `frame` (8-bit gray), using `acc`
     /// as scratch (both `width*height`).
     pub fn render(&mut self, pose: &Pose, acc: &mut [f32], frame: &mut [u8]) {
-        acc.fill(0.0);
-        self.accumulate(pose, 1.0, acc);
+        self.cast_view(pose, acc);
         for (f, a) in frame.iter_mut().zip(acc.iter()) {
-            *f = a.round().clamp(0.0, 255.0) as u8;
+            *f = to_gray(*a);
         }
     }
 
@@ -95,26 +171,34 @@ impl Renderer {
         sharp: &mut [f32],
         out: &mut [f32],
     ) {
-        sharp.fill(0.0);
-        self.accumulate(centre, 1.0, sharp);
+        self.cast_view(centre, sharp);
         if poses.len() <= 1 {
             out.copy_from_slice(sharp);
             return;
         }
         out.fill(0.0);
         let weight = 1.0 / poses.len() as f32;
-        let (w, h) = (self.width as usize, self.height as usize);
         for pose in poses {
-            let [a, b, c, d, e, f] = self.subframe_warp(centre, pose);
-            for (v, row) in out.chunks_exact_mut(w).enumerate() {
-                let (mut u_src, mut v_src) = (b * v as f32 + c, e * v as f32 + f);
-                for (u, o) in row.iter_mut().enumerate() {
-                    if u > 0 {
-                        u_src += a;
-                        v_src += d;
-                    }
-                    *o += weight * bilinear(sharp, w, h, u_src, v_src);
-                }
+            if pose == centre {
+                out.iter_mut()
+                    .zip(sharp.iter())
+                    .for_each(|(o, s)| *o += weight * s);
+            } else {
+                let warp = self.subframe_warp(centre, pose);
+                self.add_warped(sharp, warp, weight, out);
+            }
+        }
+    }
+
+    /// Adds `weight` × `image` resampled through the affine `warp` to `out`.
+    fn add_warped(&self, image: &[f32], warp: [f32; 6], weight: f32, out: &mut [f32]) {
+        let [a, b, c, d, e, f] = warp;
+        let (w, h) = (self.width as usize, self.height as usize);
+        for (v, row) in out.chunks_exact_mut(w).enumerate() {
+            let v = v as f32;
+            for (u, o) in row.iter_mut().enumerate() {
+                let u = u as f32;
+                *o += weight * bilinear(image, w, h, a * u + b * v + c, d * u + e * v + f);
             }
         }
     }
@@ -212,10 +296,16 @@ pub fn view_pixel(camera: &CameraModel, pose: &Pose, g: [f64; 2]) -> Option<(f64
 fn bilinear(image: &[f32], w: usize, h: usize, u: f32, v: f32) -> f32 {
     let u = u.clamp(0.0, (w - 1) as f32);
     let v = v.clamp(0.0, (h - 1) as f32);
-    let (u0, v0) = (u as usize, v as usize);
+    let (u0, v0) = (u as i32 as usize, v as i32 as usize);
     let (u1, v1) = ((u0 + 1).min(w - 1), (v0 + 1).min(h - 1));
     let (fu, fv) = (u - u0 as f32, v - v0 as f32);
     let top = image[v0 * w + u0] + (image[v0 * w + u1] - image[v0 * w + u0]) * fu;
     let bottom = image[v1 * w + u0] + (image[v1 * w + u1] - image[v1 * w + u0]) * fu;
     top + (bottom - top) * fv
+}
+
+/// Rounds a brightness to 8 bits, saturating (without a libm call).
+#[inline]
+pub fn to_gray(value: f32) -> u8 {
+    (value.clamp(0.0, 255.0) + 0.5) as u8
 }

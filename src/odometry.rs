@@ -8,7 +8,7 @@
 
 use nalgebra::{UnitQuaternion, Vector3};
 
-use crate::flow::MotionField;
+use crate::flow::{MotionField, MAX_VECTORS};
 use crate::motion::camera::UndistortMap;
 use crate::motion::gyro::{self, Derotation, IntervalRotation};
 use crate::motion::{CameraModel, Fit, Ransac, RansacConfig};
@@ -100,6 +100,13 @@ pub struct PipelineConfig {
     /// After a failed frame the position keeps moving with the last good
     /// velocity for at most this long since that measurement.
     pub hold_max_us: Micros,
+    /// Time constant (s) of the online gyro bias estimate (see
+    /// [`GyroBias`]); `None` turns the online estimate off (for a gyro
+    /// calibrated beforehand, or motion that keeps turning one way).
+    pub gyro_bias_tau_s: Option<f32>,
+    /// A gyro bias known beforehand (rad/s, e.g. from a calibration at
+    /// rest); the online estimate starts from it instead of from scratch.
+    pub gyro_bias: Option<[f32; 3]>,
 }
 
 impl Default for PipelineConfig {
@@ -117,21 +124,148 @@ impl Default for PipelineConfig {
             max_interval_us: 500_000,
             tilt_leak_s: 2.0,
             hold_max_us: 100_000,
+            gyro_bias_tau_s: Some(30.0),
+            gyro_bias: None,
         }
     }
 }
 
-/// The latest valid range reading at `t_us`: taken at or before `t_us` and
-/// not older than `timeout_us`. `readings` must be sorted by time; invalid
-/// distances (not finite or not positive) are skipped.
+/// Readings that vote on the latest one in [`latest_range`].
+const RANGE_VOTERS: usize = 3;
+
+/// The range to use at `t_us`: the latest valid reading taken at or before
+/// `t_us` and not older than `timeout_us`, unless it disagrees with the
+/// median of the last three valid readings in that window (by more than
+/// 10 % + 5 cm): then the median. This drops the isolated outliers of
+/// ultrasonic sensors (a late echo, a max-range reading) without the lag a
+/// plain median adds. `readings` must be sorted by time; invalid distances
+/// (not finite or not positive) are skipped.
 pub fn latest_range(readings: &[RangeSample], t_us: Micros, timeout_us: Micros) -> Option<f32> {
+    latest_range_reading(readings, t_us, timeout_us).map(|r| r.distance_m)
+}
+
+/// [`latest_range`] with the time of the reading it picked.
+pub fn latest_range_reading(
+    readings: &[RangeSample],
+    t_us: Micros,
+    timeout_us: Micros,
+) -> Option<RangeSample> {
     let upto = readings.partition_point(|r| r.t_us <= t_us);
-    readings[..upto]
+    let mut recent = [RangeSample::default(); RANGE_VOTERS];
+    let mut n = 0;
+    for r in readings[..upto]
         .iter()
         .rev()
         .take_while(|r| t_us - r.t_us <= timeout_us)
-        .find(|r| r.distance_m.is_finite() && r.distance_m > 0.0)
-        .map(|r| r.distance_m)
+        .filter(|r| valid_range(r.distance_m))
+        .take(RANGE_VOTERS)
+    {
+        recent[n] = *r;
+        n += 1;
+    }
+    let latest = *recent.first().filter(|_| n > 0)?;
+    if n < RANGE_VOTERS {
+        return Some(latest);
+    }
+    recent.sort_unstable_by(|a, b| a.distance_m.total_cmp(&b.distance_m));
+    let median = recent[RANGE_VOTERS / 2];
+    let tolerance = 0.1 * median.distance_m + 0.05;
+    if libm::fabsf(latest.distance_m - median.distance_m) <= tolerance {
+        Some(latest)
+    } else {
+        Some(median)
+    }
+}
+
+fn valid_range(d: f32) -> bool {
+    d.is_finite() && d > 0.0
+}
+
+/// Largest image scale change per frame used to carry the range forward.
+const MAX_FRAME_LOG_SCALE: f32 = 0.2;
+
+/// The last range reading, carried forward to later frames with the image
+/// scale change (the camera-to-ground distance shrinks by `1/s` when the
+/// image grows by `s`): this removes the lag of a 10 Hz sonar while the
+/// height changes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct RangeAnchor {
+    reading: RangeSample,
+    /// ln(distance now / distance at the reading).
+    log_change: f32,
+}
+
+/// Online estimate of the constant gyro bias.
+///
+/// Roll and pitch of a vehicle stay within a few degrees, so over a long
+/// window their true rates average to zero: the mean of the measured x/y
+/// rates is their bias. About the optical axis the image measures the
+/// rotation itself, so the z bias is the mean of gyro minus image yaw rate.
+/// The mean runs over a window growing from the first frame up to
+/// `tau_s`, then forgets exponentially with that time constant. While the
+/// window is shorter than [`BIAS_TRUST_S`] the correction is scaled down in
+/// proportion: a mean over a fraction of a wobble period says more about
+/// the wobble than about the bias.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct GyroBias {
+    /// The running mean (rad/s).
+    mean: [f32; 3],
+    /// Time (s) behind each axis' mean, at most the time constant.
+    weight_s: [f32; 3],
+}
+
+/// Window length (s) from which the online bias estimate is fully trusted.
+pub const BIAS_TRUST_S: f32 = 2.0;
+
+impl GyroBias {
+    /// A bias known beforehand, trusted as a full window.
+    pub fn known(value: [f32; 3], tau_s: f32) -> Self {
+        Self {
+            mean: value,
+            weight_s: [tau_s.max(BIAS_TRUST_S); 3],
+        }
+    }
+
+    /// The bias to correct with (rad/s).
+    pub fn value(&self) -> [f32; 3] {
+        core::array::from_fn(|i| self.mean[i] * (self.weight_s[i] / BIAS_TRUST_S).min(1.0))
+    }
+
+    /// Adds the observation `rate` (rad/s) of `axis` over `dt` seconds.
+    fn observe(&mut self, axis: usize, rate: f32, dt: f32, tau_s: f32) {
+        let w = (self.weight_s[axis] + dt).min(tau_s.max(dt));
+        self.mean[axis] += dt / w * (rate - self.mean[axis]);
+        self.weight_s[axis] = w;
+    }
+}
+
+/// Undistorted current-frame points by field index. Block-matching sources
+/// (CME) give the same block centres every frame, so each is undistorted
+/// once.
+#[derive(Clone, Debug, Default)]
+struct CentreCache {
+    /// (raw pixel, normalized ideal point) per field index.
+    entries: heapless::Vec<([f32; 2], [f32; 2]), MAX_VECTORS>,
+}
+
+impl CentreCache {
+    /// The undistorted `raw`, the point at `index` of the field.
+    fn undistort(&mut self, index: usize, raw: [f32; 2], map: &UndistortMap) -> [f32; 2] {
+        match self.entries.get_mut(index) {
+            Some((key, ideal)) if *key == raw => *ideal,
+            Some(entry) => {
+                *entry = (raw, map.undistort(raw));
+                entry.1
+            }
+            None => {
+                let ideal = map.undistort(raw);
+                // Indices arrive in order, so `index == len` here; a field
+                // never exceeds the capacity.
+                let _ = self.entries.push((raw, ideal));
+                ideal
+            }
+        }
+    }
 }
 
 /// Metric motion measured over one interval.
@@ -148,12 +282,15 @@ struct Motion {
 pub struct Pipeline {
     config: PipelineConfig,
     undistort: UndistortMap,
+    centres: CentreCache,
     ransac: Ransac,
     /// Tilt of the camera from level as a rotation vector in body x/y (rad).
     tilt: [f32; 2],
     yaw: f32,
     position: [f32; 2],
     last_motion: Option<Motion>,
+    bias: GyroBias,
+    range: Option<RangeAnchor>,
 }
 
 impl Pipeline {
@@ -162,12 +299,22 @@ impl Pipeline {
         Self {
             config,
             undistort: UndistortMap::new(config.camera),
+            centres: CentreCache::default(),
             ransac: Ransac::new(config.ransac),
             tilt: [0.0; 2],
             yaw: 0.0,
             position: [0.0; 2],
             last_motion: None,
+            bias: config.gyro_bias.map_or(GyroBias::default(), |b| {
+                GyroBias::known(b, config.gyro_bias_tau_s.unwrap_or(BIAS_TRUST_S))
+            }),
+            range: None,
         }
+    }
+
+    /// The current gyro bias estimate (rad/s).
+    pub fn gyro_bias(&self) -> [f32; 3] {
+        self.bias.value()
     }
 
     /// The settings.
@@ -179,7 +326,7 @@ impl Pipeline {
     ///
     /// `field` holds the correspondences (raw pixels), `gyro` samples
     /// around the interval (sorted; interpolated to its ends), `range_m` the
-    /// distance along the optical axis, if known (see [`latest_range`]).
+    /// distance along the optical axis at `t_us`, if known.
     pub fn process(
         &mut self,
         field: &MotionField,
@@ -187,6 +334,21 @@ impl Pipeline {
         t_us: Micros,
         gyro: &[GyroSample],
         range_m: Option<f32>,
+    ) -> Estimate {
+        let reading = range_m.map(|distance_m| RangeSample { t_us, distance_m });
+        self.process_reading(field, t_prev_us, t_us, gyro, reading)
+    }
+
+    /// [`Pipeline::process`] with the latest range reading and its time
+    /// (see [`latest_range_reading`]): a reading taken before `t_us` is
+    /// carried forward with the image scale change.
+    pub fn process_reading(
+        &mut self,
+        field: &MotionField,
+        t_prev_us: Micros,
+        t_us: Micros,
+        gyro: &[GyroSample],
+        reading: Option<RangeSample>,
     ) -> Estimate {
         let interval = t_us.checked_sub(t_prev_us).filter(|&dt| dt > 0);
         let mut est = Estimate {
@@ -199,16 +361,20 @@ impl Pipeline {
             return self.fail(est, FrameStatus::BadInterval);
         };
         let dt = dt_us as f32 * 1e-6;
-        let rotation = gyro::integrate(gyro, t_prev_us, t_us, self.config.gyro_extrapolation_us);
+        let rotation = self.integrate_gyro(gyro, t_prev_us, t_us, dt);
         est.gyro_rad = rotation.map(|r| r.angle);
         self.update_tilt(rotation.as_ref(), dt);
-        let range = range_m.filter(|r| r.is_finite() && *r > 0.0);
-        est.distance_m = range.map(|r| r * self.tilt_rotation().transform_vector(&Vector3::z()).z);
+        let reading = reading.filter(|r| valid_range(r.distance_m));
 
         let derotation = rotation
             .as_ref()
             .map_or(Derotation::identity(), Derotation::new);
-        let fit = match self.fit(field, &derotation) {
+        let fit = self.fit(field, &derotation);
+        let scale = fit.as_ref().map_or(1.0, |f| f.model.scale());
+        let range = self.carry_range(reading, t_prev_us, t_us, scale);
+        let level = self.tilt_rotation().transform_vector(&Vector3::z()).z;
+        est.distance_m = range.map(|r| r * level);
+        let fit = match fit {
             Ok(fit) => fit,
             Err(status) => return self.fail(est, status),
         };
@@ -217,6 +383,11 @@ impl Pipeline {
         est.scale = fit.model.scale();
         est.inliers = fit.inliers.min(usize::from(u16::MAX)) as u16;
         est.yaw_rate = -phi / dt;
+        if let (Some(r), Some(tau)) = (rotation, self.config.gyro_bias_tau_s) {
+            // `r` is corrected with the bias so far: add it back.
+            let rate = self.bias.value()[2] + r.angle[2] / dt - est.yaw_rate;
+            self.bias.observe(2, rate, dt, tau);
+        }
         est.flow_rad = flow_angles(&fit, &derotation, focal);
         self.yaw = wrap_angle(self.yaw - phi);
         est.yaw = self.yaw;
@@ -241,6 +412,61 @@ impl Pipeline {
         est
     }
 
+    /// The range along the optical axis at `t1`: `reading` carried forward
+    /// from its time with the image scale change `scale` of the interval
+    /// `[t0, t1]` (and of earlier intervals since the reading).
+    fn carry_range(
+        &mut self,
+        reading: Option<RangeSample>,
+        t0: Micros,
+        t1: Micros,
+        scale: f32,
+    ) -> Option<f32> {
+        let Some(reading) = reading else {
+            self.range = None;
+            return None;
+        };
+        let change = (-libm::logf(scale)).clamp(-MAX_FRAME_LOG_SCALE, MAX_FRAME_LOG_SCALE);
+        let change = if change.is_finite() { change } else { 0.0 };
+        let anchor = match self.range {
+            Some(a) if a.reading == reading => RangeAnchor {
+                log_change: a.log_change + change,
+                ..a
+            },
+            _ => {
+                // Only the part of this interval after the reading counts.
+                let after = t1.saturating_sub(reading.t_us.max(t0)) as f32;
+                let fraction = after / t1.saturating_sub(t0).max(1) as f32;
+                RangeAnchor {
+                    reading,
+                    log_change: change * fraction.clamp(0.0, 1.0),
+                }
+            }
+        };
+        self.range = Some(anchor);
+        Some(reading.distance_m * libm::expf(anchor.log_change))
+    }
+
+    /// Integrates the gyro corrected with the bias estimate so far, then
+    /// updates the roll/pitch bias estimate with the interval's mean rates.
+    fn integrate_gyro(
+        &mut self,
+        gyro: &[GyroSample],
+        t0: Micros,
+        t1: Micros,
+        dt: f32,
+    ) -> Option<IntervalRotation> {
+        let bias = self.bias.value();
+        let margin = self.config.gyro_extrapolation_us;
+        let corrected = gyro::integrate(gyro, t0, t1, margin, bias)?;
+        if let Some(tau) = self.config.gyro_bias_tau_s {
+            for (axis, (angle, b)) in corrected.angle.iter().zip(bias).take(2).enumerate() {
+                self.bias.observe(axis, angle / dt + b, dt, tau);
+            }
+        }
+        Some(corrected)
+    }
+
     /// Undistorts and derotates the field into the scratch buffers and runs
     /// the robust fit previous → current (ideal pixels about the principal
     /// point).
@@ -248,14 +474,16 @@ impl Pipeline {
         if field.vectors.is_empty() {
             return Err(FrameStatus::NoMotionInfo);
         }
-        self.undistort.prepare(field.width, field.height);
+        if self.undistort.prepare(field.width, field.height) {
+            self.centres.entries.clear();
+        }
         let map = &self.undistort;
         let focal = self.config.camera.focal();
         let scaled = |p: [f32; 2]| [p[0] * focal, p[1] * focal];
         self.ransac.clear();
-        for v in &field.vectors {
+        for (i, v) in field.vectors.iter().enumerate() {
             let prev = derotation.apply(map.undistort(v.prev));
-            let cur = map.undistort(v.cur);
+            let cur = self.centres.undistort(i, v.cur, map);
             if !(prev[0].is_finite() && prev[1].is_finite()) {
                 continue;
             }

@@ -96,6 +96,7 @@ fn daemon_keeps_its_rate_and_flags_missing_sensors() {
     };
 
     let mut flows = Vec::new();
+    let mut distances = Vec::new();
     let mut texts = Vec::new();
     let mut datagram = [0u8; 2048];
     let (mut faulted, mut restored) = (false, false);
@@ -123,6 +124,9 @@ fn daemon_keeps_its_rate_and_flags_missing_sensors() {
                     integration_us: m.integration_time_us,
                     distance: m.distance,
                 }),
+                Ok(MavMessage::DISTANCE_SENSOR(d)) => {
+                    distances.push((since(monotonic_us()), d.current_distance, d.signal_quality))
+                }
                 Ok(MavMessage::STATUSTEXT(s)) => {
                     let text: Vec<u8> = s.text.iter().copied().take_while(|&b| b != 0).collect();
                     texts.push(String::from_utf8_lossy(&text).into_owned());
@@ -171,6 +175,19 @@ fn daemon_keeps_its_rate_and_flags_missing_sensors() {
     assert!(phase(3.7, 4.4).count() >= 8);
     assert!(phase(3.7, 4.4).all(|f| f.distance == -1.0));
     assert!(phase(5.0, 6.8).all(|f| f.distance == 1.5));
+    // DISTANCE_SENSOR follows the frames written into the pty.
+    let cm = |from: f64, to: f64| {
+        distances
+            .iter()
+            .filter(move |d| d.0 > from && d.0 < to)
+            .map(|d| d.1)
+    };
+    assert!(cm(1.0, 2.9).count() >= 20 && cm(1.0, 2.9).all(|c| c == 150));
+    assert!(cm(5.0, 6.8).count() >= 20 && cm(5.0, 6.8).all(|c| c == 150));
+    assert!(distances
+        .iter()
+        .filter(|d| d.0 > 3.7 && d.0 < 4.4)
+        .all(|d| d.2 <= 1));
     // One STATUSTEXT per change.
     for text in ["gyro lost", "gyro back", "sonar lost", "sonar back"] {
         assert_eq!(

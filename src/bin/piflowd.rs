@@ -17,7 +17,7 @@ use piflow::link::{config, run_daemon, ConfigFile, Exit, Overrides};
 #[derive(Parser)]
 #[command(version, about, long_about)]
 struct Cli {
-    /// TOML config file: `source`, `links`, `data_dir` and a `[params]` table.
+    /// TOML config file: `source`, `links`, `data_dir`, `sonar`, `gyro` and a `[params]` table.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
     /// Frame source: `sim:TRAJECTORY[,texture=X,noise=L,seed=N,altitude=M,fps=F,size=WxH,duration=S]`
@@ -26,8 +26,10 @@ struct Cli {
     #[arg(long, value_name = "SOURCE")]
     source: Option<String>,
     /// MAVLink link, repeatable: `udpout:HOST:PORT`, `udpin:HOST:PORT`,
-    /// `serial:/dev/ttyX[:BAUD]`. Every link gets every message; requests
-    /// are answered on the link they came from.
+    /// `serial:/dev/ttyX[:BAUD]` (e.g. the kernel's SC16IS752 /dev/ttySC0),
+    /// `sc16is752:/dev/spidevB.C[:BAUD[:A|B[:IRQ_GPIO]]]` (the bridge driven
+    /// from user space; needs --features rpi or linux-hal). Every link gets
+    /// every message; requests are answered on the link they came from.
     #[arg(long = "link", value_name = "URL")]
     links: Vec<String>,
     /// Directory of the persisted parameters (params.txt).

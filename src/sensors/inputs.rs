@@ -64,6 +64,9 @@ impl GyroSpec {
     }
 }
 
+/// FIFO watermark used by the daemon.
+const DAEMON_WATERMARK: u8 = 8;
+
 /// Frames waiting for the gyro wait at most this long beyond the FIFO batch interval.
 const GYRO_WAIT_MARGIN_US: Micros = 5_000;
 
@@ -244,6 +247,8 @@ pub fn gyro_config(params: &Params) -> GyroSourceConfig {
             address,
             odr: Odr::nearest(params.f32(ParamId::GyroOdr)),
             full_scale: FullScale::covering(params.f32(ParamId::GyroSensDps)),
+            // 8 samples (10 ms at 800 Hz): frames wait less for their gyro data.
+            watermark: DAEMON_WATERMARK,
             ..l3gd20h::Config::default()
         },
         bias,

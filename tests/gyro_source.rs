@@ -7,6 +7,7 @@ use piflow::sensors::health::Health;
 use piflow::sensors::l3gd20h::model::{L3gd20hModel, ModelInt2, MonotonicClock};
 use piflow::sensors::l3gd20h::ADDRESS_SA0_HIGH;
 use piflow::sensors::GyroSample;
+use piflow::system::rt::ThreadRt;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -21,6 +22,11 @@ fn stored_bias() -> GyroSourceConfig {
     GyroSourceConfig {
         bias: BiasSource::Stored([0.0; 3]),
         redetect_interval: Duration::from_millis(50),
+        // As on the device; where SCHED_FIFO is refused it runs as a normal thread.
+        rt: ThreadRt {
+            core: None,
+            fifo_priority: Some(60),
+        },
         ..GyroSourceConfig::default()
     }
 }

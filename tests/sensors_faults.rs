@@ -14,7 +14,7 @@ use piflow::sensors::l3gd20h::model::{L3gd20hModel, MonotonicClock};
 use piflow::sensors::l3gd20h::ADDRESS_SA0_HIGH;
 use piflow::sensors::sonar_source::{spawn_sonar, SonarSourceConfig};
 use piflow::sensors::GyroSample;
-use piflow::system::rt::monotonic_us;
+use piflow::system::rt::{monotonic_us, ThreadRt};
 use std::fs::File;
 use std::io::Write;
 use std::os::fd::AsRawFd;
@@ -58,6 +58,11 @@ fn gyro_and_sonar_faults_are_flagged_and_recovered() {
             fallback: [0.0; 3],
         },
         redetect_interval: Duration::from_millis(100),
+        // As on the device; where SCHED_FIFO is refused it runs as a normal thread.
+        rt: ThreadRt {
+            core: None,
+            fifo_priority: Some(60),
+        },
         ..GyroSourceConfig::default()
     };
     let mut gyro = spawn_gyro(model.clone(), Some(model.int2(40)), config).unwrap();
@@ -110,9 +115,17 @@ fn gyro_and_sonar_faults_are_flagged_and_recovered() {
             model.set_disconnected(false);
             restored = true;
         }
-        gyro.drain_into(&mut buffer);
         // The interval ends 40 ms back: samples arrive in 20 ms FIFO batches.
+        // A loaded machine may delay the gyro thread: wait (bounded) for it.
         let t_cur = now - 40_000;
+        gyro.drain_into(&mut buffer);
+        while gyro.status().health.get() == Health::Ok
+            && buffer.newest_us().is_none_or(|t| t < t_cur)
+            && monotonic_us() < now + 200_000
+        {
+            std::thread::sleep(Duration::from_millis(2));
+            gyro.drain_into(&mut buffer);
+        }
         let gyro_angle =
             t_prev.and_then(|t0| buffer.window(t0, t_cur, &mut out).integrate(t0, t_cur));
         let health = gyro.status().health.get();
@@ -183,7 +196,11 @@ fn gyro_and_sonar_faults_are_flagged_and_recovered() {
             .collect()
     };
     assert!(distances(0.5, 1.9).iter().all(|d| *d == Some(1.5)));
-    assert!(distances(2.45, 2.9).iter().all(|d| d.is_none()));
+    let silent = distances(2.45, 2.9);
+    assert!(
+        silent.len() >= 4 && silent.iter().all(|d| d.is_none()),
+        "{silent:?}"
+    );
     assert!(distances(3.4, 4.5).iter().all(|d| *d == Some(1.5)));
 
     // Each change told once.

@@ -68,7 +68,7 @@ impl GyroSpec {
 const DAEMON_WATERMARK: u8 = 8;
 
 /// Frames waiting for the gyro wait at most this long beyond the FIFO batch interval.
-const GYRO_WAIT_MARGIN_US: Micros = 5_000;
+const GYRO_WAIT_MARGIN_US: Micros = 20_000;
 
 struct GyroInput {
     handle: GyroHandle,

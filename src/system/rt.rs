@@ -102,8 +102,17 @@ pub fn current_thread_is_fifo() -> bool {
     unsafe { nix::libc::sched_getscheduler(0) == nix::libc::SCHED_FIFO }
 }
 
-/// Locks current and future pages in RAM; warns once and returns false when refused.
+/// Locks current and future pages in RAM; warns once and returns false when
+/// refused. Without CAP_IPC_LOCK and with a finite RLIMIT_MEMLOCK it does not
+/// try: MCL_FUTURE would make later allocations beyond the limit fail.
 pub fn lock_memory() -> bool {
+    if !may_lock_everything() {
+        warn_once(
+            &WARNED_MLOCK,
+            "not locking memory: no CAP_IPC_LOCK and RLIMIT_MEMLOCK is limited",
+        );
+        return false;
+    }
     match mlockall(MlockAllFlags::MCL_CURRENT | MlockAllFlags::MCL_FUTURE) {
         Ok(()) => true,
         Err(e) => {
@@ -129,6 +138,36 @@ pub fn spawn<T: Send + 'static>(
             apply_to_current_thread(&thread_name, &rt);
             body()
         })
+}
+
+/// CAP_IPC_LOCK is effective or the locked-memory limit is infinite.
+fn may_lock_everything() -> bool {
+    has_capability(CAP_IPC_LOCK) || memlock_unlimited()
+}
+
+/// Bit of CAP_IPC_LOCK in the capability sets.
+const CAP_IPC_LOCK: u32 = 14;
+
+/// Reads the effective capability set from /proc/self/status.
+fn has_capability(bit: u32) -> bool {
+    let Ok(status) = std::fs::read_to_string("/proc/self/status") else {
+        return false;
+    };
+    status
+        .lines()
+        .find_map(|line| line.strip_prefix("CapEff:"))
+        .and_then(|hex| u64::from_str_radix(hex.trim(), 16).ok())
+        .is_some_and(|caps| caps & (1 << bit) != 0)
+}
+
+fn memlock_unlimited() -> bool {
+    let mut limit = nix::libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: getrlimit only writes the limit into `limit`.
+    let rc = unsafe { nix::libc::getrlimit(nix::libc::RLIMIT_MEMLOCK, &mut limit) };
+    rc == 0 && limit.rlim_cur == nix::libc::RLIM_INFINITY
 }
 
 #[cfg(test)]

@@ -5,6 +5,7 @@
 #   TARGET_DIR  the root file system tree (for the data template)
 #   BOOT_EXTRA  optional: more files for the boot partition (space-separated)
 #   CMDLINE     optional: a cmdline.txt to use instead of the board's
+#   PIFLOW_TOML optional: a piflow.toml to use instead of the board's
 set -eu
 
 binaries=${1:?usage: post-image.sh BINARIES_DIR}
@@ -24,7 +25,8 @@ fi
 for f in "$binaries"/zImage "$binaries"/Image "$binaries"/*.dtb ${BOOT_EXTRA:-}; do
     [ -e "$f" ] && cp "$f" "$boot/"
 done
-cp "$board_dir/config.txt" "$board_dir/piflow.toml" "$boot/"
+cp "$board_dir/config.txt" "$boot/"
+cp "${PIFLOW_TOML:-$board_dir/piflow.toml}" "$boot/piflow.toml"
 cp "${CMDLINE:-$board_dir/cmdline.txt}" "$boot/cmdline.txt"
 
 cp "$target/usr/share/piflow/data.ext4" "$binaries/data.ext4"

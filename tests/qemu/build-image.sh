@@ -71,11 +71,15 @@ copy_modules "$initramfs" $(toml_list "$here/stage1.toml" modules)
 mknod -m 600 "$initramfs/dev/console" c 5 1
 (cd "$initramfs" && find . | LC_ALL=C sort | cpio -o -H newc --quiet -R 0:0) | gzip -9 > "$images/initramfs.gz"
 
-# Kernel (gzip-compressed arm64 Image) and the device tree QEMU's raspi3b matches.
+# Kernel (gzip-compressed arm64 Image) and the device tree QEMU's raspi3b
+# matches, with Bluetooth disabled as config.txt's dtoverlay=disable-bt does
+# on the real board: the PL011 is then a plain tty, /dev/ttyAMA0.
 cp "$kroot/boot/vmlinuz-$release" "$images/Image.gz"
-cp "$kroot/usr/lib/linux-image-$release/broadcom/bcm2837-rpi-3-b.dtb" "$images/"
+dtb="$images/bcm2837-rpi-3-b.dtb"
+cp "$kroot/usr/lib/linux-image-$release/broadcom/bcm2837-rpi-3-b.dtb" "$dtb"
+fdtput -t s "$dtb" /soc/serial@7e201000/bluetooth status disabled
 
-TARGET_DIR="$rootfs" CMDLINE="$here/cmdline.txt" BOOT_EXTRA="$images/Image.gz $images/initramfs.gz" \
+TARGET_DIR="$rootfs" CMDLINE="$here/cmdline.txt" PIFLOW_TOML="$here/piflow.toml" BOOT_EXTRA="$images/Image.gz $images/initramfs.gz" \
     "$board/post-image.sh" "$images" > "$out/post-image.log" 2>&1 || { cat "$out/post-image.log" >&2; exit 1; }
 
 # QEMU wants an SD card whose size is a power of two.

@@ -61,6 +61,8 @@ class Board:
         self.boots = 0
         self.console_path = None
         self.started = None
+        #: every MAVLink message received since the last boot
+        self.received = []
 
     # --- power -----------------------------------------------------------
     def boot(self):
@@ -82,6 +84,7 @@ class Board:
             "-serial", f"file:{self.console_path}",
             "-display", "none", "-monitor", "none", "-no-reboot",
         ]
+        self.received = []
         self.qemu = subprocess.Popen(command, stdin=subprocess.DEVNULL,
                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         deadline = time.monotonic() + 20
@@ -141,15 +144,24 @@ class Board:
         raise AssertionError(f"no console line matching {pattern!r}; console tail:\n{tail}")
 
     # --- MAVLink ---------------------------------------------------------
+    def next_message(self, timeout=0.5):
+        """The next valid MAVLink message (kept in `received`), or None."""
+        message = self.mav.recv_match(blocking=True, timeout=timeout)
+        if message is None or message.get_type() == "BAD_DATA":
+            return None
+        self.received.append(message)
+        return message
+
     def recv(self, kind, timeout=BOOT_TIMEOUT, condition=None):
         """The next message of type `kind` (and satisfying `condition`)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            message = self.mav.recv_match(type=kind, blocking=True, timeout=0.5)
-            if message is not None and (condition is None or condition(message)):
-                return message
-            if self.qemu is not None and self.qemu.poll() is not None:
+            if self.qemu is None or self.qemu.poll() is not None:
                 break
+            message = self.next_message()
+            if message is not None and message.get_type() == kind and (
+                    condition is None or condition(message)):
+                return message
         raise AssertionError(f"no {kind} within {timeout} s; console tail:\n"
                              + "\n".join(self.console().splitlines()[-30:]))
 

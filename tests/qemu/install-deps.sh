@@ -10,7 +10,7 @@ what=${1:-qemu}
 
 cross_pkgs="rustc-web libstd-rust-web-dev:armhf libstd-rust-web-dev:arm64 \
 gcc-arm-linux-gnueabihf gcc-aarch64-linux-gnu libc6-dev-armhf-cross libc6-dev-arm64-cross file"
-image_pkgs="genimage mtools dosfstools squashfs-tools e2fsprogs kmod cpio zstd"
+image_pkgs="genimage mtools dosfstools squashfs-tools e2fsprogs kmod cpio device-tree-compiler"
 qemu_pkgs="qemu-system-arm"
 
 case "$what" in

@@ -160,7 +160,7 @@ def test_power_cut_while_saving_leaves_the_old_or_the_new_value(board):
 
         sender = threading.Thread(target=send_stream)
         sender.start()
-        time.sleep(rng.uniform(0.05, 1.5))
+        time.sleep(rng.uniform(0.0, 1.5))
         board.power_cut()
         stop.set()
         sender.join()

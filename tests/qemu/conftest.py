@@ -116,9 +116,14 @@ class Board:
     def wait_exit(self, timeout):
         """Waits for the board to reset/power off (QEMU exits with -no-reboot)."""
         try:
-            return self.qemu.wait(timeout)
-        finally:
-            self.qemu = None
+            code = self.qemu.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.power_cut()
+            raise AssertionError(f"the board was still running after {timeout} s")
+        self.qemu = None
+        self.mav.close()
+        self.mav = None
+        return code
 
     # --- console ---------------------------------------------------------
     def console(self):

@@ -69,3 +69,22 @@ def test_blank_data_partition_is_recreated_and_then_persists(board):
     board.power_cut()
     log = read_data_file(board, "piflowd.log")
     assert len(re.findall(r"running as PID 1", log)) == 2, "the log spans both boots"
+
+
+def test_commanded_reboot_and_power_off_flush_the_log_and_reset_the_board(board):
+    """MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: the daemon hands the request to
+    PID 1, which stops the daemon, flushes the log, unmounts /data and resets
+    the board (QEMU runs with -no-reboot, so a reset ends it)."""
+    from pymavlink import mavutil
+
+    for action, said in ((1, "rebooting"), (2, "powering off")):
+        board.boot()
+        board.recv("HEARTBEAT")
+        board.mav.mav.command_long_send(
+            81, 50, mavutil.mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 0, action, 0, 0, 0, 0, 0, 0)
+        ack = board.recv("COMMAND_ACK", timeout=10)
+        assert ack.result == mavutil.mavlink.MAV_RESULT_ACCEPTED
+        assert board.wait_exit(timeout=60) == 0
+        assert f"piflowd info: {said}" in board.console()
+    log = read_data_file(board, "piflowd.log")
+    assert "piflowd info: rebooting" in log and "piflowd info: powering off" in log, log[-1500:]

@@ -34,8 +34,9 @@ copy_modules() {
             cp "$path" "$dest/$rel"
         done
     done
-    cp "$kroot/lib/modules/$release/modules.builtin" "$kroot/lib/modules/$release/modules.order" \
-        "$dest/lib/modules/$release/"
+    for index in modules.builtin modules.builtin.modinfo modules.order; do
+        cp "$kroot/lib/modules/$release/$index" "$dest/lib/modules/$release/"
+    done
     depmod -b "$dest" "$release"
 }
 
@@ -59,7 +60,7 @@ if [ -n "$dataset" ]; then
     mkdir -p "$rootfs/usr/share/piflow"
     cp -r "$dataset" "$rootfs/usr/share/piflow/dataset"
 fi
-"$board/post-build.sh" "$rootfs"
+"$board/post-build.sh" "$rootfs" >/dev/null
 mksquashfs "$rootfs" "$images/rootfs.squashfs" -noappend -all-root -comp xz -quiet >/dev/null
 
 # The first stage: piflowd as /init plus the SD-card and squashfs drivers.

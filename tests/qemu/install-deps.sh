@@ -22,8 +22,7 @@ esac
 
 missing=""
 for p in $pkgs; do
-    case "$p" in *:*) q=$p ;; *) q="$p:$(dpkg --print-architecture)" ;; esac
-    if ! dpkg-query -W -f='${Status}' "$q" 2>/dev/null | grep -q 'install ok installed'; then
+    if ! dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q 'install ok installed'; then
         missing="$missing $p"
     fi
 done

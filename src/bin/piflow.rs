@@ -1,8 +1,6 @@
 //! `piflow`: the host tool (simulate, replay, evaluate, benchmark, parameters).
-use std::process::ExitCode;
-
 use clap::{Parser, Subcommand};
-use piflow::tool;
+use std::process::ExitCode;
 
 /// piflow host tool.
 #[derive(Parser)]
@@ -14,20 +12,26 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Benchmark the per-frame estimation on synthetic fields.
-    Bench(tool::bench::BenchArgs),
     /// Simulate a sensor rig and write a dataset.
-    Sim(tool::sim::SimArgs),
+    Sim(piflow::tool::sim::SimArgs),
+    /// Run the estimation pipeline on a dataset and write per-frame estimates.
+    Replay(piflow::tool::replay::ReplayArgs),
+    /// Replay a dataset and compare the estimates with its ground truth.
+    Eval(piflow::tool::eval::EvalArgs),
+    /// Benchmark the per-frame estimation on synthetic fields.
+    Bench(piflow::tool::bench::BenchArgs),
     /// Describe, list, get or set the sensor's parameters.
-    Param(tool::param::ParamArgs),
+    Param(piflow::tool::param::ParamArgs),
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result: Result<(), Box<dyn std::error::Error>> = match cli.command {
-        Command::Bench(args) => tool::bench::run(&args).map_err(Into::into),
-        Command::Sim(args) => tool::sim::run(&args).map_err(Into::into),
-        Command::Param(args) => tool::param::run(&args).map_err(Into::into),
+        Command::Sim(args) => piflow::tool::sim::run(&args).map_err(Into::into),
+        Command::Replay(args) => piflow::tool::replay::run(&args).map_err(Into::into),
+        Command::Eval(args) => piflow::tool::eval::run(&args).map_err(Into::into),
+        Command::Bench(args) => piflow::tool::bench::run(&args).map_err(Into::into),
+        Command::Param(args) => piflow::tool::param::run(&args).map_err(Into::into),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

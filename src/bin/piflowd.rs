@@ -23,7 +23,7 @@ use piflow::system::{self, log, Pid1};
 #[derive(Parser)]
 #[command(version, about, long_about)]
 struct Cli {
-    /// TOML config file: `source`, `links`, `data_dir` and a `[params]` table.
+    /// TOML config file: `source`, `links`, `data_dir`, `sonar`, `gyro` and a `[params]` table.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
     /// Frame source: `sim:TRAJECTORY[,texture=X,noise=L,seed=N,altitude=M,fps=F,size=WxH,duration=S]`
@@ -32,8 +32,10 @@ struct Cli {
     #[arg(long, value_name = "SOURCE")]
     source: Option<String>,
     /// MAVLink link, repeatable: `udpout:HOST:PORT`, `udpin:HOST:PORT`,
-    /// `serial:/dev/ttyX[:BAUD]`. Every link gets every message; requests
-    /// are answered on the link they came from.
+    /// `serial:/dev/ttyX[:BAUD]` (e.g. the kernel's SC16IS752 /dev/ttySC0),
+    /// `sc16is752:/dev/spidevB.C[:BAUD[:A|B[:IRQ_GPIO]]]` (the bridge driven
+    /// from user space; needs --features rpi or linux-hal). Every link gets
+    /// every message; requests are answered on the link they came from.
     #[arg(long = "link", value_name = "URL")]
     links: Vec<String>,
     /// Directory of the persisted parameters (params.txt).
@@ -45,6 +47,15 @@ struct Cli {
     /// Parameter override NAME=VALUE, repeatable (not persisted).
     #[arg(long = "set", value_name = "NAME=VALUE")]
     set: Vec<String>,
+    /// HRLV-EZ4 sonar on this serial device (9600 8N1), e.g. /dev/ttyAMA0;
+    /// replaces the frame source's range (SONAR_* parameters apply).
+    #[arg(long, value_name = "TTY")]
+    sonar: Option<String>,
+    /// L3GD20H gyro: `i2c:BUS[:GPIO]` with INT2 on GPIO (polled without);
+    /// replaces the frame source's gyro (GYRO_* parameters apply; needs a
+    /// build with --features rpi or linux-hal).
+    #[arg(long, value_name = "SPEC")]
+    gyro: Option<String>,
 }
 
 impl Cli {
@@ -64,6 +75,8 @@ impl Cli {
             data_dir: self.data_dir.clone(),
             duration,
             params: self.set.clone(),
+            sonar: self.sonar.clone(),
+            gyro: self.gyro.clone(),
         })
     }
 
@@ -158,6 +171,7 @@ fn main() -> ExitCode {
         }
     };
     install_signal_handlers();
+    piflow::system::rt::lock_memory();
     loop {
         match cli.run_once(&overrides, Vec::new(), &STOP) {
             Ok(Exit::Reboot) if !STOP.load(Ordering::Relaxed) => {

@@ -24,12 +24,14 @@ use super::config::DaemonConfig;
 use super::flow_window::FlowAccumulator;
 use super::hub::{Hub, Identity, Outbox, Sink};
 use super::messages::{self, FlowContext};
+use super::saver::{Persistence, Saver};
 use super::service::{ExitRequest, Service};
 use crate::camera::{self, FrameSource, SensorFrame};
 use crate::motion::camera::{CameraModel, Intrinsics};
 use crate::motion::ransac::RansacConfig;
 use crate::odometry::{latest_range, Pipeline, PipelineConfig};
 use crate::params::{ParamId, Params, Store};
+use crate::sensors::inputs::SensorInputs;
 use crate::sensors::RangeSample;
 use crate::time::Micros;
 
@@ -143,17 +145,38 @@ pub fn run_with_source(
     let mut outbox = hub.outbox();
     for n in notices {
         eprintln!("piflowd: {n}");
-        outbox.broadcast(&messages::statustext(MavSeverity::MAV_SEVERITY_WARNING, n));
+        for m in messages::statustext_chunks(MavSeverity::MAV_SEVERITY_WARNING, n) {
+            outbox.broadcast(&m);
+        }
     }
-    let store = config.data_dir.as_ref().map(Store::new);
-    let mut service = Service::new(params.clone(), store, identity);
+    let persistence = config.data_dir.as_ref().map(|dir| {
+        let mut reports = hub.outbox();
+        Persistence::Async(Saver::start(Store::new(dir), move |text| {
+            eprintln!("piflowd: {text}");
+            notify(&mut reports, MavSeverity::MAV_SEVERITY_WARNING, text);
+        }))
+    });
+    let mut service = Service::new(params.clone(), persistence, identity);
     let accumulator = Arc::new(Mutex::new(FlowAccumulator::new(
         params.int(ParamId::FlowMinQual) as u8,
     )));
     let frames_stop = Arc::new(AtomicBool::new(false));
     let camera_alive = Arc::new(AtomicBool::new(source.is_some()));
+    let (sensors, sensor_notices) = SensorInputs::open(&config.sensors, params);
+    for n in &sensor_notices {
+        eprintln!("piflowd: {n}");
+        notify(&mut outbox, MavSeverity::MAV_SEVERITY_WARNING, n);
+    }
+    // Real sensors report their own state changes; the data watch covers
+    // the sensors that come with the frame source.
+    let data_watch = (
+        config.sensors.gyro.is_none(),
+        config.sensors.sonar.is_none(),
+    );
     let frame_thread = source.map(|source| {
         let worker = FrameWorker {
+            sensors,
+            data_watch,
             source,
             pipeline_params: params.clone(),
             accumulator: Arc::clone(&accumulator),
@@ -166,10 +189,9 @@ pub fn run_with_source(
     if frame_thread.is_none() {
         let text = "no camera: sending HEARTBEAT and parameters only";
         eprintln!("piflowd: {text}");
-        outbox.broadcast(&messages::statustext(
-            MavSeverity::MAV_SEVERITY_WARNING,
-            text,
-        ));
+        for m in messages::statustext_chunks(MavSeverity::MAV_SEVERITY_WARNING, text) {
+            outbox.broadcast(&m);
+        }
     }
     let mut service_loop = ServiceLoop {
         start_us: monotonic_us(),
@@ -187,6 +209,8 @@ pub fn run_with_source(
         // A panicked frame thread has already reported through the camera flag.
         let _ = t.join();
     }
+    // Dropping the service writes any pending save before returning.
+    drop(service);
     if matches!(exit, Exit::Reboot | Exit::Shutdown) {
         thread::sleep(EXIT_FLUSH);
     }
@@ -335,6 +359,9 @@ impl ServiceLoop {
 /// The frame thread: source → pipeline → accumulator, in real time.
 struct FrameWorker {
     source: Box<dyn FrameSource>,
+    sensors: SensorInputs,
+    /// Whether the frame data's gyro / range are watched for gaps.
+    data_watch: (bool, bool),
     pipeline_params: Params,
     accumulator: Arc<Mutex<FlowAccumulator>>,
     outbox: Outbox,
@@ -361,6 +388,12 @@ impl FrameWorker {
             p.f32(ParamId::GyroBiasZ),
         ];
         let range_timeout = p.int(ParamId::SonarTimeout) as Micros * 1_000;
+        let (watch_gyro, watch_sonar) = self.data_watch;
+        let mut watch = SensorWatch::new(
+            use_gyro && watch_gyro,
+            use_sonar && watch_sonar,
+            range_timeout,
+        );
         while !self.stop.load(Ordering::Relaxed) {
             match self.source.next_frame(&mut frame) {
                 Ok(true) => {}
@@ -389,6 +422,12 @@ impl FrameWorker {
             if !sleep_until(frame.t_us, &self.stop) {
                 return;
             }
+            self.sensors.fill(&mut frame, &self.stop);
+            let outbox = &mut self.outbox;
+            self.sensors.health_changes(|text| {
+                eprintln!("piflowd: {text}");
+                notify(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
+            });
             for g in &mut frame.gyro {
                 for (r, b) in g.rate.iter_mut().zip(bias) {
                     *r -= b;
@@ -405,6 +444,7 @@ impl FrameWorker {
             } else {
                 &[]
             };
+            watch.update(&frame, range_m.is_some(), &mut self.outbox);
             let estimate =
                 t_prev.map(|tp| pipeline.process(&frame.field, tp, frame.t_us, gyro, range_m));
             t_prev = Some(frame.t_us);
@@ -425,10 +465,73 @@ impl FrameWorker {
     fn lost(&mut self, text: &str) {
         eprintln!("piflowd: {text}");
         self.alive.store(false, Ordering::Relaxed);
-        self.outbox.broadcast(&messages::statustext(
-            MavSeverity::MAV_SEVERITY_CRITICAL,
-            text,
-        ));
+        notify(&mut self.outbox, MavSeverity::MAV_SEVERITY_CRITICAL, text);
+    }
+}
+
+/// Frames in a row without gyro samples before the gyro counts as lost.
+const GYRO_LOST_FRAMES: u32 = 3;
+
+/// Reports the gyro and the sonar going silent and coming back, once per
+/// change, as STATUSTEXT (no allocation: fixed texts).
+struct SensorWatch {
+    use_gyro: bool,
+    use_sonar: bool,
+    range_timeout_us: Micros,
+    first_frame_us: Option<Micros>,
+    gyro_gap: u32,
+    gyro_lost: bool,
+    sonar_lost: bool,
+}
+
+impl SensorWatch {
+    fn new(use_gyro: bool, use_sonar: bool, range_timeout_us: Micros) -> Self {
+        Self {
+            use_gyro,
+            use_sonar,
+            range_timeout_us,
+            first_frame_us: None,
+            gyro_gap: 0,
+            gyro_lost: false,
+            sonar_lost: false,
+        }
+    }
+
+    fn update(&mut self, frame: &SensorFrame, range_fresh: bool, outbox: &mut Outbox) {
+        let first = *self.first_frame_us.get_or_insert(frame.t_us);
+        if self.use_gyro && frame.gyro_present {
+            self.gyro_gap = if frame.gyro.is_empty() {
+                self.gyro_gap + 1
+            } else {
+                0
+            };
+            let lost = self.gyro_gap >= GYRO_LOST_FRAMES;
+            if lost != self.gyro_lost {
+                self.gyro_lost = lost;
+                let text = if lost {
+                    "gyro lost: gyro integrals sent as NaN"
+                } else {
+                    "gyro back"
+                };
+                notify(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
+            }
+        }
+        let settled = frame.t_us.saturating_sub(first) > self.range_timeout_us;
+        if self.use_sonar && settled && range_fresh == self.sonar_lost {
+            self.sonar_lost = !range_fresh;
+            let text = if self.sonar_lost {
+                "sonar lost: distance unknown (-1)"
+            } else {
+                "sonar back"
+            };
+            notify(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
+        }
+    }
+}
+
+fn notify(outbox: &mut Outbox, severity: MavSeverity, text: &str) {
+    for m in messages::statustext_chunks(severity, text) {
+        outbox.broadcast(&m);
     }
 }
 

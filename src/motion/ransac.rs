@@ -22,6 +22,13 @@ pub struct RansacConfig {
     pub min_separation: f32,
     /// Seed of the sampler; the same seed gives the same result.
     pub seed: u64,
+    /// Half the resolution step of the vectors (px), if they are quantized
+    /// (CME: 2-px steps → 1). The final fit then treats each vector as
+    /// "somewhere within ± this" instead of exact (see
+    /// [`Ransac::fit_pushed`]).
+    pub quantization: Option<f32>,
+    /// Rounds of the quantization-aware refinement.
+    pub quantization_rounds: u32,
 }
 
 impl Default for RansacConfig {
@@ -33,6 +40,8 @@ impl Default for RansacConfig {
             refinements: 3,
             min_separation: 32.0,
             seed: 0x5eed_f10e,
+            quantization: Some(1.0),
+            quantization_rounds: 8,
         }
     }
 }
@@ -104,6 +113,10 @@ impl Fit {
         }
     }
 }
+
+/// The quantization-aware refinement stops once the translation moves
+/// less than this (px).
+const DEQUANTIZE_TOLERANCE: f32 = 1e-3;
 
 /// Lanes of the inner loops (written so the compiler vectorizes them).
 const LANES: usize = 8;
@@ -242,6 +255,27 @@ impl Pairs {
         (count.iter().sum::<f32>() as usize, ss.iter().sum())
     }
 
+    /// One round of the quantization-aware translation refit: moves every
+    /// target to the point of its box `q ± half_step` (per component)
+    /// nearest to the prediction of `m`, then returns the translation that
+    /// best maps the weighted points onto the moved targets with the
+    /// rotation and scale of `m`.
+    fn box_translation(&self, m: &Similarity, half_step: f32) -> Option<[f32; 2]> {
+        let (mut sw, mut sx, mut sy) = ([0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES]);
+        for ([px, py, qx, qy], w) in self.blocks() {
+            for l in 0..LANES {
+                let (rx, ry) = (m.a * px[l] - m.b * py[l], m.b * px[l] + m.a * py[l]);
+                let tx = qx[l] + (rx + m.tx - qx[l]).clamp(-half_step, half_step);
+                let ty = qy[l] + (ry + m.ty - qy[l]).clamp(-half_step, half_step);
+                sw[l] += w[l];
+                sx[l] += w[l] * (tx - rx);
+                sy[l] += w[l] * (ty - ry);
+            }
+        }
+        let n: f32 = sw.iter().sum();
+        (n >= 1.0).then(|| [sx.iter().sum::<f32>() / n, sy.iter().sum::<f32>() / n])
+    }
+
     /// Weighted least-squares similarity (two passes: centroids, then the
     /// centred cross terms). `None` for fewer than two distinct points.
     fn refit(&self) -> Option<Similarity> {
@@ -369,6 +403,9 @@ impl Ransac {
                 break;
             }
         }
+        if let Some(half_step) = self.config.quantization {
+            model = self.dequantize(model, half_step);
+        }
         Some(Fit {
             model,
             inliers,
@@ -376,6 +413,34 @@ impl Ransac {
             iterations,
             rms: libm::sqrtf(ss / inliers.max(1) as f32),
         })
+    }
+
+    /// Quantization-aware refinement of the translation on the inliers:
+    /// each measured target only says the true one lies within
+    /// `± half_step`. Alternately moves the targets to the nearest point of
+    /// their box and refits the translation, which walks it into the set
+    /// consistent with every box. Where the true displacement varies over
+    /// the field (lens distortion, perspective, rotation) the boxes pin the
+    /// translation down below the step size, removing part of the bias
+    /// rounding leaves in a plain least-squares fit. Rotation and scale
+    /// stay with the plain fit: measured on the simulated rig, refining
+    /// them this way made them worse.
+    fn dequantize(&self, mut model: Similarity, half_step: f32) -> Similarity {
+        for _ in 0..self.config.quantization_rounds {
+            match self.pairs.box_translation(&model, half_step) {
+                // Only the translation: rotation and scale stay with the
+                // plain fit, which is the less biased for them.
+                Some(t) => {
+                    let step = libm::fabsf(t[0] - model.tx) + libm::fabsf(t[1] - model.ty);
+                    (model.tx, model.ty) = (t[0], t[1]);
+                    if step < DEQUANTIZE_TOLERANCE {
+                        break;
+                    }
+                }
+                None => break,
+            }
+        }
+        model
     }
 
     /// Hypothesis search; returns the best minimal model by truncated
@@ -469,6 +534,43 @@ mod tests {
         assert_eq!(
             (0..900).filter(|&i| ransac.is_inlier(i)).count(),
             fit.inliers
+        );
+    }
+
+    #[test]
+    fn quantized_vectors_give_sub_step_translation() {
+        // CME-like: the previous-frame points come rounded to 2-px steps of
+        // displacement; a slight scale change spreads the displacements so
+        // the rounding differs across the field.
+        let (mut plain_err, mut aware_err) = (0.0, 0.0);
+        for k in 0..40 {
+            let t = [3.3 + 0.05 * k as f32, -1.7 + 0.03 * k as f32];
+            let truth = Similarity::from_parts(1.006, 0.0, t);
+            let (mut p, mut q) = (std::vec::Vec::new(), std::vec::Vec::new());
+            for i in 0..900 {
+                let c = [
+                    (i % 30) as f32 * 16.0 - 232.0,
+                    (i / 30) as f32 * 16.0 - 232.0,
+                ];
+                let exact = truth.apply_inverse(c).unwrap();
+                let step = |d: f32| (d / 2.0).round() * 2.0;
+                p.push([c[0] + step(exact[0] - c[0]), c[1] + step(exact[1] - c[1])]);
+                q.push(c);
+            }
+            let fit = |quantization| {
+                let config = RansacConfig {
+                    quantization,
+                    ..RansacConfig::default()
+                };
+                let m = Ransac::new(config).fit(&p, &q).unwrap().model;
+                (m.tx - t[0]).hypot(m.ty - t[1])
+            };
+            plain_err += fit(None);
+            aware_err += fit(Some(1.0));
+        }
+        assert!(
+            aware_err < 0.9 * plain_err,
+            "aware {aware_err} vs plain {plain_err}"
         );
     }
 

@@ -4,8 +4,9 @@
 //! A [`Scenario`] names what to simulate; a [`Rig`] steps through it one
 //! camera frame at a time, producing the frame, its VideoCore CME buffer,
 //! the gyro and sonar samples since the previous frame, and the ground
-//! truth — deterministically for a seed. Every frame is produced without
-//! allocation, so the daemon can run a rig in real time.
+//! truth — deterministically for a seed. Frames are produced without
+//! allocation (single-threaded rendering, views up to ~15 m altitude), so
+//! the daemon can run a rig in real time.
 
 pub mod camera;
 pub mod cme;
@@ -18,7 +19,7 @@ pub mod trajectory;
 
 pub use crate::dataset::TruthRow;
 pub use camera::CameraModel;
-pub use cme::{cme_frame_bytes, CmeEmulator};
+pub use cme::{cme_frame_bytes, CmeEmulator, CmeFaults};
 pub use sensors::{NoiseLevel, NoiseParams};
 pub use texture::TextureSpec;
 pub use trajectory::{Pose, Trajectory};
@@ -152,7 +153,6 @@ pub struct SimStep<'a> {
 }
 
 /// The simulated sensor rig, stepping through a [`Scenario`] frame by frame.
-#[derive(Debug)]
 pub struct Rig {
     scenario: Scenario,
     params: NoiseParams,
@@ -166,7 +166,7 @@ pub struct Rig {
     index: u32,
     next_gyro_us: Micros,
     next_sonar_us: Micros,
-    accumulator: Vec<f32>,
+    blurred: Vec<f32>,
     sharp: Vec<f32>,
     frame: Vec<u8>,
     cme_buffer: Vec<u8>,
@@ -175,7 +175,8 @@ pub struct Rig {
     timing: StepTiming,
 }
 
-/// Cumulative CPU time (of the stepping thread) per stage.
+/// Cumulative CPU time per stage (of the stepping thread and, for
+/// rendering, its worker threads).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct StepTiming {
     /// Frames produced.
@@ -187,7 +188,7 @@ pub struct StepTiming {
 }
 
 /// CPU time of the calling thread, s (0 where the clock is unavailable).
-fn thread_cpu_seconds() -> f64 {
+pub(crate) fn thread_cpu_seconds() -> f64 {
     use nix::time::{clock_gettime, ClockId};
     clock_gettime(ClockId::CLOCK_THREAD_CPUTIME_ID)
         .map(|t| t.tv_sec() as f64 + t.tv_nsec() as f64 * 1e-9)
@@ -199,6 +200,17 @@ const MAX_SUBFRAMES: usize = 8;
 
 /// Half-step of the central differences for velocities and rates, s.
 const DIFF_STEP_S: f64 = 2.5e-4;
+
+impl std::fmt::Debug for Rig {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Rig")
+            .field("scenario", &self.scenario)
+            .field("next_frame", &self.index)
+            .field("renderer", &self.renderer)
+            .field("timing", &self.timing)
+            .finish_non_exhaustive()
+    }
+}
 
 impl Rig {
     /// Loads the texture, draws the trajectory and sensor errors from the
@@ -224,7 +236,7 @@ impl Rig {
         let interval_us = 1e6 / scenario.fps as f64 + 1.0;
         let gyro_per_frame = (interval_us / GYRO_PERIOD_US as f64).ceil() as usize + 9;
         let range_per_frame = (interval_us / SONAR_PERIOD_US as f64).ceil() as usize + 2;
-        let cme = CmeEmulator::new(w, h);
+        let cme = CmeEmulator::new(w, h).with_faults(params.cme_faults, scenario.seed);
         Ok(Rig {
             params,
             start: path.pose(0.0),
@@ -238,7 +250,7 @@ impl Rig {
             index: 0,
             next_gyro_us: FIRST_FRAME_US - 8 * GYRO_PERIOD_US + gyro_phase,
             next_sonar_us: FIRST_FRAME_US - SONAR_PERIOD_US + sonar_phase,
-            accumulator: vec![0.0; pixels],
+            blurred: vec![0.0; pixels],
             sharp: vec![0.0; pixels],
             frame: vec![0; pixels],
             gyro_buffer: Vec::with_capacity(gyro_per_frame),
@@ -261,6 +273,12 @@ impl Rig {
     /// The constant gyro bias of this run, rad/s (sensor frame).
     pub fn gyro_bias(&self) -> [f64; 3] {
         self.gyro.bias()
+    }
+
+    /// Renders with `threads` threads (default 1, which allocates nothing
+    /// per frame). The output does not depend on it, only the time does.
+    pub fn set_render_threads(&mut self, threads: usize) {
+        self.renderer.set_threads(threads);
     }
 
     /// CPU time spent so far rendering frames and emulating the CME.
@@ -292,13 +310,14 @@ impl Rig {
         let t_us = self.scenario.frame_time(index);
         self.collect_gyro(t_us);
         self.collect_range(t_us);
-        let before_render = thread_cpu_seconds();
+        let before_render = thread_cpu_seconds() + self.renderer.worker_cpu_s();
         self.render_frame(sim_seconds(t_us));
         let before_cme = thread_cpu_seconds();
+        let render_s = before_cme + self.renderer.worker_cpu_s() - before_render;
         self.cme.process(&self.frame, &mut self.cme_buffer);
         let after_cme = thread_cpu_seconds();
         self.timing.frames += 1;
-        self.timing.render_s += before_cme - before_render;
+        self.timing.render_s += render_s;
         self.timing.cme_s += after_cme - before_cme;
         let truth = self.truth(index, t_us);
         self.index += 1;
@@ -350,16 +369,16 @@ impl Rig {
         }
         let centre = self.path.pose(t);
         self.renderer
-            .render_blurred(&centre, &poses[..n], &mut self.sharp, &mut self.accumulator);
+            .render_blurred(&centre, &poses[..n], &mut self.sharp, &mut self.blurred);
         let gain = (1.0 + p.flicker_sigma * self.image_rng.gaussian()) as f32;
         let sigma = p.image_sigma;
-        for (out, &value) in self.frame.iter_mut().zip(&self.accumulator) {
+        for (out, &value) in self.frame.iter_mut().zip(&self.blurred) {
             let noise = if sigma > 0.0 {
                 sigma * self.image_rng.fast_gaussian()
             } else {
                 0.0
             };
-            *out = (gain * value + noise).round().clamp(0.0, 255.0) as u8;
+            *out = render::to_gray(gain * value + noise);
         }
     }
 

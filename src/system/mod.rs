@@ -14,6 +14,7 @@ mod init;
 pub mod log;
 pub mod modules;
 pub mod mounts;
+pub mod rt;
 pub mod stage1;
 pub mod supervisor;
 pub mod watchdog;

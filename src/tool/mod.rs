@@ -1,5 +1,7 @@
 //! Subcommands of the host tool `piflow`.
 
 pub mod bench;
+pub mod eval;
 pub mod param;
+pub mod replay;
 pub mod sim;

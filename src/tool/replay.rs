@@ -1,0 +1,416 @@
+//! `piflow replay DIR [--out FILE.csv]`: runs the estimation pipeline on a
+//! recorded dataset and writes one row per frame.
+
+use std::fmt;
+use std::fs::File;
+use std::io::{self, BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use crate::dataset::{Dataset, DatasetError};
+use crate::flow::cme::{self, CmeError, ImvFile, Selection};
+use crate::flow::MotionField;
+use crate::motion::{CameraModel, Intrinsics};
+use crate::odometry::{latest_range_reading, Estimate, Pipeline, PipelineConfig};
+use crate::sensors::{GyroSample, RangeSample};
+use crate::time::Micros;
+
+/// Command-line options of `piflow replay`.
+#[derive(clap::Args, Debug)]
+pub struct ReplayArgs {
+    /// Dataset directory (vectors.imv, meta.json, frames.csv, gyro.csv, range.csv).
+    pub dir: PathBuf,
+    /// Write the per-frame estimates here (CSV); stdout otherwise.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    #[command(flatten)]
+    pub pipeline: PipelineArgs,
+}
+
+/// Pipeline settings exposed on the command line.
+#[derive(clap::Args, Debug, Clone, Copy)]
+pub struct PipelineArgs {
+    /// CME vectors with a larger SAD are dropped.
+    #[arg(long)]
+    pub max_sad: Option<u16>,
+    /// RANSAC inlier threshold (px).
+    #[arg(long)]
+    pub threshold: Option<f32>,
+    /// RANSAC seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
+}
+
+impl PipelineArgs {
+    /// The pipeline settings for `camera` with these overrides.
+    pub fn config(&self, camera: CameraModel) -> PipelineConfig {
+        let mut config = PipelineConfig {
+            camera,
+            ..PipelineConfig::default()
+        };
+        if let Some(max_sad) = self.max_sad {
+            config.max_sad = max_sad;
+        }
+        if let Some(threshold) = self.threshold {
+            config.ransac.threshold = threshold;
+        }
+        if let Some(seed) = self.seed {
+            config.ransac.seed = seed;
+        }
+        config
+    }
+}
+
+/// The inputs of a replay, borrowed from a dataset.
+#[derive(Clone, Copy, Debug)]
+pub struct Recording<'a> {
+    /// Frame width in pixels.
+    pub width: u32,
+    /// Frame height in pixels.
+    pub height: u32,
+    /// Camera model of the recording.
+    pub camera: CameraModel,
+    /// Timestamp of every frame.
+    pub frame_times: &'a [Micros],
+    /// CME buffers of every frame, concatenated.
+    pub imv: &'a [u8],
+    /// Gyro samples, time order.
+    pub gyro: &'a [GyroSample],
+    /// Range readings, time order.
+    pub range: &'a [RangeSample],
+}
+
+impl<'a> Recording<'a> {
+    /// Borrows the inputs of `ds`.
+    pub fn from_dataset(ds: &'a Dataset) -> Self {
+        let m = &ds.meta;
+        Self {
+            width: m.width,
+            height: m.height,
+            camera: CameraModel {
+                intrinsics: Intrinsics {
+                    fx: m.intrinsics.fx as f32,
+                    fy: m.intrinsics.fy as f32,
+                    cx: m.intrinsics.cx as f32,
+                    cy: m.intrinsics.cy as f32,
+                },
+                distortion: m.distortion.map(|k| k as f32),
+            },
+            frame_times: &ds.frame_times,
+            imv: &ds.imv,
+            gyro: &ds.gyro,
+            range: &ds.range,
+        }
+    }
+}
+
+/// One replayed frame.
+#[derive(Clone, Copy, Debug)]
+pub struct ReplayRow {
+    /// Frame index (the estimate covers frame − 1 → frame).
+    pub frame: usize,
+    /// The pipeline's output.
+    pub estimate: Estimate,
+    /// What the CME selection did.
+    pub selection: Selection,
+    /// Time spent on selection and estimation (µs).
+    pub elapsed_us: f64,
+}
+
+/// Why a replay could not run.
+#[derive(Debug)]
+pub enum ReplayError {
+    /// The dataset could not be loaded.
+    Dataset(DatasetError),
+    /// The motion vectors do not fit the frame size.
+    Vectors { file: PathBuf, error: CmeError },
+    /// The motion file and the frame list disagree.
+    FrameCount {
+        file: PathBuf,
+        imv_frames: usize,
+        timestamps: usize,
+    },
+    /// Timestamps go backwards.
+    Unsorted { file: PathBuf, index: usize },
+    /// Writing the output failed.
+    Io { file: PathBuf, error: io::Error },
+}
+
+impl fmt::Display for ReplayError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Dataset(e) => write!(f, "{e}"),
+            Self::Vectors { file, error } => write!(f, "{}: {error}", file.display()),
+            Self::FrameCount {
+                file,
+                imv_frames,
+                timestamps,
+            } => write!(
+                f,
+                "{}: {imv_frames} frames of vectors but {timestamps} frame timestamps",
+                file.display()
+            ),
+            Self::Unsorted { file, index } => write!(
+                f,
+                "{}: timestamp {index} is earlier than the one before",
+                file.display()
+            ),
+            Self::Io { file, error } => write!(f, "{}: {error}", file.display()),
+        }
+    }
+}
+
+impl std::error::Error for ReplayError {}
+
+impl From<DatasetError> for ReplayError {
+    fn from(e: DatasetError) -> Self {
+        Self::Dataset(e)
+    }
+}
+
+/// Checks that `times` never decreases; returns the first offending index.
+fn first_unsorted(times: impl Iterator<Item = Micros>) -> Option<usize> {
+    let mut last = 0;
+    for (i, t) in times.enumerate() {
+        if t < last {
+            return Some(i);
+        }
+        last = t;
+    }
+    None
+}
+
+/// Gyro samples from the last one at or before `t0` to the first one at or
+/// after `t1`.
+fn gyro_window(gyro: &[GyroSample], t0: Micros, t1: Micros) -> &[GyroSample] {
+    let lo = gyro.partition_point(|s| s.t_us <= t0).saturating_sub(1);
+    let hi = (gyro.partition_point(|s| s.t_us < t1) + 1).min(gyro.len());
+    &gyro[lo..hi.max(lo)]
+}
+
+/// Runs the pipeline over every frame interval of `rec`; `progress` is
+/// called after each frame. `dir` names the dataset in errors.
+pub fn replay(
+    rec: &Recording<'_>,
+    config: &PipelineConfig,
+    dir: &Path,
+    mut progress: impl FnMut(usize),
+) -> Result<Vec<ReplayRow>, ReplayError> {
+    let imv_file = dir.join("vectors.imv");
+    let imv =
+        ImvFile::parse(rec.imv, rec.width, rec.height).map_err(|error| ReplayError::Vectors {
+            file: imv_file.clone(),
+            error,
+        })?;
+    if imv.len() != rec.frame_times.len() {
+        return Err(ReplayError::FrameCount {
+            file: imv_file,
+            imv_frames: imv.len(),
+            timestamps: rec.frame_times.len(),
+        });
+    }
+    let sorted = [
+        (
+            "frames.csv",
+            first_unsorted(rec.frame_times.iter().copied()),
+        ),
+        ("gyro.csv", first_unsorted(rec.gyro.iter().map(|s| s.t_us))),
+        (
+            "range.csv",
+            first_unsorted(rec.range.iter().map(|s| s.t_us)),
+        ),
+    ];
+    if let Some((name, Some(index))) = sorted.into_iter().find(|(_, i)| i.is_some()) {
+        return Err(ReplayError::Unsorted {
+            file: dir.join(name),
+            index,
+        });
+    }
+    let mut pipeline = Box::new(Pipeline::new(*config));
+    let mut field = Box::new(MotionField::new(rec.width, rec.height));
+    let mut rows = Vec::with_capacity(imv.len());
+    for (frame, buffer) in imv.frames().enumerate().skip(1) {
+        let (t0, t1) = (rec.frame_times[frame - 1], rec.frame_times[frame]);
+        let gyro = gyro_window(rec.gyro, t0, t1);
+        let range = latest_range_reading(rec.range, t1, config.range_timeout_us);
+        let start = Instant::now();
+        let selection = cme::select(&buffer, config.max_sad, &mut field);
+        let estimate = pipeline.process_reading(&field, t0, t1, gyro, range);
+        let elapsed_us = start.elapsed().as_secs_f64() * 1e6;
+        rows.push(ReplayRow {
+            frame,
+            estimate,
+            selection,
+            elapsed_us,
+        });
+        progress(frame);
+    }
+    Ok(rows)
+}
+
+/// Header of the replay CSV.
+pub const CSV_HEADER: &str = "t_us,vx,vy,yaw_rate,yaw,quality,inliers,x,y";
+
+/// Writes the rows as CSV ([`CSV_HEADER`]).
+pub fn write_csv(rows: &[ReplayRow], mut w: impl Write) -> io::Result<()> {
+    writeln!(w, "{CSV_HEADER}")?;
+    for r in rows {
+        let e = &r.estimate;
+        writeln!(
+            w,
+            "{},{:.5},{:.5},{:.5},{:.5},{},{},{:.5},{:.5}",
+            e.t_us,
+            e.velocity[0],
+            e.velocity[1],
+            e.yaw_rate,
+            e.yaw,
+            e.quality,
+            e.inliers,
+            e.position[0],
+            e.position[1]
+        )?;
+    }
+    w.flush()
+}
+
+/// A progress bar on a terminal (hidden otherwise).
+pub fn progress_bar(frames: usize) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(frames as u64);
+    if let Ok(style) =
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} frames ({eta} left)")
+    {
+        bar.set_style(style);
+    }
+    bar
+}
+
+/// Loads `dir` and replays it with a progress bar.
+pub fn load_and_replay(
+    dir: &Path,
+    args: &PipelineArgs,
+) -> Result<(Dataset, Vec<ReplayRow>), ReplayError> {
+    let ds = Dataset::load(dir)?;
+    let rec = Recording::from_dataset(&ds);
+    let bar = progress_bar(ds.frame_times.len().saturating_sub(1));
+    let rows = replay(&rec, &args.config(rec.camera), dir, |_| bar.inc(1))?;
+    bar.finish_and_clear();
+    Ok((ds, rows))
+}
+
+/// `piflow replay`.
+pub fn run(args: &ReplayArgs) -> Result<(), ReplayError> {
+    let (_, rows) = load_and_replay(&args.dir, &args.pipeline)?;
+    match &args.out {
+        Some(path) => {
+            let io_err = |error| ReplayError::Io {
+                file: path.clone(),
+                error,
+            };
+            let file = File::create(path).map_err(io_err)?;
+            write_csv(&rows, BufWriter::new(file)).map_err(io_err)
+        }
+        None => write_csv(&rows, io::stdout().lock()).map_err(|error| ReplayError::Io {
+            file: PathBuf::from("<stdout>"),
+            error,
+        }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gyro_window_brackets_the_interval() {
+        let gyro: Vec<GyroSample> = (0..10)
+            .map(|i| GyroSample {
+                t_us: i * 1000,
+                rate: [0.0; 3],
+            })
+            .collect();
+        let w = gyro_window(&gyro, 2500, 5200);
+        assert_eq!((w[0].t_us, w[w.len() - 1].t_us), (2000, 6000));
+        let w = gyro_window(&gyro, 3000, 5000);
+        assert_eq!((w[0].t_us, w[w.len() - 1].t_us), (3000, 5000));
+        assert!(gyro_window(&[], 0, 10).is_empty());
+    }
+
+    fn recording<'a>(times: &'a [Micros], imv: &'a [u8]) -> Recording<'a> {
+        Recording {
+            width: 64,
+            height: 32,
+            camera: CameraModel::camera_v2(64, 32),
+            frame_times: times,
+            imv,
+            gyro: &[],
+            range: &[],
+        }
+    }
+
+    #[test]
+    fn inconsistent_inputs_name_the_file() {
+        let dir = Path::new("/data/run1");
+        let bytes = vec![0u8; cme::frame_bytes(64, 32) * 2 + 3];
+        let err = replay(
+            &recording(&[0, 1], &bytes),
+            &PipelineConfig::default(),
+            dir,
+            |_| {},
+        )
+        .unwrap_err();
+        assert!(
+            err.to_string().starts_with("/data/run1/vectors.imv:"),
+            "{err}"
+        );
+
+        let bytes = vec![0u8; cme::frame_bytes(64, 32) * 2];
+        let err = replay(
+            &recording(&[0], &bytes),
+            &PipelineConfig::default(),
+            dir,
+            |_| {},
+        )
+        .unwrap_err();
+        assert!(
+            err.to_string().contains("2 frames of vectors but 1"),
+            "{err}"
+        );
+
+        let err = replay(
+            &recording(&[5, 1], &bytes),
+            &PipelineConfig::default(),
+            dir,
+            |_| {},
+        )
+        .unwrap_err();
+        assert!(
+            err.to_string().starts_with("/data/run1/frames.csv:"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn rows_cover_every_interval_and_csv_has_the_columns() {
+        let frames = 4;
+        let bytes = vec![0u8; cme::frame_bytes(64, 32) * frames];
+        let times = [0, 33_333, 66_666, 100_000];
+        let rows = replay(
+            &recording(&times, &bytes),
+            &PipelineConfig::default(),
+            Path::new("."),
+            |_| {},
+        )
+        .unwrap();
+        assert_eq!(rows.len(), 3);
+        assert!(rows
+            .iter()
+            .all(|r| r.selection == Selection::NoMotionInfo && r.estimate.quality == 0));
+        let mut out = Vec::new();
+        write_csv(&rows, &mut out).unwrap();
+        let text = String::from_utf8(out).unwrap();
+        let mut lines = text.lines();
+        assert_eq!(lines.next(), Some(CSV_HEADER));
+        assert!(lines.next().unwrap().starts_with("33333,"));
+        assert_eq!(text.lines().count(), 4);
+    }
+}

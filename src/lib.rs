@@ -27,5 +27,6 @@ pub mod params;
 pub mod sim;
 #[cfg(feature = "std")]
 pub mod system;
-#[cfg(feature = "std")]
+/// The host tool's subcommands (its `eval` draws plots).
+#[cfg(feature = "plot")]
 pub mod tool;

@@ -134,6 +134,7 @@ fn daemon_worker(cli: &Cli, overrides: &Overrides, stop: &AtomicBool) -> Result<
 /// As PID 1: bring the system up, then keep the daemon running forever.
 fn run_as_init() -> ! {
     let pid1 = Pid1::boot();
+    piflow::system::rt::lock_memory();
     let args = std::iter::once("piflowd".to_string()).chain(pid1.daemon_args().iter().cloned());
     let cli = Cli::try_parse_from(args).unwrap_or_else(|error| {
         log::error(&format!(

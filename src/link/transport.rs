@@ -309,7 +309,7 @@ pub fn open_tty(path: &std::path::Path, baud: u32) -> io::Result<File> {
 /// does on Linux. (The libc crate binds cfsetspeed on 32-bit ARM glibc to
 /// the versioned symbol `cfsetspeed@GLIBC_2.4`, which the fully static
 /// image build cannot link.)
-fn set_speed(tio: &mut termios::Termios, rate: BaudRate) {
+pub fn set_speed(tio: &mut termios::Termios, rate: BaudRate) {
     tio.control_flags &= !(termios::ControlFlags::CBAUD | termios::ControlFlags::CIBAUD);
     tio.control_flags |= termios::ControlFlags::from_bits_retain(rate as nix::libc::tcflag_t);
 }

@@ -157,7 +157,7 @@ pub fn open_tty(path: &str) -> io::Result<OwnedFd> {
     .map_err(context)?;
     let mut tio = termios::tcgetattr(fd.as_fd()).map_err(context)?;
     termios::cfmakeraw(&mut tio);
-    termios::cfsetspeed(&mut tio, BaudRate::B9600).map_err(context)?;
+    crate::link::transport::set_speed(&mut tio, BaudRate::B9600);
     tio.control_flags &= !(ControlFlags::PARENB | ControlFlags::CSTOPB | ControlFlags::CSIZE);
     tio.control_flags |= ControlFlags::CS8 | ControlFlags::CLOCAL | ControlFlags::CREAD;
     tio.control_chars[SpecialCharacterIndices::VMIN as usize] = 0;

@@ -26,7 +26,8 @@ define PIFLOW_VENDOR_CRATES
 endef
 PIFLOW_PRE_BUILD_HOOKS += PIFLOW_VENDOR_CRATES
 
-PIFLOW_CARGO_BUILD_OPTS = --bin piflowd --no-default-features --features std
+# rpi: the L3GD20H driver on the Pi's I2C and GPIO (rppal).
+PIFLOW_CARGO_BUILD_OPTS = --bin piflowd --no-default-features --features rpi
 
 define PIFLOW_INSTALL_TARGET_CMDS
 	$(INSTALL) -D -m 0755 $(@D)/target/$(RUSTC_TARGET_NAME)/release/piflowd \

@@ -257,6 +257,17 @@ args = ["--link", "serial:/dev/ttyAMA0:115200"]
     }
 
     #[test]
+    fn unknown_keys_are_errors_in_every_table() {
+        for text in [
+            "colour = 1\n",
+            "[watchdog]\ntimeout = 3\n",
+            "[data]\ndevice = \"/dev/x\"\nmount_point = \"/d\"\nfstype = \"ext4\"\ntemplate = \"/t\"\nsize = 3\n",
+        ] {
+            assert!(toml::from_str::<SystemConfig>(text).is_err(), "{text:?} accepted");
+        }
+    }
+
+    #[test]
     fn empty_file_gives_defaults() {
         let config: SystemConfig = toml::from_str("").unwrap();
         assert_eq!(config, SystemConfig::default());

@@ -19,6 +19,7 @@ build:
 test: setup check unit interop qemu-test
 
 setup: venv
+	tests/qemu/install-deps.sh host
 
 venv: $(VENV)/.installed
 $(VENV)/.installed: tests/interop/requirements.txt

@@ -4,6 +4,7 @@
 #   tests/qemu/install-deps.sh cross   # cross Rust + linkers
 #   tests/qemu/install-deps.sh image   # cross + genimage, filesystems, kmod
 #   tests/qemu/install-deps.sh qemu    # image + qemu-system-arm
+#   tests/qemu/install-deps.sh host    # what the host tool needs (plot fonts)
 set -eu
 
 what=${1:-qemu}
@@ -12,12 +13,14 @@ cross_pkgs="rustc-web libstd-rust-web-dev:armhf libstd-rust-web-dev:arm64 \
 gcc-arm-linux-gnueabihf gcc-aarch64-linux-gnu libc6-dev-armhf-cross libc6-dev-arm64-cross file"
 image_pkgs="genimage mtools dosfstools squashfs-tools e2fsprogs kmod cpio device-tree-compiler"
 qemu_pkgs="qemu-system-arm"
+host_pkgs="fonts-dejavu-core"
 
 case "$what" in
     cross) pkgs="$cross_pkgs" ;;
     image) pkgs="$cross_pkgs $image_pkgs" ;;
     qemu) pkgs="$cross_pkgs $image_pkgs $qemu_pkgs" ;;
-    *) echo "usage: $0 cross|image|qemu" >&2; exit 2 ;;
+    host) pkgs="$host_pkgs" ;;
+    *) echo "usage: $0 cross|image|qemu|host" >&2; exit 2 ;;
 esac
 
 missing=""

@@ -12,7 +12,6 @@
 //! - `frames/NNNNNN.pgm` (optional): the raw gray frames.
 
 use crate::sensors::{GyroSample, RangeSample};
-use crate::sim::cme_frame_bytes;
 use crate::time::Micros;
 use serde::{Deserialize, Serialize};
 use std::fs::File;
@@ -136,7 +135,7 @@ impl Meta {
 
     /// Size of one frame's CME buffer in `vectors.imv`.
     pub fn cme_frame_bytes(&self) -> usize {
-        cme_frame_bytes(self.width, self.height)
+        crate::flow::cme::frame_bytes(self.width, self.height)
     }
 }
 

@@ -1,12 +1,14 @@
 //! The CME emulator against ground truth: buffer format, pure translation,
 //! rotation about the optical axis.
 
+use piflow::flow::cme::frame_bytes;
+use piflow::flow::cme::grid;
 use piflow::sim::camera::CameraModel;
-use piflow::sim::cme::{cme_grid, CmeEmulator};
+use piflow::sim::cme::CmeEmulator;
 use piflow::sim::ground::Ground;
 use piflow::sim::render::{ground_point, view_pixel, Renderer};
 use piflow::sim::texture::{Texture, TextureSpec};
-use piflow::sim::{cme_frame_bytes, NoiseLevel, Pose, Rig, Scenario, Trajectory, TEXEL_M};
+use piflow::sim::{NoiseLevel, Pose, Rig, Scenario, Trajectory, TEXEL_M};
 
 fn renderer(spec: &TextureSpec, width: u32, height: u32) -> Renderer {
     let texture = Texture::load(spec, 7).expect("texture loads");
@@ -47,7 +49,7 @@ fn true_vectors(
     prev: &Pose,
     cur: &Pose,
 ) -> Vec<Option<(f64, f64)>> {
-    let (cols, rows) = cme_grid(width, height);
+    let (cols, rows) = grid(width, height);
     let mut out = Vec::new();
     for by in 0..rows {
         for bx in 0..cols {
@@ -87,9 +89,9 @@ fn buffer_format_on_a_noisy_flight() {
         height: 136,
         ..Scenario::default()
     };
-    assert_eq!(cme_grid(200, 136), (14, 9));
-    assert_eq!(cme_frame_bytes(200, 136), 14 * 9 * 4);
-    assert_eq!(cme_frame_bytes(480, 480), 31 * 30 * 4);
+    assert_eq!(grid(200, 136), (14, 9));
+    assert_eq!(frame_bytes(200, 136), 14 * 9 * 4);
+    assert_eq!(frame_bytes(480, 480), 31 * 30 * 4);
     let mut rig = Rig::new(&scenario).expect("rig");
     let mut nonzero = 0;
     while let Some(step) = rig.step() {
@@ -263,7 +265,7 @@ struct Judged {
 fn judge_run(scenario: &Scenario) -> Vec<Vec<Vec<Option<Judged>>>> {
     let mut rig = Rig::new(scenario).expect("rig");
     let camera = rig.intrinsics();
-    let (cols, _) = cme_grid(scenario.width, scenario.height);
+    let (cols, _) = grid(scenario.width, scenario.height);
     let mut frames = Vec::new();
     let mut prev_t = None;
     while let Some((t, cme)) = rig.step().map(|s| (s.t_us, s.cme.to_vec())) {
@@ -449,7 +451,7 @@ fn velocity_agreement(trajectory: Trajectory) -> f64 {
     };
     let mut rig = Rig::new(&scenario).expect("rig");
     let camera = rig.intrinsics();
-    let (cols, _) = cme_grid(320, 240);
+    let (cols, _) = grid(320, 240);
     let (mut good, mut total) = (0, 0);
     while let Some(step) = rig.step() {
         if step.index == 0 {

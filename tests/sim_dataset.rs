@@ -1,8 +1,9 @@
 //! Dataset files: write → load roundtrip, and clear errors on damaged files.
 
 use piflow::dataset::{Dataset, DatasetWriter, Meta, TruthRow};
+use piflow::flow::cme::frame_bytes;
 use piflow::sensors::{GyroSample, RangeSample};
-use piflow::sim::{cme_frame_bytes, NoiseLevel, Rig, Scenario, TextureSpec, Trajectory};
+use piflow::sim::{NoiseLevel, Rig, Scenario, TextureSpec, Trajectory};
 use std::path::Path;
 
 struct Recorded {
@@ -63,14 +64,14 @@ fn write_then_load_gives_back_every_value() {
     );
     assert_eq!(scenario.texture, "procedural");
     assert_eq!(d.imv, recorded.imv);
-    assert_eq!(d.imv.len(), 30 * cme_frame_bytes(80, 64));
+    assert_eq!(d.imv.len(), 30 * frame_bytes(80, 64));
     assert_eq!(d.frame_times, recorded.times);
     assert_eq!(d.gyro, recorded.gyro);
     assert_eq!(d.range, recorded.range);
     assert_eq!(d.truth, recorded.truth);
     assert_eq!(
         d.cme_frame(29),
-        Some(&recorded.imv[29 * cme_frame_bytes(80, 64)..])
+        Some(&recorded.imv[29 * frame_bytes(80, 64)..])
     );
     assert_eq!(d.cme_frame(30), None);
     let pgm = std::fs::read(dir.path().join("frames/000029.pgm")).expect("pgm");
@@ -107,7 +108,7 @@ fn truncated_imv_names_the_file_and_sizes() {
         "expected size: {err}"
     );
     // A whole frame missing is a count mismatch with meta.json.
-    std::fs::write(&path, &imv[..imv.len() - cme_frame_bytes(80, 64)]).expect("drop frame");
+    std::fs::write(&path, &imv[..imv.len() - frame_bytes(80, 64)]).expect("drop frame");
     assert!(load_error(dir.path()).contains("30 frames"));
 }
 

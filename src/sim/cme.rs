@@ -48,20 +48,6 @@ use faults::{write_entry, FaultInjector};
 /// Search range of the hardware, full-resolution pixels.
 pub const MAX_DISPLACEMENT: i32 = 64;
 
-/// Size in bytes of one frame's CME buffer for a `width`×`height` frame.
-pub fn cme_frame_bytes(width: u32, height: u32) -> usize {
-    let (cols, rows) = cme_grid(width, height);
-    cols * rows * 4
-}
-
-/// Buffer grid `(cols, rows)`, the padding column included.
-pub fn cme_grid(width: u32, height: u32) -> (usize, usize) {
-    (
-        width.div_ceil(16) as usize + 1,
-        height.div_ceil(16) as usize,
-    )
-}
-
 /// A gray image with a stride, padded to whole macroblocks.
 #[derive(Clone, Default)]
 struct Plane {
@@ -196,7 +182,7 @@ impl CmeEmulator {
     /// An emulator for `width`×`height` frames (both ≥ 16), without
     /// injected failures.
     pub fn new(width: u32, height: u32) -> Self {
-        let (cols, rows) = cme_grid(width, height);
+        let (cols, rows) = crate::flow::cme::grid(width, height);
         let (pw, ph) = ((cols - 1) * 16, rows * 16);
         Self {
             width: width as usize,

@@ -19,7 +19,7 @@ pub mod trajectory;
 
 pub use crate::dataset::TruthRow;
 pub use camera::CameraModel;
-pub use cme::{cme_frame_bytes, CmeEmulator, CmeFaults};
+pub use cme::{CmeEmulator, CmeFaults};
 pub use sensors::{NoiseLevel, NoiseParams};
 pub use texture::TextureSpec;
 pub use trajectory::{Pose, Trajectory};

@@ -48,31 +48,14 @@ impl GyroWindow<'_> {
         self.incomplete.is_none()
     }
 
-    /// ∫ rate dt over [t0, t1] in rad (trapezoids, linear interpolation at
-    /// both ends); None unless the window is complete.
+    /// ∫ rate dt over [t0, t1] in rad (linear interpolation between samples
+    /// and at both ends, as the pipeline integrates); None unless the window
+    /// is complete.
     pub fn integrate(&self, t0: Micros, t1: Micros) -> Option<[f32; 3]> {
         if !self.is_complete() {
             return None;
         }
-        let mut sum = [0.0f32; 3];
-        for pair in self.samples.windows(2) {
-            let (a, b) = (pair[0], pair[1]);
-            let (u0, u1) = (a.t_us.max(t0), b.t_us.min(t1));
-            if u1 <= u0 {
-                continue;
-            }
-            let span = (b.t_us - a.t_us) as f32;
-            let at = |u: Micros| -> [f32; 3] {
-                let w = (u - a.t_us) as f32 / span;
-                core::array::from_fn(|k| a.rate[k] + w * (b.rate[k] - a.rate[k]))
-            };
-            let (r0, r1) = (at(u0), at(u1));
-            let dt = (u1 - u0) as f32 * 1e-6;
-            for k in 0..3 {
-                sum[k] += 0.5 * (r0[k] + r1[k]) * dt;
-            }
-        }
-        Some(sum)
+        crate::motion::gyro::integrate(self.samples, t0, t1, 0, [0.0; 3]).map(|r| r.angle)
     }
 }
 

@@ -27,8 +27,9 @@ pub struct Estimate {
     /// right-hand rule, not gyro-compensated): under pure rotation it equals
     /// the integrated gyro angle. Only meaningful when `quality > 0`.
     pub flow_rad: [f32; 2],
-    /// Integrated gyro angle over the interval about x, y, z (rad); `None`
-    /// without a gyro.
+    /// Integrated gyro angle over the interval about x, y, z (rad),
+    /// corrected with the pipeline's gyro bias estimate; `None` without a
+    /// gyro (or samples not covering the interval).
     pub gyro_rad: Option<[f32; 3]>,
     /// Metric velocity of the sensor over the ground along x and y (m/s).
     pub velocity: [f32; 2],

@@ -11,6 +11,14 @@ use crate::flow::MAX_VECTORS;
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RansacConfig {
     /// Inlier distance (same unit as the points; ideal pixels in the pipeline).
+    ///
+    /// The default of 2 px keeps every correct 2-px-step CME vector (its
+    /// rounding error is within ±1 px per axis, ≤ 1.41 px) but drops most
+    /// vectors one step off. Those are not symmetric about the truth: on
+    /// the simulated rig they lag the motion (the search settles on a
+    /// predictor's step), and with a 2.5-px threshold they made the fitted
+    /// rotation 0.2 % short in steady turns (1.0–1.3° of heading after
+    /// 30 s of circles, 0.45–0.55° with 2 px).
     pub threshold: f32,
     /// Probability of drawing at least one all-inlier sample (P).
     pub confidence: f32,
@@ -34,7 +42,7 @@ pub struct RansacConfig {
 impl Default for RansacConfig {
     fn default() -> Self {
         Self {
-            threshold: 2.5,
+            threshold: 2.0,
             confidence: 0.99,
             max_iterations: 200,
             refinements: 3,

@@ -88,7 +88,7 @@ def main():
     ap.add_argument("--fields", type=int, default=50)
     ap.add_argument("--passes", type=int, default=200)
     ap.add_argument("--outliers", type=float, default=0.2)
-    ap.add_argument("--threshold", type=float, default=2.5, help="RANSAC threshold (px), as piflow's default")
+    ap.add_argument("--threshold", type=float, default=2.0, help="RANSAC threshold (px), as piflow's default")
     args = ap.parse_args()
 
     cv2.setNumThreads(1)

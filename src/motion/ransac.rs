@@ -240,11 +240,10 @@ impl Pairs {
         )
     }
 
-    /// Sets the weights to the inliers of `m`; returns their count and the
-    /// sum of their squared residuals.
-    fn mark(&mut self, m: &Similarity, th2: f32) -> (usize, f32) {
-        let mut ss = [0.0f32; LANES];
-        let mut count = [0.0f32; LANES];
+    /// Sets the weights to the inliers of `m` and, in the same pass,
+    /// gathers what the least-squares refit on them needs.
+    fn mark(&mut self, m: &Similarity, th2: f32) -> Marked {
+        let mut acc = [[0.0f32; LANES]; MOMENTS + 1];
         let columns = self
             .px
             .chunks_exact(LANES)
@@ -252,15 +251,29 @@ impl Pairs {
             .zip(self.qx.chunks_exact(LANES).zip(self.qy.chunks_exact(LANES)));
         for (((px, py), (qx, qy)), w) in columns.zip(self.weight.chunks_exact_mut(LANES)) {
             for l in 0..LANES {
-                let ex = m.a * px[l] - m.b * py[l] + m.tx - qx[l];
-                let ey = m.b * px[l] + m.a * py[l] + m.ty - qy[l];
+                let (x, y, u, v) = (px[l], py[l], qx[l], qy[l]);
+                let ex = m.a * x - m.b * y + m.tx - u;
+                let ey = m.b * x + m.a * y + m.ty - v;
                 let r2 = ex * ex + ey * ey;
-                w[l] = if r2 < th2 { 1.0 } else { 0.0 };
-                count[l] += w[l];
-                ss[l] += w[l] * r2;
+                let wl = if r2 < th2 { 1.0 } else { 0.0 };
+                w[l] = wl;
+                acc[0][l] += wl;
+                acc[1][l] += wl * x;
+                acc[2][l] += wl * y;
+                acc[3][l] += wl * u;
+                acc[4][l] += wl * v;
+                acc[5][l] += wl * (u * x + v * y);
+                acc[6][l] += wl * (v * x - u * y);
+                acc[7][l] += wl * (x * x + y * y);
+                acc[8][l] += wl * r2;
             }
         }
-        (count.iter().sum::<f32>() as usize, ss.iter().sum())
+        let sums = acc.map(|s| s.iter().sum::<f32>());
+        Marked {
+            inliers: sums[0] as usize,
+            ss: sums[MOMENTS],
+            moments: core::array::from_fn(|i| sums[i]),
+        }
     }
 
     /// One round of the quantization-aware translation refit: moves every
@@ -283,36 +296,34 @@ impl Pairs {
         let n: f32 = sw.iter().sum();
         (n >= 1.0).then(|| [sx.iter().sum::<f32>() / n, sy.iter().sum::<f32>() / n])
     }
+}
 
-    /// Weighted least-squares similarity (two passes: centroids, then the
-    /// centred cross terms). `None` for fewer than two distinct points.
+/// Sums over the inliers for the least-squares refit: count, Σx, Σy, Σu,
+/// Σv, Σ(ux + vy), Σ(vx − uy), Σ(x² + y²) for pairs (x, y) → (u, v).
+const MOMENTS: usize = 8;
+
+/// Inliers of a model and their moments, from [`Pairs::mark`].
+#[derive(Clone, Copy, Debug)]
+struct Marked {
+    inliers: usize,
+    /// Sum of the inliers' squared residuals.
+    ss: f32,
+    moments: [f32; MOMENTS],
+}
+
+impl Marked {
+    /// Least-squares similarity of the inliers (centred moments; the
+    /// points are about the principal point, so the raw sums lose nothing
+    /// in f32). `None` for fewer than two distinct points.
     fn refit(&self) -> Option<Similarity> {
-        let mut sums = [[0.0f32; LANES]; 5];
-        for ([px, py, qx, qy], w) in self.blocks() {
-            for l in 0..LANES {
-                sums[0][l] += w[l];
-                sums[1][l] += w[l] * px[l];
-                sums[2][l] += w[l] * py[l];
-                sums[3][l] += w[l] * qx[l];
-                sums[4][l] += w[l] * qy[l];
-            }
-        }
-        let [sw, spx, spy, sqx, sqy] = sums.map(|s| s.iter().sum::<f32>());
+        let [sw, spx, spy, sqx, sqy, sre, sim, spp] = self.moments;
         if sw < 2.0 {
             return None;
         }
         let (mpx, mpy, mqx, mqy) = (spx / sw, spy / sw, sqx / sw, sqy / sw);
-        let mut cross = [[0.0f32; LANES]; 3];
-        for ([px, py, qx, qy], w) in self.blocks() {
-            for l in 0..LANES {
-                let (x, y) = (px[l] - mpx, py[l] - mpy);
-                let (u, v) = (qx[l] - mqx, qy[l] - mqy);
-                cross[0][l] += w[l] * (u * x + v * y);
-                cross[1][l] += w[l] * (v * x - u * y);
-                cross[2][l] += w[l] * (x * x + y * y);
-            }
-        }
-        let [re, im, pp] = cross.map(|s| s.iter().sum::<f32>());
+        let re = sre - sw * (mqx * mpx + mqy * mpy);
+        let im = sim - sw * (mqy * mpx - mqx * mpy);
+        let pp = spp - sw * (mpx * mpx + mpy * mpy);
         if pp <= MIN_SAMPLE_SEPARATION * MIN_SAMPLE_SEPARATION {
             return None;
         }
@@ -394,23 +405,24 @@ impl Ransac {
         self.pairs.pad();
         let th2 = self.config.threshold * self.config.threshold;
         let (mut model, iterations) = self.search(th2)?;
-        let (mut inliers, mut ss) = self.pairs.mark(&model, th2);
+        let mut marked = self.pairs.mark(&model, th2);
         for _ in 0..self.config.refinements {
-            let Some(refit) = self.pairs.refit() else {
+            let Some(refit) = marked.refit() else {
                 break;
             };
-            let (count, refit_ss) = self.pairs.mark(&refit, th2);
-            if count < 2 {
+            let refit_marked = self.pairs.mark(&refit, th2);
+            if refit_marked.inliers < 2 {
                 // Keep the previous model's inliers.
                 self.pairs.mark(&model, th2);
                 break;
             }
-            let converged = count == inliers;
-            (model, inliers, ss) = (refit, count, refit_ss);
+            let converged = refit_marked.inliers == marked.inliers;
+            (model, marked) = (refit, refit_marked);
             if converged {
                 break;
             }
         }
+        let (inliers, ss) = (marked.inliers, marked.ss);
         if let Some(half_step) = self.config.quantization {
             model = self.dequantize(model, half_step);
         }

@@ -15,10 +15,9 @@ pub struct RansacConfig {
     /// The default of 2 px keeps every correct 2-px-step CME vector (its
     /// rounding error is within ±1 px per axis, ≤ 1.41 px) but drops most
     /// vectors one step off. Those are not symmetric about the truth: on
-    /// the simulated rig they lag the motion (the search settles on a
-    /// predictor's step), and with a 2.5-px threshold they made the fitted
-    /// rotation 0.2 % short in steady turns (1.0–1.3° of heading after
-    /// 30 s of circles, 0.45–0.55° with 2 px).
+    /// the simulated rig, with a 2.5-px threshold they made the fitted
+    /// rotation 0.2 % short in steady turns (1.0–1.3° of mean heading
+    /// error over 30 s of circles, 0.45–0.55° with 2 px).
     pub threshold: f32,
     /// Probability of drawing at least one all-inlier sample (P).
     pub confidence: f32,

@@ -1,53 +1,14 @@
 //! The per-frame path (CME selection + `Pipeline::process`) must not touch
 //! the heap: a counting global allocator proves it.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
 use piflow::flow::cme::{self, CmeFrame};
 use piflow::flow::MotionField;
 use piflow::motion::CameraModel;
 use piflow::odometry::{FrameStatus, Pipeline, PipelineConfig};
 use piflow::sensors::GyroSample;
 
-struct Counting;
-
-thread_local! {
-    /// Allocations made by the current thread (other test threads don't count).
-    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
-}
-
-fn allocations() -> usize {
-    ALLOCATIONS.with(Cell::get)
-}
-
-fn count() {
-    // `try_with`: the slot may be gone while a thread shuts down.
-    let _ = ALLOCATIONS.try_with(|n| n.set(n.get() + 1));
-}
-
-// SAFETY: forwards to the system allocator, only counting calls.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        count();
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        count();
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
+mod common;
+use common::alloc_counter::allocations;
 
 /// CME buffers of a scene translating by (4, −2) px with a few outliers.
 fn buffers(frames: usize) -> Vec<Vec<u8>> {

@@ -27,9 +27,10 @@ pub struct Estimate {
     /// right-hand rule, not gyro-compensated): under pure rotation it equals
     /// the integrated gyro angle. Only meaningful when `quality > 0`.
     pub flow_rad: [f32; 2],
-    /// Integrated gyro angle over the interval about x, y, z (rad),
-    /// corrected with the pipeline's gyro bias estimate; `None` without a
-    /// gyro (or samples not covering the interval).
+    /// Integrated gyro angle over the interval about x, y, z (rad), about x
+    /// and y corrected with the pipeline's online gyro bias estimate, about z
+    /// only with the configured bias (the online z bias comes from the image);
+    /// `None` without a gyro (or samples not covering the interval).
     pub gyro_rad: Option<[f32; 3]>,
     /// Metric velocity of the sensor over the ground along x and y (m/s).
     pub velocity: [f32; 2],
@@ -363,7 +364,7 @@ impl Pipeline {
         };
         let dt = dt_us as f32 * 1e-6;
         let rotation = self.integrate_gyro(gyro, t_prev_us, t_us, dt);
-        est.gyro_rad = rotation.map(|r| r.angle);
+        est.gyro_rad = rotation.map(|r| self.reported_gyro_angle(r.angle, dt));
         self.update_tilt(rotation.as_ref(), dt);
         let reading = reading.filter(|r| valid_range(r.distance_m));
 
@@ -446,6 +447,21 @@ impl Pipeline {
         };
         self.range = Some(anchor);
         Some(reading.distance_m * libm::expf(anchor.log_change))
+    }
+
+    /// The interval's gyro angle as the outputs report it: about x and y
+    /// corrected with the online bias (learnt from the gyro alone), about z
+    /// only with the configured bias. The online z bias is learnt from the
+    /// image yaw, and the gyro integrals must stay a measurement independent
+    /// of the image for the flight controller.
+    fn reported_gyro_angle(&self, corrected: [f32; 3], dt: f32) -> [f32; 3] {
+        let online_z = self.bias.value()[2];
+        let configured_z = self.config.gyro_bias.map_or(0.0, |b| b[2]);
+        [
+            corrected[0],
+            corrected[1],
+            corrected[2] + (online_z - configured_z) * dt,
+        ]
     }
 
     /// Integrates the gyro corrected with the bias estimate so far, then

@@ -310,7 +310,12 @@ fn gyro_bias_is_learnt_and_removed() {
         g[0].abs() < 1e-5 && g[1].abs() < 1e-5,
         "corrected gyro {g:?}"
     );
-    assert!((g[2] - 0.2 * DT_US as f32 * 1e-6).abs() < 1e-5, "{g:?}");
+    // About z the bias is learnt from the image, so the reported gyro
+    // integral keeps it: it stays a measurement independent of the image.
+    assert!(
+        (g[2] - (0.2 + bias.z) * DT_US as f32 * 1e-6).abs() < 1e-5,
+        "{g:?}"
+    );
     // Without the correction 0.03 rad/s would bias the velocity by ~0.014 m/s.
     let yaw = last.yaw;
     let v = UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, yaw))

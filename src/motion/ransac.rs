@@ -145,15 +145,20 @@ struct Pairs {
 }
 
 impl Pairs {
-    /// Removes all pairs.
-    fn clear(&mut self) {
-        for v in [
+    /// Every column, for operations that apply to all of them.
+    fn columns(&mut self) -> [&mut Vec<f32, MAX_VECTORS>; 5] {
+        [
             &mut self.px,
             &mut self.py,
             &mut self.qx,
             &mut self.qy,
             &mut self.weight,
-        ] {
+        ]
+    }
+
+    /// Removes all pairs.
+    fn clear(&mut self) {
+        for v in self.columns() {
             v.clear();
         }
         self.len = 0;
@@ -177,14 +182,9 @@ impl Pairs {
     /// Drops padding added by [`Pairs::pad`].
     fn truncate_padding(&mut self) {
         if self.px.len() > self.len {
-            for v in [
-                &mut self.px,
-                &mut self.py,
-                &mut self.qx,
-                &mut self.qy,
-                &mut self.weight,
-            ] {
-                v.truncate(self.len);
+            let len = self.len;
+            for v in self.columns() {
+                v.truncate(len);
             }
         }
     }

@@ -5,6 +5,10 @@
 //! interval. Per frame it undistorts the correspondences, removes the
 //! roll/pitch rotation measured by the gyro, fits a similarity previous →
 //! current with RANSAC and turns it into metric motion with the range.
+//! The yaw follows the gyro once [`heading`] knows its bias, the image
+//! until then.
+
+pub mod heading;
 
 use nalgebra::{UnitQuaternion, Vector3};
 
@@ -14,6 +18,7 @@ use crate::motion::gyro::{self, Derotation, IntervalRotation};
 use crate::motion::{CameraModel, Fit, Ransac, RansacConfig};
 use crate::sensors::{GyroSample, RangeSample};
 use crate::time::Micros;
+use heading::{Heading, HeadingConfig};
 
 /// The estimate for one frame interval, in the sensor frame (x right in the
 /// image, y down in the image, z along the optical axis towards the ground).
@@ -34,7 +39,8 @@ pub struct Estimate {
     pub gyro_rad: Option<[f32; 3]>,
     /// Metric velocity of the sensor over the ground along x and y (m/s).
     pub velocity: [f32; 2],
-    /// Rotation rate about the optical axis from the image (rad/s).
+    /// Rotation rate about the optical axis (rad/s): from the gyro once its
+    /// bias is known ([`heading`]), from the image until then.
     pub yaw_rate: f32,
     /// Integrated yaw since start (rad).
     pub yaw: f32,
@@ -102,13 +108,17 @@ pub struct PipelineConfig {
     /// After a failed frame the position keeps moving with the last good
     /// velocity for at most this long since that measurement.
     pub hold_max_us: Micros,
-    /// Time constant (s) of the online gyro bias estimate (see
-    /// [`GyroBias`]); `None` turns the online estimate off (for a gyro
-    /// calibrated beforehand, or motion that keeps turning one way).
+    /// Time constant (s) of the online roll/pitch gyro bias estimate (see
+    /// [`GyroBias`]); `None` turns the online estimates off, including the
+    /// image's part in the z bias (for a gyro calibrated beforehand, or
+    /// motion that keeps turning one way).
     pub gyro_bias_tau_s: Option<f32>,
     /// A gyro bias known beforehand (rad/s, e.g. from a calibration at
     /// rest); the online estimate starts from it instead of from scratch.
+    /// With the online estimates off it is trusted as exact.
     pub gyro_bias: Option<[f32; 3]>,
+    /// The z bias filter and when the yaw follows the gyro.
+    pub heading: HeadingConfig,
 }
 
 impl Default for PipelineConfig {
@@ -128,6 +138,7 @@ impl Default for PipelineConfig {
             hold_max_us: 100_000,
             gyro_bias_tau_s: Some(30.0),
             gyro_bias: None,
+            heading: HeadingConfig::default(),
         }
     }
 }
@@ -197,39 +208,42 @@ struct RangeAnchor {
     log_change: f32,
 }
 
-/// Online estimate of the constant gyro bias.
+/// Online estimate of the constant gyro bias about x and y (about z see
+/// [`heading`]).
 ///
 /// Roll and pitch of a vehicle stay within a few degrees, so over a long
 /// window their true rates average to zero: the mean of the measured x/y
-/// rates is their bias. About the optical axis the image measures the
-/// rotation itself, so the z bias is the mean of gyro minus image yaw rate.
-/// The mean runs over a window growing from the first frame up to
-/// `tau_s`, then forgets exponentially with that time constant. While the
-/// window is shorter than [`BIAS_TRUST_S`] the correction is scaled down in
-/// proportion: a mean over a fraction of a wobble period says more about
-/// the wobble than about the bias.
+/// rates is their bias. The mean runs over a window growing from the first
+/// frame up to `tau_s`, then forgets exponentially with that time constant.
+/// While the window is shorter than [`BIAS_TRUST_S`] the correction is
+/// scaled down in proportion: a mean over a fraction of a wobble period
+/// says more about the wobble than about the bias.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct GyroBias {
     /// The running mean (rad/s).
-    mean: [f32; 3],
+    mean: [f32; 2],
     /// Time (s) behind each axis' mean, at most the time constant.
-    weight_s: [f32; 3],
+    weight_s: [f32; 2],
 }
 
 /// Window length (s) from which the online bias estimate is fully trusted.
 pub const BIAS_TRUST_S: f32 = 2.0;
 
+/// Uncertainty (rad/s, 1σ) given to a configured z bias that the online
+/// estimate may refine (0.1 °/s: the bias moves with temperature).
+const CONFIGURED_BIAS_SIGMA: f32 = 1.75e-3;
+
 impl GyroBias {
     /// A bias known beforehand, trusted as a full window.
-    pub fn known(value: [f32; 3], tau_s: f32) -> Self {
+    pub fn known(value: [f32; 2], tau_s: f32) -> Self {
         Self {
             mean: value,
-            weight_s: [tau_s.max(BIAS_TRUST_S); 3],
+            weight_s: [tau_s.max(BIAS_TRUST_S); 2],
         }
     }
 
     /// The bias to correct with (rad/s).
-    pub fn value(&self) -> [f32; 3] {
+    pub fn value(&self) -> [f32; 2] {
         core::array::from_fn(|i| self.mean[i] * (self.weight_s[i] / BIAS_TRUST_S).min(1.0))
     }
 
@@ -292,6 +306,7 @@ pub struct Pipeline {
     position: [f32; 2],
     last_motion: Option<Motion>,
     bias: GyroBias,
+    heading: Heading,
     range: Option<RangeAnchor>,
 }
 
@@ -308,15 +323,34 @@ impl Pipeline {
             position: [0.0; 2],
             last_motion: None,
             bias: config.gyro_bias.map_or(GyroBias::default(), |b| {
-                GyroBias::known(b, config.gyro_bias_tau_s.unwrap_or(BIAS_TRUST_S))
+                GyroBias::known([b[0], b[1]], config.gyro_bias_tau_s.unwrap_or(BIAS_TRUST_S))
             }),
+            heading: Self::heading(&config),
             range: None,
         }
     }
 
+    /// The z bias filter for `config`: from scratch, from a configured bias
+    /// to refine, or fixed at a configured bias with the online estimates off.
+    fn heading(config: &PipelineConfig) -> Heading {
+        let learn = config.gyro_bias_tau_s.is_some();
+        let (bias, sigma) = match config.gyro_bias {
+            Some(b) if learn => (b[2], CONFIGURED_BIAS_SIGMA),
+            Some(b) => (b[2], 0.0),
+            None => (0.0, config.heading.prior_sigma),
+        };
+        Heading::new(config.heading, bias, sigma, learn)
+    }
+
     /// The current gyro bias estimate (rad/s).
     pub fn gyro_bias(&self) -> [f32; 3] {
-        self.bias.value()
+        let [x, y] = self.bias.value();
+        [x, y, self.heading.bias()]
+    }
+
+    /// Whether the yaw follows the gyro (its z bias is known well enough).
+    pub fn yaw_from_gyro(&self) -> bool {
+        self.heading.gyro_trusted()
     }
 
     /// The settings.
@@ -360,9 +394,10 @@ impl Pipeline {
             ..Estimate::default()
         };
         let Some(dt_us) = interval.filter(|&dt| dt <= self.config.max_interval_us) else {
-            return self.fail(est, FrameStatus::BadInterval);
+            return self.fail(est, FrameStatus::BadInterval, None);
         };
         let dt = dt_us as f32 * 1e-6;
+        let bias = self.gyro_bias();
         let rotation = self.integrate_gyro(gyro, t_prev_us, t_us, dt);
         est.gyro_rad = rotation.map(|r| self.reported_gyro_angle(r.angle, dt));
         self.update_tilt(rotation.as_ref(), dt);
@@ -376,22 +411,20 @@ impl Pipeline {
         let range = self.carry_range(reading, t_prev_us, t_us, scale);
         let level = self.tilt_rotation().transform_vector(&Vector3::z()).z;
         est.distance_m = range.map(|r| r * level);
+        let raw_rate = rotation.map(|r| core::array::from_fn(|i| r.angle[i] / dt + bias[i]));
+        self.update_heading(raw_rate, &fit, field, dt);
         let fit = match fit {
             Ok(fit) => fit,
-            Err(status) => return self.fail(est, status),
+            Err(status) => return self.fail(est, status, rotation.as_ref()),
         };
         let focal = self.config.camera.focal();
         let phi = fit.model.angle();
         est.scale = fit.model.scale();
         est.inliers = fit.inliers.min(usize::from(u16::MAX)) as u16;
-        est.yaw_rate = -phi / dt;
-        if let (Some(r), Some(tau)) = (rotation, self.config.gyro_bias_tau_s) {
-            // `r` is corrected with the bias so far: add it back.
-            let rate = self.bias.value()[2] + r.angle[2] / dt - est.yaw_rate;
-            self.bias.observe(2, rate, dt, tau);
-        }
+        let turn = self.yaw_step(rotation.as_ref()).unwrap_or(-phi);
+        est.yaw_rate = turn / dt;
         est.flow_rad = flow_angles(&fit, &derotation, focal);
-        self.yaw = wrap_angle(self.yaw - phi);
+        self.yaw = wrap_angle(self.yaw + turn);
         est.yaw = self.yaw;
 
         let Some(range) = range else {
@@ -451,11 +484,11 @@ impl Pipeline {
 
     /// The interval's gyro angle as the outputs report it: about x and y
     /// corrected with the online bias (learnt from the gyro alone), about z
-    /// only with the configured bias. The online z bias is learnt from the
-    /// image yaw, and the gyro integrals must stay a measurement independent
-    /// of the image for the flight controller.
+    /// only with the configured bias. The online z bias is partly learnt
+    /// from the image yaw, and the gyro integrals must stay a measurement
+    /// independent of the image for the flight controller.
     fn reported_gyro_angle(&self, corrected: [f32; 3], dt: f32) -> [f32; 3] {
-        let online_z = self.bias.value()[2];
+        let online_z = self.heading.bias();
         let configured_z = self.config.gyro_bias.map_or(0.0, |b| b[2]);
         [
             corrected[0],
@@ -473,7 +506,7 @@ impl Pipeline {
         t1: Micros,
         dt: f32,
     ) -> Option<IntervalRotation> {
-        let bias = self.bias.value();
+        let bias = self.gyro_bias();
         let margin = self.config.gyro_extrapolation_us;
         let corrected = gyro::integrate(gyro, t0, t1, margin, bias)?;
         if let Some(tau) = self.config.gyro_bias_tau_s {
@@ -482,6 +515,32 @@ impl Pipeline {
             }
         }
         Some(corrected)
+    }
+
+    /// Feeds the z bias filter with the interval's mean gyro rates (bias
+    /// not removed) and what the image saw.
+    fn update_heading(
+        &mut self,
+        raw_rate: Option<[f32; 3]>,
+        fit: &Result<Fit, FrameStatus>,
+        field: &MotionField,
+        dt: f32,
+    ) {
+        let (still, image_rate) = match fit {
+            Ok(f) => (Some(image_still(f, field)), Some(-f.model.angle() / dt)),
+            // An empty field (intra frame) says nothing: the gyro decides.
+            Err(FrameStatus::NoMotionInfo) => (None, None),
+            Err(_) => (Some(false), None),
+        };
+        self.heading.update(raw_rate, dt, still, image_rate);
+    }
+
+    /// The yaw change over the interval from the gyro, once its z bias is
+    /// known (`rotation` is corrected with it).
+    fn yaw_step(&self, rotation: Option<&IntervalRotation>) -> Option<f32> {
+        rotation
+            .filter(|_| self.heading.gyro_trusted())
+            .map(|r| r.angle[2])
     }
 
     /// Undistorts and derotates the field into the scratch buffers and runs
@@ -570,14 +629,23 @@ impl Pipeline {
     }
 
     /// A failed frame: quality 0, motion values void, position only bridged
-    /// over a short gap (yaw with the last yaw rate).
-    fn fail(&mut self, mut est: Estimate, status: FrameStatus) -> Estimate {
+    /// over a short gap; the yaw follows the gyro if it is trusted, else the
+    /// last yaw rate over a short gap.
+    fn fail(
+        &mut self,
+        mut est: Estimate,
+        status: FrameStatus,
+        rotation: Option<&IntervalRotation>,
+    ) -> Estimate {
         let dt = est.dt_us as f32 * 1e-6;
         if status != FrameStatus::BadInterval {
-            if let Some(last) = self.last_motion {
-                if est.t_us.saturating_sub(last.t_us) <= self.config.hold_max_us {
-                    self.yaw = wrap_angle(self.yaw + last.yaw_rate * dt);
-                }
+            let hold = self.config.hold_max_us;
+            let held = self
+                .last_motion
+                .filter(|last| est.t_us.saturating_sub(last.t_us) <= hold)
+                .map(|last| last.yaw_rate * dt);
+            if let Some(turn) = self.yaw_step(rotation).or(held) {
+                self.yaw = wrap_angle(self.yaw + turn);
             }
             self.hold_position(est.t_us, dt);
         }
@@ -608,6 +676,24 @@ impl Pipeline {
     fn tilt_rotation(&self) -> UnitQuaternion<f32> {
         UnitQuaternion::from_scaled_axis(Vector3::new(self.tilt[0], self.tilt[1], 0.0))
     }
+}
+
+/// Image motion (pixels) up to which a frame counts as still: below one
+/// 2-px step of CME, everywhere in the frame.
+const STILL_IMAGE_PX: f32 = 0.5;
+
+/// Whether the fitted motion moves no point of the frame by more than
+/// [`STILL_IMAGE_PX`].
+fn image_still(fit: &Fit, field: &MotionField) -> bool {
+    let m = &fit.model;
+    let radius = 0.5 * libm::hypotf(field.width as f32, field.height as f32);
+    let turn = libm::fabsf(m.angle()) * radius;
+    let zoom = libm::fabsf(m.scale() - 1.0) * radius;
+    [m.tx, m.ty]
+        .iter()
+        .all(|t| libm::fabsf(*t) <= STILL_IMAGE_PX)
+        && turn <= STILL_IMAGE_PX
+        && zoom <= STILL_IMAGE_PX
 }
 
 /// Uncompensated flow angles about x and y: the direction, in the previous

@@ -1,0 +1,365 @@
+//! Heading: the gyro bias about the optical axis, and which sensor the yaw
+//! follows.
+//!
+//! The image measures the rotation about the optical axis in every frame,
+//! but CME's 2-px vectors leave each frame's angle a few 1e-4 rad off (with
+//! a small bias under steady translation and a dead zone for slow turns):
+//! integrated, that is several tenths of a degree in half a minute. The
+//! gyro is about ten times quieter per frame; its weakness is its bias,
+//! 0.5–10 °/s on an L3GD20H. [`Heading`] tracks that bias with a one-state
+//! Kalman filter fed by
+//! - still periods ([`RestDetector`]): while image and gyro are still for
+//!   at least [`HeadingConfig::rest_min_s`], the gyro reads its bias alone,
+//!   to ~0.01 °/s within a second (the vehicle stands still after power-on);
+//! - slow turns: gyro rate minus image rate, weighted with the image's
+//!   per-frame error, so a long flight without a stop still converges.
+//!
+//! Once the bias is known to [`HeadingConfig::trust_sigma`] the yaw follows
+//! the gyro; until then it follows the image.
+
+/// Settings of the heading filter.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct HeadingConfig {
+    /// Shortest still period (s) whose gyro readings calibrate the bias.
+    pub rest_min_s: f32,
+    /// Readings taken this long (s) before motion was detected are not used:
+    /// motion starts slowly, below what image and gyro see at once.
+    pub rest_guard_s: f32,
+    /// Error (rad, 1σ) of the image's rotation angle in one frame.
+    pub image_angle_sigma: f32,
+    /// Image rotation rates above this (rad/s) do not update the bias: the
+    /// 2-px vectors read large rotations short by a fraction of a percent.
+    pub image_rate_gate: f32,
+    /// Random walk of the gyro bias (rad/s/√s): how fast it may drift.
+    pub bias_drift: f32,
+    /// Uncertainty (rad/s, 1σ) of the bias below which the yaw follows the gyro.
+    pub trust_sigma: f32,
+    /// Uncertainty (rad/s, 1σ) of the bias before any measurement.
+    pub prior_sigma: f32,
+}
+
+impl Default for HeadingConfig {
+    fn default() -> Self {
+        Self {
+            rest_min_s: 1.0,
+            rest_guard_s: 0.3,
+            image_angle_sigma: 6e-4,
+            image_rate_gate: 0.2,
+            bias_drift: 3e-5,
+            trust_sigma: 4e-4,
+            // The L3GD20H's zero-rate level: ±10 °/s.
+            prior_sigma: 10f32.to_radians(),
+        }
+    }
+}
+
+/// Gyro rate deviation (rad/s, 0.15 °/s) always accepted as still.
+const STILL_FLOOR: f32 = 2.6e-3;
+/// Deviation accepted while the run is too short to know the noise (1 °/s).
+const STILL_START: f32 = 1.75e-2;
+/// Deviation accepted in units of the measured per-interval noise.
+const STILL_SIGMAS: f32 = 5.0;
+/// Intervals a run needs before its noise estimate is used.
+const NOISE_MIN_INTERVALS: u32 = 8;
+/// Still intervals waiting for the guard time to pass.
+const PENDING: usize = 256;
+
+/// One frame interval's mean gyro rate.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+struct Interval {
+    /// Mean rate over the interval (rad/s, bias not removed).
+    rate: [f32; 3],
+    /// End of the interval, seconds since the start of the run.
+    end_s: f32,
+}
+
+/// A still reading ready for the bias estimate.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StillReading {
+    /// Mean gyro rate over one frame interval (rad/s, bias not removed).
+    pub rate: [f32; 3],
+    /// Variance of such a reading (rad²/s²), measured over the still run.
+    pub variance: [f32; 3],
+}
+
+/// Finds runs of frames in which neither the image nor the gyro moves and
+/// hands out their gyro readings once the run is long enough; readings
+/// from the last [`HeadingConfig::rest_guard_s`] before motion are dropped.
+#[derive(Clone, Debug, Default)]
+pub struct RestDetector {
+    /// Length of the current still run (s).
+    run_s: f32,
+    /// Intervals in the run.
+    count: u32,
+    /// Mean interval rate over the run.
+    mean: [f32; 3],
+    /// Sum of squared differences of consecutive interval rates.
+    diff_sq: [f32; 3],
+    /// The previous interval's rate.
+    last: [f32; 3],
+    /// Still intervals younger than the guard time.
+    pending: heapless::Deque<Interval, PENDING>,
+}
+
+impl RestDetector {
+    /// Feeds one frame interval: its mean gyro `rate` (rad/s, bias not
+    /// removed), length `dt` (s) and whether the image was still (`None`:
+    /// unknown, the gyro decides). Still readings old enough are passed to
+    /// `accept`.
+    pub fn step(
+        &mut self,
+        rate: [f32; 3],
+        dt: f32,
+        image_still: Option<bool>,
+        config: &HeadingConfig,
+        mut accept: impl FnMut(StillReading),
+    ) {
+        if image_still == Some(false) || !self.gyro_still(rate) {
+            *self = Self::default();
+            return;
+        }
+        self.add(rate, dt);
+        let variance = self.reading_variance();
+        while let Some(oldest) = self.pending.front().copied() {
+            let old_enough = self.run_s - oldest.end_s >= config.rest_guard_s;
+            let full = self.pending.is_full();
+            if !(old_enough || full) {
+                break;
+            }
+            self.pending.pop_front();
+            if self.run_s >= config.rest_min_s {
+                accept(StillReading {
+                    rate: oldest.rate,
+                    variance,
+                });
+            }
+        }
+    }
+
+    /// Whether `rate` stays within the run's noise of the run's mean.
+    fn gyro_still(&self, rate: [f32; 3]) -> bool {
+        if self.count == 0 {
+            return rate.iter().all(|r| r.is_finite());
+        }
+        let variance = self.reading_variance();
+        (0..3).all(|axis| {
+            let limit = if self.count >= NOISE_MIN_INTERVALS {
+                (STILL_SIGMAS * libm::sqrtf(variance[axis])).max(STILL_FLOOR)
+            } else {
+                STILL_START
+            };
+            libm::fabsf(rate[axis] - self.mean[axis]) <= limit
+        })
+    }
+
+    fn add(&mut self, rate: [f32; 3], dt: f32) {
+        self.count += 1;
+        let n = self.count as f32;
+        for axis in 0..3 {
+            if self.count > 1 {
+                let d = rate[axis] - self.last[axis];
+                self.diff_sq[axis] += d * d;
+            }
+            self.mean[axis] += (rate[axis] - self.mean[axis]) / n;
+        }
+        self.last = rate;
+        self.run_s += dt;
+        let interval = Interval {
+            rate,
+            end_s: self.run_s,
+        };
+        if self.pending.is_full() {
+            self.pending.pop_front();
+        }
+        // Room was made just above.
+        let _ = self.pending.push_back(interval);
+    }
+
+    /// Variance of one interval's rate: half the mean squared difference
+    /// of consecutive intervals (blind to a slow trend of the bias).
+    fn reading_variance(&self) -> [f32; 3] {
+        let pairs = self.count.saturating_sub(1).max(1) as f32;
+        self.diff_sq.map(|s| s / (2.0 * pairs))
+    }
+}
+
+/// The gyro bias about the optical axis and whether the yaw may follow the
+/// gyro.
+#[derive(Clone, Debug)]
+pub struct Heading {
+    config: HeadingConfig,
+    /// Bias estimate (rad/s).
+    bias: f32,
+    /// Its variance (rad²/s²).
+    variance: f32,
+    /// Whether the image may update the bias.
+    learn_from_image: bool,
+    rest: RestDetector,
+}
+
+impl Heading {
+    /// A filter starting from `bias` (rad/s) with uncertainty `sigma`
+    /// (rad/s); `learn_from_image` lets slow turns refine it.
+    pub fn new(config: HeadingConfig, bias: f32, sigma: f32, learn_from_image: bool) -> Self {
+        Self {
+            config,
+            bias,
+            variance: sigma * sigma,
+            learn_from_image,
+            rest: RestDetector::default(),
+        }
+    }
+
+    /// The bias estimate (rad/s).
+    pub fn bias(&self) -> f32 {
+        self.bias
+    }
+
+    /// Uncertainty of the bias estimate (rad/s, 1σ).
+    pub fn sigma(&self) -> f32 {
+        libm::sqrtf(self.variance)
+    }
+
+    /// Whether the bias is known well enough for the yaw to follow the gyro.
+    pub fn gyro_trusted(&self) -> bool {
+        self.variance <= self.config.trust_sigma * self.config.trust_sigma
+    }
+
+    /// Feeds one frame interval of `dt` s: the mean gyro `rate` (rad/s, bias
+    /// not removed; `None` without a gyro), whether the image was still and
+    /// the image's rotation rate about the optical axis (rad/s), if measured.
+    pub fn update(
+        &mut self,
+        rate: Option<[f32; 3]>,
+        dt: f32,
+        image_still: Option<bool>,
+        image_rate: Option<f32>,
+    ) {
+        self.variance += self.config.bias_drift * self.config.bias_drift * dt;
+        let Some(rate) = rate else {
+            self.rest = RestDetector::default();
+            return;
+        };
+        let (mut bias, mut variance) = (self.bias, self.variance);
+        self.rest.step(
+            rate,
+            dt,
+            image_still,
+            &self.config,
+            |reading: StillReading| {
+                kalman(
+                    &mut bias,
+                    &mut variance,
+                    reading.rate[2],
+                    reading.variance[2],
+                );
+            },
+        );
+        (self.bias, self.variance) = (bias, variance);
+        let gate = self.config.image_rate_gate;
+        if let Some(image) = image_rate.filter(|r| self.learn_from_image && r.abs() <= gate) {
+            let sigma = self.config.image_angle_sigma / dt.max(1e-3);
+            kalman(
+                &mut self.bias,
+                &mut self.variance,
+                rate[2] - image,
+                sigma * sigma,
+            );
+        }
+    }
+}
+
+/// Scalar Kalman update of `value` (variance `variance`) with a
+/// measurement `z` of variance `r`; non-finite measurements are ignored.
+fn kalman(value: &mut f32, variance: &mut f32, z: f32, r: f32) {
+    if !(z.is_finite() && r.is_finite()) {
+        return;
+    }
+    let gain = *variance / (*variance + r.max(1e-12));
+    *value += gain * (z - *value);
+    *variance *= 1.0 - gain;
+}
+
+#[cfg(all(test, feature = "std"))]
+mod tests {
+    use super::*;
+    use crate::sim::rng::Rng;
+
+    const DT: f32 = 1.0 / 30.0;
+
+    /// Interval means of a gyro with `bias` about z and white noise.
+    fn reading(rng: &mut Rng, bias: f32, true_rate: f32) -> [f32; 3] {
+        let sigma = 7e-4;
+        [0.0, 0.0, bias + true_rate].map(|r| r + sigma * rng.gaussian() as f32)
+    }
+
+    #[test]
+    fn a_still_second_calibrates_the_bias() {
+        let mut rng = Rng::new(7);
+        let mut heading = Heading::new(HeadingConfig::default(), 0.0, 0.17, true);
+        for _ in 0..60 {
+            let r = reading(&mut rng, 0.03, 0.0);
+            heading.update(Some(r), DT, Some(true), Some(0.0));
+        }
+        assert!(heading.gyro_trusted(), "σ {}", heading.sigma());
+        assert!((heading.bias() - 0.03).abs() < 4e-4, "{}", heading.bias());
+    }
+
+    #[test]
+    fn too_short_a_rest_and_motion_do_not_calibrate() {
+        let mut rng = Rng::new(8);
+        let config = HeadingConfig::default();
+        let mut heading = Heading::new(config, 0.0, 0.17, false);
+        // Stops of 0.8 s between turns: never long enough.
+        for k in 0..300 {
+            let turning = (k / 24) % 2 == 1;
+            let rate = if turning { 0.5 } else { 0.0 };
+            let r = reading(&mut rng, 0.03, rate);
+            heading.update(Some(r), DT, Some(!turning), None);
+        }
+        assert!(!heading.gyro_trusted(), "bias {}", heading.bias());
+        assert_eq!(heading.bias(), 0.0);
+    }
+
+    #[test]
+    fn readings_just_before_motion_are_dropped() {
+        let mut rng = Rng::new(9);
+        let config = HeadingConfig::default();
+        let mut heading = Heading::new(config, 0.0, 0.17, false);
+        // 2 s still, then a turn ramping up slower than the detector sees.
+        for k in 0..120 {
+            let t = k as f32 * DT;
+            let rate = if t < 2.0 { 0.0 } else { 0.05 * (t - 2.0) };
+            let r = reading(&mut rng, -0.02, rate);
+            heading.update(Some(r), DT, Some(rate.abs() < 0.005), None);
+        }
+        assert!(heading.gyro_trusted());
+        assert!((heading.bias() + 0.02).abs() < 4e-4, "{}", heading.bias());
+    }
+
+    #[test]
+    fn slow_turns_teach_the_bias_through_the_image() {
+        let mut rng = Rng::new(10);
+        let mut heading = Heading::new(HeadingConfig::default(), 0.0, 0.17, true);
+        for k in 0..12000 {
+            let rate = 0.1 * (k as f32 * 0.01).sin();
+            let image = rate + 6e-4 / DT * rng.gaussian() as f32;
+            let r = reading(&mut rng, 0.04, rate);
+            heading.update(Some(r), DT, Some(false), Some(image));
+        }
+        assert!((heading.bias() - 0.04).abs() < 1e-3, "{}", heading.bias());
+        assert!(heading.gyro_trusted(), "σ {}", heading.sigma());
+    }
+
+    #[test]
+    fn fast_image_rates_and_bad_readings_are_ignored() {
+        let mut heading = Heading::new(HeadingConfig::default(), 0.01, 0.01, true);
+        heading.update(Some([0.0, 0.0, 1.0]), DT, Some(false), Some(0.5));
+        heading.update(Some([0.0, 0.0, f32::NAN]), DT, Some(false), Some(0.0));
+        assert_eq!(heading.bias(), 0.01);
+        // Without a gyro the uncertainty only grows.
+        let before = heading.sigma();
+        heading.update(None, DT, Some(true), Some(0.0));
+        assert!(heading.sigma() > before);
+    }
+}

@@ -155,12 +155,12 @@ impl RestDetector {
     fn add(&mut self, rate: [f32; 3], dt: f32) {
         self.count += 1;
         let n = self.count as f32;
-        for axis in 0..3 {
+        for (axis, &r) in rate.iter().enumerate() {
             if self.count > 1 {
-                let d = rate[axis] - self.last[axis];
+                let d = r - self.last[axis];
                 self.diff_sq[axis] += d * d;
             }
-            self.mean[axis] += (rate[axis] - self.mean[axis]) / n;
+            self.mean[axis] += (r - self.mean[axis]) / n;
         }
         self.last = rate;
         self.run_s += dt;

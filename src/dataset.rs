@@ -76,8 +76,11 @@ pub struct ScenarioMeta {
     pub noise: String,
     /// Seed.
     pub seed: u64,
-    /// Requested duration, s.
+    /// Requested duration, s (the still period included).
     pub duration_s: f32,
+    /// Still period at the start, s (0 in datasets written before it existed).
+    #[serde(default)]
+    pub rest_s: f32,
 }
 
 /// `meta.json`.
@@ -129,6 +132,7 @@ impl Meta {
                 noise: s.noise.name().to_string(),
                 seed: s.seed,
                 duration_s: s.duration_s,
+                rest_s: s.rest_s,
             }),
         }
     }

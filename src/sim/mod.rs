@@ -39,6 +39,11 @@ pub const FIRST_FRAME_US: Micros = 1_000_000;
 /// image pixel covers ~0.9 texel).
 pub const TEXEL_M: f64 = 0.001;
 
+/// Default still period at the start of a run, s.
+pub const DEFAULT_REST_S: f32 = 2.0;
+/// Longest still period accepted, s.
+pub const MAX_REST_S: f32 = 60.0;
+
 /// What to simulate.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Scenario {
@@ -50,8 +55,12 @@ pub struct Scenario {
     pub altitude_m: Option<f32>,
     /// Frame rate, Hz.
     pub fps: f32,
-    /// Length of the run, s.
+    /// Length of the run, s (the still period included).
     pub duration_s: f32,
+    /// Still period at the start, s: the rig stands still (no jitter, zero
+    /// body rate) for this long after the first frame before it moves, as a
+    /// vehicle does after power-on. 0 starts moving at once.
+    pub rest_s: f32,
     /// Sensor imperfection.
     pub noise: NoiseLevel,
     /// Seed of every random choice.
@@ -63,7 +72,8 @@ pub struct Scenario {
 }
 
 impl Default for Scenario {
-    /// Squares on grass, 480×480 at 30 fps for 60 s, nominal noise, seed 1.
+    /// Squares on grass, 480×480 at 30 fps for 60 s (the first 2 s still),
+    /// nominal noise, seed 1.
     fn default() -> Self {
         Self {
             trajectory: Trajectory::Squares,
@@ -71,6 +81,7 @@ impl Default for Scenario {
             altitude_m: None,
             fps: 30.0,
             duration_s: 60.0,
+            rest_s: DEFAULT_REST_S,
             noise: NoiseLevel::Nominal,
             seed: 1,
             width: 480,
@@ -103,6 +114,9 @@ impl Scenario {
         }
         if !(self.duration_s.is_finite() && self.duration_s > 0.0 && self.duration_s <= 86_400.0) {
             return bad(format!("duration {} s outside (0, 86400]", self.duration_s));
+        }
+        if !(self.rest_s.is_finite() && (0.0..=MAX_REST_S).contains(&self.rest_s)) {
+            return bad(format!("rest {} s outside 0..{MAX_REST_S}", self.rest_s));
         }
         if let Some(a) = self.altitude_m {
             if !(a.is_finite() && (0.05..=50.0).contains(&a)) {
@@ -227,7 +241,8 @@ impl Rig {
             scenario.altitude_m.map(f64::from),
             scenario.seed,
             scenario.duration_s as f64,
-        );
+        )
+        .with_rest(scenario.rest_s as f64);
         let mut phase = Rng::substream(scenario.seed, 5);
         let gyro_phase = (phase.uniform() * GYRO_PERIOD_US as f64) as Micros;
         let sonar_phase = (phase.uniform() * SONAR_PERIOD_US as f64) as Micros;
@@ -412,4 +427,70 @@ impl Rig {
 /// Simulation time (s since the first frame) of a timestamp.
 fn sim_seconds(t_us: Micros) -> f64 {
     (t_us as f64 - FIRST_FRAME_US as f64) * 1e-6
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn still_then_moving(rest_s: f32) -> Scenario {
+        Scenario {
+            trajectory: Trajectory::Flight,
+            texture: TextureSpec::Procedural,
+            duration_s: 4.0,
+            rest_s,
+            noise: NoiseLevel::Nominal,
+            width: 48,
+            height: 32,
+            ..Scenario::default()
+        }
+    }
+
+    #[test]
+    fn rest_outside_0_to_60_s_is_refused() {
+        for rest_s in [-0.1, f32::NAN, f32::INFINITY, 60.5] {
+            let err = still_then_moving(rest_s).validate().unwrap_err();
+            assert!(err.to_string().contains("rest"), "{rest_s}: {err}");
+        }
+        for rest_s in [0.0, 2.0, MAX_REST_S] {
+            assert_eq!(still_then_moving(rest_s).validate(), Ok(()));
+        }
+    }
+
+    #[test]
+    fn during_the_rest_truth_is_still_and_the_gyro_reads_bias_plus_noise() {
+        let mut rig = Rig::new(&still_then_moving(1.0)).expect("rig");
+        let bias = rig.gyro_bias();
+        let (mut still, mut moving) = (Vec::new(), 0);
+        while let Some(step) = rig.step() {
+            let t = sim_seconds(step.t_us);
+            let r = step.truth;
+            if t < 1.0 {
+                assert_eq!((r.x, r.y, r.yaw), (0.0, 0.0, 0.0), "frame {}", step.index);
+                assert_eq!((r.vx, r.vy, r.yaw_rate), (0.0, 0.0, 0.0));
+                still.extend(
+                    step.gyro
+                        .iter()
+                        .filter(|g| sim_seconds(g.t_us) < 0.999)
+                        .copied(),
+                );
+            } else if r.vx.hypot(r.vy) > 1e-3 {
+                moving += 1;
+            }
+        }
+        assert!(moving > 30, "moves after the rest ({moving} frames)");
+        assert!(still.len() > 700, "{} still gyro samples", still.len());
+        for g in &still {
+            assert_eq!(rig.body_rate_at(g.t_us), [0.0; 3]);
+        }
+        // Bias plus white noise (σ ≈ 0.0038 rad/s per sample at nominal).
+        let n = still.len() as f64;
+        for (axis, &b) in bias.iter().enumerate() {
+            let mean = still.iter().map(|g| f64::from(g.rate[axis])).sum::<f64>() / n;
+            assert!(
+                (mean - b).abs() < 4.0 * 0.0038 / n.sqrt() + 1e-4,
+                "axis {axis}"
+            );
+        }
+    }
 }

@@ -347,14 +347,15 @@ impl Jitter {
         }
     }
 
-    fn apply(&self, t: f64, base: Pose) -> Pose {
+    /// `base` plus the jitter at `t`, every component scaled by `weight`.
+    fn apply(&self, t: f64, weight: f64, base: Pose) -> Pose {
         Pose {
-            x: base.x + self.x.at(t),
-            y: base.y + self.y.at(t),
-            altitude: base.altitude + self.altitude.at(t),
-            roll: base.roll + self.roll.at(t),
-            pitch: base.pitch + self.pitch.at(t),
-            yaw: base.yaw + self.yaw.at(t),
+            x: base.x + weight * self.x.at(t),
+            y: base.y + weight * self.y.at(t),
+            altitude: base.altitude + weight * self.altitude.at(t),
+            roll: base.roll + weight * self.roll.at(t),
+            pitch: base.pitch + weight * self.pitch.at(t),
+            yaw: base.yaw + weight * self.yaw.at(t),
         }
     }
 }
@@ -375,12 +376,14 @@ enum Shape {
     },
 }
 
-/// A concrete trajectory: the shape drawn from the seed plus jitter.
+/// A concrete trajectory: the shape drawn from the seed plus jitter,
+/// optionally preceded by a still period.
 #[derive(Clone, Debug)]
 pub struct Path {
     shape: Shape,
     altitude: f64,
     jitter: Jitter,
+    rest: f64,
 }
 
 /// Ramp time of the table moves, s.
@@ -389,6 +392,19 @@ const TABLE_RAMP_S: f64 = 0.8;
 const CORNER_PAUSE_S: f64 = 0.4;
 /// Ramp time from rest at the start of `flight` and `circles`, s.
 const START_RAMP_S: f64 = 2.0;
+/// Time over which the jitter fades in after a still period, s.
+const JITTER_FADE_S: f64 = 1.0;
+
+/// Raised-cosine envelope: 0 before t = 0, 1 after `length`, C¹ between.
+fn fade_in(t: f64, length: f64) -> f64 {
+    if t <= 0.0 {
+        0.0
+    } else if t < length {
+        (1.0 - (PI * t / length).cos()) / 2.0
+    } else {
+        1.0
+    }
+}
 
 impl Path {
     /// Builds the trajectory for `duration` s (poses stay valid beyond it).
@@ -427,12 +443,42 @@ impl Path {
             shape,
             altitude,
             jitter,
+            rest: 0.0,
         }
+    }
+
+    /// The same trajectory preceded by `rest_s` s standing still (≥ 0): the
+    /// pose at the trajectory's own time 0 without jitter; afterwards the
+    /// trajectory runs shifted by `rest_s` and its jitter fades in over
+    /// [`JITTER_FADE_S`]. 0 leaves the trajectory unchanged.
+    pub fn with_rest(self, rest_s: f64) -> Self {
+        Self {
+            rest: rest_s,
+            ..self
+        }
+    }
+
+    /// Length of the still period at the start, s.
+    pub fn rest(&self) -> f64 {
+        self.rest
     }
 
     /// The pose at time `t` s after the first frame.
     pub fn pose(&self, t: f64) -> Pose {
-        let base = match &self.shape {
+        if self.rest == 0.0 {
+            return self.jitter.apply(t, 1.0, self.shape_pose(t));
+        }
+        if t < self.rest {
+            return self.shape_pose(0.0);
+        }
+        let own = t - self.rest;
+        let weight = fade_in(own, JITTER_FADE_S);
+        self.jitter.apply(own, weight, self.shape_pose(own))
+    }
+
+    /// The pose of the shape alone (no jitter) at its own time `t`.
+    fn shape_pose(&self, t: f64) -> Pose {
+        match &self.shape {
             Shape::Squares(legs) => {
                 let [x, y] = legs.at(t);
                 Pose {
@@ -472,8 +518,7 @@ impl Path {
                     ..Pose::default()
                 }
             }
-        };
-        self.jitter.apply(t, base)
+        }
     }
 }
 
@@ -538,4 +583,126 @@ fn flight_axis(rng: &mut Rng) -> Wobble {
         })
         .collect();
     Wobble { terms }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const REST: f64 = 2.0;
+    /// Step of the finite differences, s.
+    const H: f64 = 1e-4;
+
+    fn paths(kind: Trajectory) -> (Path, Path) {
+        let moving = Path::new(kind, None, 7, 30.0);
+        let resting = moving.clone().with_rest(REST);
+        (moving, resting)
+    }
+
+    fn components(p: &Pose) -> [f64; 6] {
+        [p.x, p.y, p.altitude, p.roll, p.pitch, p.yaw]
+    }
+
+    /// Largest component of `(b − a) / dt`.
+    fn max_rate(a: &Pose, b: &Pose, dt: f64) -> f64 {
+        let (a, b) = (components(a), components(b));
+        (0..6)
+            .map(|i| ((b[i] - a[i]) / dt).abs())
+            .fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn still_period_holds_the_start_pose_without_jitter() {
+        for kind in Trajectory::ALL {
+            let (moving, resting) = paths(kind);
+            let still = resting.shape_pose(0.0);
+            assert_ne!(
+                moving.pose(0.0),
+                still,
+                "{kind}: jitter is active without rest"
+            );
+            for t in [-0.05, 0.0, 0.3, 1.0, 1.9, REST - H] {
+                assert_eq!(resting.pose(t), still, "{kind} at {t} s");
+            }
+            for t in [0.0, 1.0, REST - 2.0 * H] {
+                let rate = body_rate(&resting.pose(t - H), &resting.pose(t + H), 2.0 * H);
+                assert_eq!(rate, [0.0; 3], "{kind}: body rate at {t} s");
+            }
+        }
+    }
+
+    #[test]
+    fn pose_and_velocity_are_continuous_at_the_end_of_the_rest() {
+        for kind in Trajectory::ALL {
+            let (_, path) = paths(kind);
+            let end = path.pose(REST);
+            let before = path.pose(REST - H);
+            let after = path.pose(REST + H);
+            // Position/attitude: no jump (a jitter step would be ~mm / ~0.1°).
+            assert!(max_rate(&before, &after, 1.0) < 1e-6, "{kind}: pose jump");
+            // Velocity/rate: 0 just before, ~0 just after (a jitter fading
+            // in linearly over 1 s would start at ~mm/s or ~0.01 rad/s).
+            assert_eq!(max_rate(&before, &end, H), 0.0, "{kind}: moving before");
+            let v = max_rate(&end, &after, H);
+            assert!(v < 2e-4, "{kind}: velocity step {v} at the end of the rest");
+            // And it does move afterwards.
+            let later = REST + 5.0;
+            let v = max_rate(&path.pose(later), &path.pose(later + H), H);
+            assert!(v > 1e-2, "{kind}: still at {later} s ({v})");
+        }
+    }
+
+    #[test]
+    fn after_the_fade_the_trajectory_is_the_one_without_rest_shifted() {
+        for kind in Trajectory::ALL {
+            let (moving, resting) = paths(kind);
+            for t in [1.0, 3.7, 12.5, 27.0] {
+                let (a, b) = (
+                    components(&moving.pose(t)),
+                    components(&resting.pose(t + REST)),
+                );
+                for i in 0..6 {
+                    assert!(
+                        (a[i] - b[i]).abs() < 1e-9,
+                        "{kind} at {t} s: {a:?} vs {b:?}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn zero_rest_is_shape_plus_full_jitter_from_the_start() {
+        // The trajectory as it was before the still period existed: the
+        // shape plus the whole jitter at every time, before t = 0 too.
+        for kind in Trajectory::ALL {
+            let (moving, _) = paths(kind);
+            let path = moving.clone().with_rest(0.0);
+            let j = &path.jitter;
+            for t in [-0.01, 0.0, 0.02, 0.5, 1.7, 2.5, 10.0] {
+                let s = path.shape_pose(t);
+                let expected = Pose {
+                    x: s.x + j.x.at(t),
+                    y: s.y + j.y.at(t),
+                    altitude: s.altitude + j.altitude.at(t),
+                    roll: s.roll + j.roll.at(t),
+                    pitch: s.pitch + j.pitch.at(t),
+                    yaw: s.yaw + j.yaw.at(t),
+                };
+                assert_eq!(path.pose(t), expected, "{kind} at {t} s");
+                assert_eq!(moving.pose(t), expected, "{kind} at {t} s");
+            }
+        }
+    }
+
+    #[test]
+    fn fade_in_is_a_c1_raised_cosine() {
+        assert_eq!(fade_in(-1.0, 1.0), 0.0);
+        assert_eq!(fade_in(0.0, 1.0), 0.0);
+        assert!((fade_in(0.5, 1.0) - 0.5).abs() < 1e-15);
+        assert_eq!(fade_in(1.0, 1.0), 1.0);
+        // Zero slope at both ends.
+        assert!(fade_in(1e-4, 1.0) / 1e-4 < 1e-3);
+        assert!((1.0 - fade_in(1.0 - 1e-4, 1.0)) / 1e-4 < 1e-3);
+    }
 }

@@ -20,9 +20,14 @@ pub struct SimArgs {
     /// Frame rate, Hz.
     #[arg(long, default_value_t = 30.0)]
     pub fps: f32,
-    /// Duration, s.
+    /// Duration, s (the still period included).
     #[arg(long, default_value_t = 60.0)]
     pub duration: f32,
+    /// Still period, s: the rig stands still for S seconds before it moves,
+    /// as a vehicle does after power-on (the estimator calibrates its gyro
+    /// then). 0 moves from the first frame.
+    #[arg(long, value_name = "S", default_value_t = crate::sim::DEFAULT_REST_S)]
+    pub rest: f32,
     /// Noise level: none, nominal, harsh.
     #[arg(long, default_value = "nominal")]
     pub noise: NoiseLevel,
@@ -84,6 +89,7 @@ impl SimArgs {
             altitude_m: self.altitude,
             fps: self.fps,
             duration_s: self.duration,
+            rest_s: self.rest,
             noise: self.noise,
             seed: self.seed,
             width: self.width,

@@ -95,7 +95,7 @@ pub trait FrameSource: Send {
 /// Which frame source the daemon runs, as given by `--source`.
 #[derive(Clone, Debug, PartialEq)]
 pub enum SourceSpec {
-    /// `sim:TRAJECTORY[,texture=X,noise=L,seed=N,altitude=M,fps=F,size=WxH]`
+    /// `sim:TRAJECTORY[,texture=X,noise=L,seed=N,altitude=M,fps=F,size=WxH,rest=S]`
     Sim(Scenario),
     /// `replay:DIR` — a dataset played in a loop.
     Replay(PathBuf),
@@ -139,6 +139,7 @@ impl std::str::FromStr for SourceSpec {
                 "duration" => {
                     scenario.duration_s = value.parse().map_err(|_| bad("not a number"))?
                 }
+                "rest" => scenario.rest_s = value.parse().map_err(|_| bad("not a number"))?,
                 "size" => {
                     let (w, h) = value.split_once('x').ok_or_else(|| bad("expected WxH"))?;
                     scenario.width = w.parse().map_err(|_| bad("bad width"))?;
@@ -146,7 +147,7 @@ impl std::str::FromStr for SourceSpec {
                 }
                 _ => {
                     return Err(bad(
-                        "unknown key (texture, noise, seed, altitude, fps, duration, size)",
+                        "unknown key (texture, noise, seed, altitude, fps, duration, size, rest)",
                     ))
                 }
             }
@@ -183,7 +184,7 @@ mod tests {
 
     #[test]
     fn parses_sources() {
-        let SourceSpec::Sim(s) = "sim:hover-yaw,noise=none,seed=7,size=240x240,fps=20"
+        let SourceSpec::Sim(s) = "sim:hover-yaw,noise=none,seed=7,size=240x240,fps=20,rest=0.5"
             .parse()
             .unwrap()
         else {
@@ -192,6 +193,7 @@ mod tests {
         assert_eq!(s.trajectory, Trajectory::HoverYaw);
         assert_eq!(s.noise, NoiseLevel::None);
         assert_eq!((s.seed, s.width, s.height, s.fps), (7, 240, 240, 20.0));
+        assert_eq!(s.rest_s, 0.5);
         assert_eq!(
             "replay:/data/set".parse::<SourceSpec>(),
             Ok(SourceSpec::Replay("/data/set".into()))

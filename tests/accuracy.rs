@@ -15,7 +15,7 @@ use std::path::Path;
 
 use piflow::dataset::{Dataset, DatasetWriter, Meta};
 use piflow::sim::{NoiseLevel, Rig, Scenario, TextureSpec, Trajectory};
-use piflow::tool::eval::{evaluate, pair, Evaluation};
+use piflow::tool::eval::{evaluate, pair, rest_of, Evaluation};
 use piflow::tool::replay::{replay, PipelineArgs, Recording};
 
 /// Simulates `seconds` of a scenario into `dir`, replays and evaluates it.
@@ -50,7 +50,7 @@ fn run(
     };
     let rows = replay(&rec, &no_overrides.config(rec.camera), dir, |_| {}).expect("replay");
     let paired = pair(&rows, &ds.truth, &dir.join("truth.csv")).expect("truth");
-    let e = evaluate(&paired);
+    let e = evaluate(&paired, rest_of(&ds.meta));
     eprintln!("{trajectory:?} {seconds} s: {e:?}");
     e
 }

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use plotters::prelude::*;
 
 use super::replay::{load_and_replay, PipelineArgs, ReplayError, ReplayRow};
-use crate::dataset::TruthRow;
+use crate::dataset::{Meta, TruthRow};
 
 /// Command-line options of `piflow eval`.
 #[derive(clap::Args, Debug)]
@@ -24,26 +24,33 @@ pub struct EvalArgs {
     pub pipeline: PipelineArgs,
 }
 
-/// The figures of one evaluation.
+/// The figures of one evaluation. The error means cover the moving part of
+/// the run only (frames at least `rest_s` after the first frame); positions
+/// and yaw are relative to the first frame, so what drifts during the still
+/// period still counts.
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
 pub struct Evaluation {
     /// Frame intervals evaluated.
     pub frames: usize,
     /// Intervals with quality > 0.
     pub valid_frames: usize,
+    /// Still period at the start, excluded from the error means (s).
+    pub rest_s: f64,
+    /// Intervals after the still period, over which the error means run.
+    pub scored_frames: usize,
     /// Duration covered (s).
     pub duration_s: f64,
     /// Length of the true horizontal path (m).
     pub distance_m: f64,
-    /// Mean norm of the horizontal velocity error over valid frames (m/s).
+    /// Mean norm of the horizontal velocity error over valid scored frames (m/s).
     pub vel_err_mean_mps: f64,
     /// Standard deviation of that error (m/s).
     pub vel_err_std_mps: f64,
-    /// Mean absolute error of the integrated yaw over all frames (deg).
+    /// Mean absolute error of the integrated yaw over scored frames (deg).
     pub yaw_err_mean_deg: f64,
     /// Yaw error at the last frame (deg).
     pub yaw_err_final_deg: f64,
-    /// Mean absolute error of the yaw rate over valid frames (deg/s).
+    /// Mean absolute error of the yaw rate over valid scored frames (deg/s).
     pub yaw_rate_err_mean_dps: f64,
     /// Distance between estimated and true final position (m).
     pub final_pos_err_m: f64,
@@ -105,6 +112,8 @@ pub struct Paired<'a> {
     pub position: [f64; 2],
     /// True yaw relative to the first frame (rad).
     pub yaw: f64,
+    /// Time since the first frame (µs).
+    pub since_start_us: u64,
     /// The truth row.
     pub truth: &'a TruthRow,
 }
@@ -134,21 +143,33 @@ pub fn pair<'a>(
                 row,
                 position: [t.x - origin.x, t.y - origin.y],
                 yaw: t.yaw - origin.yaw,
+                since_start_us: t.t_us.saturating_sub(origin.t_us),
                 truth: t,
             })
         })
         .collect()
 }
 
-/// Compares the replay with the truth.
-pub fn evaluate(paired: &[Paired<'_>]) -> Evaluation {
+/// The still period at the start of a dataset, s (0 for recordings and
+/// datasets written before it existed).
+pub fn rest_of(meta: &Meta) -> f64 {
+    meta.scenario.as_ref().map_or(0.0, |s| f64::from(s.rest_s))
+}
+
+/// Compares the replay with the truth; the error means skip the frames of
+/// the first `rest_s` seconds (the still period).
+pub fn evaluate(paired: &[Paired<'_>], rest_s: f64) -> Evaluation {
+    let rest_us = (rest_s.max(0.0) * 1e6).round() as u64;
     let mut vel_errs = Vec::new();
     let (mut yaw_sum, mut rate_sum, mut quality_sum, mut ms_sum) = (0.0, 0.0, 0.0, 0.0);
+    let (mut valid, mut scored) = (0, 0);
     let mut distance = 0.0;
     let mut last_pos = [0.0, 0.0];
     for p in paired {
         let e = &p.row.estimate;
-        if e.quality > 0 {
+        let moving = p.since_start_us >= rest_us;
+        valid += usize::from(e.quality > 0);
+        if moving && e.quality > 0 {
             let dv = [
                 f64::from(e.velocity[0]) - p.truth.vx,
                 f64::from(e.velocity[1]) - p.truth.vy,
@@ -156,16 +177,19 @@ pub fn evaluate(paired: &[Paired<'_>]) -> Evaluation {
             vel_errs.push(dv[0].hypot(dv[1]));
             rate_sum += (f64::from(e.yaw_rate) - p.truth.yaw_rate).abs();
         }
-        yaw_sum += wrap(f64::from(e.yaw) - p.yaw).abs();
+        if moving {
+            scored += 1;
+            yaw_sum += wrap(f64::from(e.yaw) - p.yaw).abs();
+        }
         quality_sum += f64::from(e.quality);
         ms_sum += p.row.elapsed_us * 1e-3;
         distance += (p.position[0] - last_pos[0]).hypot(p.position[1] - last_pos[1]);
         last_pos = p.position;
     }
     let n = paired.len().max(1) as f64;
-    let valid = vel_errs.len();
-    let mean = vel_errs.iter().sum::<f64>() / valid.max(1) as f64;
-    let var = vel_errs.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / valid.max(1) as f64;
+    let valid_scored = vel_errs.len().max(1) as f64;
+    let mean = vel_errs.iter().sum::<f64>() / valid_scored;
+    let var = vel_errs.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / valid_scored;
     let (final_pos_err, final_yaw_err, duration) = match (paired.first(), paired.last()) {
         (Some(first), Some(last)) => {
             let e = &last.row.estimate;
@@ -185,13 +209,15 @@ pub fn evaluate(paired: &[Paired<'_>]) -> Evaluation {
     Evaluation {
         frames: paired.len(),
         valid_frames: valid,
+        rest_s,
+        scored_frames: scored,
         duration_s: duration,
         distance_m: distance,
         vel_err_mean_mps: mean,
         vel_err_std_mps: var.sqrt(),
-        yaw_err_mean_deg: (yaw_sum / n).to_degrees(),
+        yaw_err_mean_deg: (yaw_sum / scored.max(1) as f64).to_degrees(),
         yaw_err_final_deg: final_yaw_err.to_degrees(),
-        yaw_rate_err_mean_dps: (rate_sum / valid.max(1) as f64).to_degrees(),
+        yaw_rate_err_mean_dps: (rate_sum / valid_scored).to_degrees(),
         final_pos_err_m: final_pos_err,
         drift_pct: if distance > 0.0 {
             final_pos_err / distance * 100.0
@@ -389,12 +415,19 @@ fn draw_panel(
 /// Prints the evaluation as a table.
 pub fn print_table(name: &str, e: &Evaluation) {
     println!("evaluation of {name}");
-    let rows: [(&str, String); 12] = [
+    let rows: [(&str, String); 13] = [
         (
             "frames (valid)",
             format!("{} ({})", e.frames, e.valid_frames),
         ),
         ("duration", format!("{:.1} s", e.duration_s)),
+        (
+            "still at start",
+            format!(
+                "{:.1} s (errors over the {} frames after it)",
+                e.rest_s, e.scored_frames
+            ),
+        ),
         ("true path length", format!("{:.2} m", e.distance_m)),
         (
             "velocity error mean",
@@ -434,7 +467,7 @@ pub fn run(args: &EvalArgs) -> Result<(), EvalError> {
         });
     }
     let paired = pair(&rows, &ds.truth, &truth_file)?;
-    let evaluation = evaluate(&paired);
+    let evaluation = evaluate(&paired, rest_of(&ds.meta));
     if args.json {
         let json = serde_json::to_string(&evaluation).map_err(|e| EvalError::Truth {
             file: truth_file.clone(),
@@ -502,8 +535,8 @@ mod tests {
             row(4, [3.98, 0.0], [10.1, 0.0], yaw, 100),
         ];
         let paired = pair(&rows, &truth, Path::new("truth.csv")).unwrap();
-        let e = evaluate(&paired);
-        assert_eq!((e.frames, e.valid_frames), (4, 3));
+        let e = evaluate(&paired, 0.0);
+        assert_eq!((e.frames, e.valid_frames, e.scored_frames), (4, 3, 4));
         assert!((e.distance_m - 4.0).abs() < 1e-9);
         assert!((e.vel_err_mean_mps - 0.1).abs() < 1e-5 && e.vel_err_std_mps < 1e-5);
         assert!((e.yaw_err_mean_deg - 1.0).abs() < 1e-4);
@@ -511,6 +544,42 @@ mod tests {
         assert!((e.drift_pct - 0.5).abs() < 1e-3);
         assert!((e.ms_per_frame - 0.5).abs() < 1e-9);
         assert!((e.quality_mean - 125.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn frames_of_the_still_period_are_left_out_of_the_error_means() {
+        // Frames every 0.1 s, still for 0.3 s: frames 1 and 2 are in the
+        // still period with large errors; frame 3 (at exactly 0.3 s) is the
+        // first scored one.
+        let truth: Vec<TruthRow> = (0..=6)
+            .map(|k| truth(k, f64::from(k.saturating_sub(3)), 0.0, 0.0))
+            .collect();
+        let deg = 1f32.to_radians();
+        let rows = [
+            row(1, [0.0, 0.0], [1.0, 0.0], 10.0 * deg, 255),
+            row(2, [0.0, 0.0], [1.0, 0.0], 10.0 * deg, 255),
+            row(3, [0.0, 0.0], [0.1, 0.0], 2.0 * deg, 255),
+            row(4, [1.0, 0.0], [0.2, 0.0], 2.0 * deg, 255),
+            row(5, [2.0, 0.0], [0.2, 0.0], 2.0 * deg, 255),
+            row(6, [3.1, 0.0], [0.2, 0.0], 2.0 * deg, 255),
+        ];
+        let paired = pair(&rows, &truth, Path::new("truth.csv")).unwrap();
+        let all = evaluate(&paired, 0.0);
+        let moving = evaluate(&paired, 0.3);
+        assert_eq!((all.scored_frames, moving.scored_frames), (6, 4));
+        assert_eq!((moving.frames, moving.valid_frames), (6, 6));
+        assert!((all.vel_err_mean_mps - 0.45).abs() < 1e-6, "{all:?}");
+        assert!((moving.vel_err_mean_mps - 0.175).abs() < 1e-6, "{moving:?}");
+        assert!((all.yaw_err_mean_deg - 14.0 / 3.0).abs() < 1e-4, "{all:?}");
+        assert!((moving.yaw_err_mean_deg - 2.0).abs() < 1e-4, "{moving:?}");
+        assert_eq!(moving.rest_s, 0.3);
+        // Path length, final error and drift cover the whole run either way.
+        assert!((moving.distance_m - 3.0).abs() < 1e-9);
+        assert!((moving.final_pos_err_m - 0.1).abs() < 1e-6);
+        assert_eq!(
+            (all.distance_m, all.final_pos_err_m, all.drift_pct),
+            (moving.distance_m, moving.final_pos_err_m, moving.drift_pct)
+        );
     }
 
     #[test]

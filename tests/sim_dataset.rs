@@ -1,6 +1,6 @@
 //! Dataset files: write → load roundtrip, and clear errors on damaged files.
 
-use piflow::dataset::{Dataset, DatasetWriter, Meta, TruthRow};
+use piflow::dataset::{Dataset, DatasetWriter, Meta, ScenarioMeta, TruthRow};
 use piflow::flow::cme::frame_bytes;
 use piflow::sensors::{GyroSample, RangeSample};
 use piflow::sim::{NoiseLevel, Rig, Scenario, TextureSpec, Trajectory};
@@ -21,6 +21,7 @@ fn simulate(dir: &Path, frames: bool) -> Recorded {
         trajectory: Trajectory::Circles,
         texture: TextureSpec::Procedural,
         duration_s: 1.0,
+        rest_s: 0.25,
         noise: NoiseLevel::Harsh,
         width: 80,
         height: 64,
@@ -63,6 +64,7 @@ fn write_then_load_gives_back_every_value() {
         ("circles", "harsh")
     );
     assert_eq!(scenario.texture, "procedural");
+    assert_eq!((scenario.duration_s, scenario.rest_s), (1.0, 0.25));
     assert_eq!(d.imv, recorded.imv);
     assert_eq!(d.imv.len(), 30 * frame_bytes(80, 64));
     assert_eq!(d.frame_times, recorded.times);
@@ -177,6 +179,15 @@ fn csv_problems_name_file_line_and_column() {
     });
     let err = load_error(d);
     assert!(err.contains("meta.json:3"), "{err}");
+}
+
+#[test]
+fn scenario_without_rest_loads_as_moving_from_the_start() {
+    // meta.json written before the still period existed.
+    let old = r#"{"trajectory": "squares", "texture": "grass", "altitude_m": 0.46,
+        "noise": "nominal", "seed": 1, "duration_s": 60.0}"#;
+    let scenario: ScenarioMeta = serde_json::from_str(old).expect("old scenario loads");
+    assert_eq!((scenario.duration_s, scenario.rest_s), (60.0, 0.0));
 }
 
 #[test]

@@ -42,6 +42,8 @@ fn run_bytes(scenario: &Scenario, threads: usize) -> Vec<u8> {
 fn same_seed_same_bytes_other_seed_other_bytes() {
     let mut scenario = small(Trajectory::Flight, NoiseLevel::Harsh, 0.5);
     scenario.texture = TextureSpec::Procedural;
+    // Still, then moving: both parts of a run are covered.
+    scenario.rest_s = 0.2;
     let a = run_bytes(&scenario, 1);
     assert_eq!(a, run_bytes(&scenario, 1));
     assert_eq!(
@@ -369,6 +371,10 @@ fn scenario_out_of_range_is_an_error() {
         },
         Scenario {
             altitude_m: Some(f32::NAN),
+            ..Scenario::default()
+        },
+        Scenario {
+            rest_s: -1.0,
             ..Scenario::default()
         },
     ];

@@ -24,6 +24,8 @@ fn writes_a_dataset_and_a_summary() {
         "0.5",
         "--fps",
         "20",
+        "--rest",
+        "0.25",
     ];
     let done = piflow(
         &[
@@ -57,7 +59,28 @@ fn writes_a_dataset_and_a_summary() {
     }
     let d = piflow::dataset::Dataset::load(&out).expect("loads");
     assert_eq!((d.meta.frames, d.meta.fps, d.meta.width), (10, 20.0, 96));
-    assert_eq!(d.meta.scenario.map(|s| s.altitude_m), Some(2.0));
+    assert_eq!(
+        d.meta.scenario.map(|s| (s.altitude_m, s.rest_s)),
+        Some((2.0, 0.25))
+    );
+}
+
+#[test]
+fn a_rest_out_of_range_is_refused() {
+    let done = piflow(&[
+        "sim",
+        "--trajectory",
+        "squares",
+        "--texture",
+        "procedural",
+        "--rest",
+        "61",
+        "--out",
+        "/nonexistent",
+    ]);
+    assert!(!done.status.success());
+    let stderr = String::from_utf8_lossy(&done.stderr);
+    assert!(stderr.contains("rest 61 s outside 0..60"), "{stderr}");
 }
 
 #[test]

@@ -84,6 +84,7 @@ fn buffer_format_on_a_noisy_flight() {
         trajectory: Trajectory::Flight,
         texture: TextureSpec::Procedural,
         duration_s: 1.0,
+        rest_s: 0.0,
         noise: NoiseLevel::Harsh,
         width: 200,
         height: 136,
@@ -303,11 +304,14 @@ fn good_fraction(frames: &[Vec<Vec<Option<Judged>>>]) -> f64 {
     good as f64 / total as f64
 }
 
+/// A short run moving from the first frame (no still period: these tests
+/// judge the emulator on moving frames).
 fn run_scenario(trajectory: Trajectory, texture: &str, noise: NoiseLevel) -> Scenario {
     Scenario {
         trajectory,
         texture: texture.parse().expect("texture"),
         duration_s: 3.0,
+        rest_s: 0.0,
         noise,
         width: 320,
         height: 240,
@@ -444,6 +448,8 @@ fn velocity_agreement(trajectory: Trajectory) -> f64 {
         trajectory,
         texture: TextureSpec::Name("grass".into()),
         duration_s: 12.0,
+        // Moving from the first frame: still frames would agree trivially.
+        rest_s: 0.0,
         noise: NoiseLevel::None,
         width: 320,
         height: 240,

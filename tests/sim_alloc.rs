@@ -19,6 +19,8 @@ fn stepping_allocates_nothing() {
             trajectory,
             texture: TextureSpec::Procedural,
             duration_s: 2.0,
+            // Still for the first second, then moving: both are covered.
+            rest_s: 1.0,
             noise,
             width: 160,
             height: 120,

@@ -335,16 +335,18 @@ impl Pipeline {
     fn heading(config: &PipelineConfig) -> Heading {
         let learn = config.gyro_bias_tau_s.is_some();
         let (bias, sigma) = match config.gyro_bias {
-            Some(b) if learn => (b[2], CONFIGURED_BIAS_SIGMA),
-            Some(b) => (b[2], 0.0),
-            None => (0.0, config.heading.prior_sigma),
+            Some(b) if learn => (b, CONFIGURED_BIAS_SIGMA),
+            Some(b) => (b, 0.0),
+            None => ([0.0; 3], config.heading.prior_sigma),
         };
-        Heading::new(config.heading, bias, sigma, learn)
+        Heading::new(config.heading, bias, [sigma; 3], learn)
     }
 
-    /// The current gyro bias estimate (rad/s).
+    /// The current gyro bias estimate (rad/s): about x and y the one
+    /// calibrated at rest while it lasts, else the long-term mean.
     pub fn gyro_bias(&self) -> [f32; 3] {
-        let [x, y] = self.bias.value();
+        let level = self.bias.value();
+        let [x, y] = [0, 1].map(|axis| self.heading.calibrated(axis).unwrap_or(level[axis]));
         [x, y, self.heading.bias()]
     }
 

@@ -1,5 +1,5 @@
-//! Heading: the gyro bias about the optical axis, and which sensor the yaw
-//! follows.
+//! Heading: the gyro bias calibrated in still periods and refined with the
+//! image, and which sensor the yaw follows.
 //!
 //! The image measures the rotation about the optical axis in every frame,
 //! but CME's 2-px vectors leave each frame's angle a few 1e-4 rad off (with
@@ -183,46 +183,62 @@ impl RestDetector {
     }
 }
 
-/// The gyro bias about the optical axis and whether the yaw may follow the
-/// gyro.
+/// The gyro bias on all three axes as far as still periods and the image
+/// tell it, and whether the yaw may follow the gyro.
+///
+/// Still periods measure the bias on every axis; the image only about z.
+/// An axis whose bias is known to [`HeadingConfig::trust_sigma`] is
+/// "calibrated"; the drift lets that lapse after a few minutes without a
+/// new still period or, about z, without slow turns.
 #[derive(Clone, Debug)]
 pub struct Heading {
     config: HeadingConfig,
-    /// Bias estimate (rad/s).
-    bias: f32,
+    /// Bias estimate per axis (rad/s).
+    bias: [f32; 3],
     /// Its variance (rad²/s²).
-    variance: f32,
-    /// Whether the image may update the bias.
+    variance: [f32; 3],
+    /// Whether the image may update the z bias.
     learn_from_image: bool,
     rest: RestDetector,
 }
 
 impl Heading {
     /// A filter starting from `bias` (rad/s) with uncertainty `sigma`
-    /// (rad/s); `learn_from_image` lets slow turns refine it.
-    pub fn new(config: HeadingConfig, bias: f32, sigma: f32, learn_from_image: bool) -> Self {
+    /// (rad/s) per axis; `learn_from_image` lets slow turns refine z.
+    pub fn new(
+        config: HeadingConfig,
+        bias: [f32; 3],
+        sigma: [f32; 3],
+        learn_from_image: bool,
+    ) -> Self {
         Self {
             config,
             bias,
-            variance: sigma * sigma,
+            variance: sigma.map(|s| s * s),
             learn_from_image,
             rest: RestDetector::default(),
         }
     }
 
-    /// The bias estimate (rad/s).
+    /// The z bias estimate (rad/s).
     pub fn bias(&self) -> f32 {
-        self.bias
+        self.bias[2]
     }
 
-    /// Uncertainty of the bias estimate (rad/s, 1σ).
+    /// The bias of `axis` (0–2) if it is calibrated.
+    pub fn calibrated(&self, axis: usize) -> Option<f32> {
+        let trust = self.config.trust_sigma * self.config.trust_sigma;
+        (self.variance[axis] <= trust).then_some(self.bias[axis])
+    }
+
+    /// Uncertainty of the z bias estimate (rad/s, 1σ).
     pub fn sigma(&self) -> f32 {
-        libm::sqrtf(self.variance)
+        libm::sqrtf(self.variance[2])
     }
 
-    /// Whether the bias is known well enough for the yaw to follow the gyro.
+    /// Whether the z bias is known well enough for the yaw to follow the gyro.
     pub fn gyro_trusted(&self) -> bool {
-        self.variance <= self.config.trust_sigma * self.config.trust_sigma
+        self.calibrated(2).is_some()
     }
 
     /// Feeds one frame interval of `dt` s: the mean gyro `rate` (rad/s, bias
@@ -235,7 +251,8 @@ impl Heading {
         image_still: Option<bool>,
         image_rate: Option<f32>,
     ) {
-        self.variance += self.config.bias_drift * self.config.bias_drift * dt;
+        let drift = self.config.bias_drift * self.config.bias_drift * dt;
+        self.variance.iter_mut().for_each(|v| *v += drift);
         let Some(rate) = rate else {
             self.rest = RestDetector::default();
             return;
@@ -247,24 +264,18 @@ impl Heading {
             image_still,
             &self.config,
             |reading: StillReading| {
-                kalman(
-                    &mut bias,
-                    &mut variance,
-                    reading.rate[2],
-                    reading.variance[2],
-                );
+                for axis in 0..3 {
+                    let (z, r) = (reading.rate[axis], reading.variance[axis]);
+                    kalman(&mut bias[axis], &mut variance[axis], z, r);
+                }
             },
         );
         (self.bias, self.variance) = (bias, variance);
         let gate = self.config.image_rate_gate;
         if let Some(image) = image_rate.filter(|r| self.learn_from_image && r.abs() <= gate) {
             let sigma = self.config.image_angle_sigma / dt.max(1e-3);
-            kalman(
-                &mut self.bias,
-                &mut self.variance,
-                rate[2] - image,
-                sigma * sigma,
-            );
+            let z = rate[2] - image;
+            kalman(&mut self.bias[2], &mut self.variance[2], z, sigma * sigma);
         }
     }
 }
@@ -296,7 +307,7 @@ mod tests {
     #[test]
     fn a_still_second_calibrates_the_bias() {
         let mut rng = Rng::new(7);
-        let mut heading = Heading::new(HeadingConfig::default(), 0.0, 0.17, true);
+        let mut heading = Heading::new(HeadingConfig::default(), [0.0; 3], [0.17; 3], true);
         for _ in 0..60 {
             let r = reading(&mut rng, 0.03, 0.0);
             heading.update(Some(r), DT, Some(true), Some(0.0));
@@ -309,7 +320,7 @@ mod tests {
     fn too_short_a_rest_and_motion_do_not_calibrate() {
         let mut rng = Rng::new(8);
         let config = HeadingConfig::default();
-        let mut heading = Heading::new(config, 0.0, 0.17, false);
+        let mut heading = Heading::new(config, [0.0; 3], [0.17; 3], false);
         // Stops of 0.8 s between turns: never long enough.
         for k in 0..300 {
             let turning = (k / 24) % 2 == 1;
@@ -325,7 +336,7 @@ mod tests {
     fn readings_just_before_motion_are_dropped() {
         let mut rng = Rng::new(9);
         let config = HeadingConfig::default();
-        let mut heading = Heading::new(config, 0.0, 0.17, false);
+        let mut heading = Heading::new(config, [0.0; 3], [0.17; 3], false);
         // 2 s still, then a turn ramping up slower than the detector sees.
         for k in 0..120 {
             let t = k as f32 * DT;
@@ -340,7 +351,7 @@ mod tests {
     #[test]
     fn slow_turns_teach_the_bias_through_the_image() {
         let mut rng = Rng::new(10);
-        let mut heading = Heading::new(HeadingConfig::default(), 0.0, 0.17, true);
+        let mut heading = Heading::new(HeadingConfig::default(), [0.0; 3], [0.17; 3], true);
         for k in 0..12000 {
             let rate = 0.1 * (k as f32 * 0.01).sin();
             let image = rate + 6e-4 / DT * rng.gaussian() as f32;
@@ -353,7 +364,7 @@ mod tests {
 
     #[test]
     fn fast_image_rates_and_bad_readings_are_ignored() {
-        let mut heading = Heading::new(HeadingConfig::default(), 0.01, 0.01, true);
+        let mut heading = Heading::new(HeadingConfig::default(), [0.01; 3], [0.01; 3], true);
         heading.update(Some([0.0, 0.0, 1.0]), DT, Some(false), Some(0.5));
         heading.update(Some([0.0, 0.0, f32::NAN]), DT, Some(false), Some(0.0));
         assert_eq!(heading.bias(), 0.01);

@@ -593,3 +593,64 @@ fn point_order_does_not_matter() {
     }
     assert!((e1.yaw_rate - e2.yaw_rate).abs() < 1e-3);
 }
+
+/// `f` with every match point moved to the even-pixel displacement the
+/// VideoCore's CME reports.
+fn quantized(mut f: MotionField) -> MotionField {
+    for v in f.vectors.iter_mut() {
+        for axis in 0..2 {
+            let d = v.prev[axis] - v.cur[axis];
+            v.prev[axis] = v.cur[axis] + 2.0 * (d / 2.0).round();
+        }
+    }
+    f
+}
+
+/// Yaw error (rad) after `still_frames` at rest and 90 frames of a slow
+/// turn while driving, with a biased, noisy gyro and CME-rounded vectors.
+fn yaw_error_after_slow_turn(still_frames: usize) -> f32 {
+    let bias = Vector3::new(0.02, -0.01, 0.03);
+    let cam = camera();
+    let rest = still([0.0; 3], [0.0; 3]);
+    // 1.1 °/s: 0.04° per frame, 0.16 px at the frame's edge.
+    let turn = still([0.2, 0.05, 0.0], [0.0, 0.0, 0.02]);
+    let frames = still_frames + 90;
+    let mut pipeline = Pipeline::new(learning());
+    let mut pose = Pose::level(0.46, 0.0);
+    let mut true_yaw = 0.0;
+    let mut noise = 12345u32;
+    let mut last = None;
+    for k in 0..frames {
+        let motion = if k < still_frames { rest } else { turn };
+        let t0 = k as u64 * DT_US;
+        let samples: Vec<GyroSample> = (0..=DT_US / 1250 + 1)
+            .map(|i| {
+                // A deterministic ±0.2 °/s of sample noise.
+                noise = noise.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                let n = (noise >> 8) as f32 / (1u32 << 24) as f32 - 0.5;
+                GyroSample {
+                    t_us: t0 + i * 1250,
+                    rate: (motion.rate + bias + Vector3::repeat(0.012 * n)).into(),
+                }
+            })
+            .collect();
+        let next = pose.advance(&motion, DT_US as f32 * 1e-6);
+        let f = quantized(field(&cam, &pose, &next));
+        last = Some(pipeline.process(&f, t0, t0 + DT_US, &samples, Some(0.46)));
+        true_yaw += motion.rate.z * DT_US as f32 * 1e-6;
+        pose = next;
+    }
+    (last.unwrap().yaw - true_yaw).abs()
+}
+
+#[test]
+fn a_still_start_calibrates_the_gyro_and_the_yaw_follows_it() {
+    let calibrated = yaw_error_after_slow_turn(45);
+    let image_only = yaw_error_after_slow_turn(0);
+    eprintln!("yaw error: {calibrated} rad after a still start, {image_only} rad without");
+    assert!(calibrated < 1e-3, "{calibrated} rad");
+    assert!(
+        image_only > 3.0 * calibrated,
+        "{image_only} vs {calibrated} rad"
+    );
+}

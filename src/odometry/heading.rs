@@ -97,7 +97,8 @@ pub struct RestDetector {
     diff_sq: [f32; 3],
     /// The previous interval's rate.
     last: [f32; 3],
-    /// Still intervals younger than the guard time.
+    /// Still intervals younger than the guard time, or all of them while
+    /// the run is shorter than the minimum (the oldest make room).
     pending: heapless::Deque<Interval, PENDING>,
 }
 
@@ -120,19 +121,17 @@ impl RestDetector {
         }
         self.add(rate, dt);
         let variance = self.reading_variance();
+        let long_enough = self.run_s >= config.rest_min_s;
         while let Some(oldest) = self.pending.front().copied() {
             let old_enough = self.run_s - oldest.end_s >= config.rest_guard_s;
-            let full = self.pending.is_full();
-            if !(old_enough || full) {
+            if !(long_enough && old_enough) {
                 break;
             }
             self.pending.pop_front();
-            if self.run_s >= config.rest_min_s {
-                accept(StillReading {
-                    rate: oldest.rate,
-                    variance,
-                });
-            }
+            accept(StillReading {
+                rate: oldest.rate,
+                variance,
+            });
         }
     }
 

@@ -48,7 +48,8 @@ fn daemon_streams_flow_and_serves_parameters() {
     };
     let (daemon_config, warnings) = config::resolve(None, &overrides);
     assert!(warnings.is_empty(), "{warnings:?}");
-    let spec: SourceSpec = "sim:hover-yaw,noise=none,size=240x240,fps=20"
+    // rest=0: the 2 s watched below must already see the rig turning.
+    let spec: SourceSpec = "sim:hover-yaw,noise=none,size=240x240,fps=20,rest=0"
         .parse()
         .unwrap();
     let SourceSpec::Sim(scenario) = spec else {

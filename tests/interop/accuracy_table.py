@@ -4,7 +4,7 @@
 Simulates each scenario with `piflow sim`, evaluates it with
 `piflow eval --json` and prints a Markdown table (the README's "Accuracy").
 
-    python3 tests/interop/accuracy_table.py [--duration 30] [--noise nominal] [--out DIR]
+    python3 tests/interop/accuracy_table.py [--duration 30] [--rest 2] [--noise nominal] [--out DIR]
 """
 
 import argparse
@@ -37,6 +37,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--piflow", default=os.environ.get("PIFLOW", default_bin))
     ap.add_argument("--duration", type=float, default=30.0)
+    ap.add_argument("--rest", type=float, default=2.0,
+                    help="still period at the start of each run, s (part of the duration)")
     ap.add_argument("--noise", default="nominal")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", help="keep the datasets here (default: a temporary directory)")
@@ -44,7 +46,8 @@ def main():
 
     with tempfile.TemporaryDirectory() as tmp:
         root = args.out or tmp
-        print(f"{args.duration:.0f} s per run, noise {args.noise}, seed {args.seed}\n")
+        print(f"{args.duration:.0f} s per run (still for the first {args.rest:g} s), "
+              f"noise {args.noise}, seed {args.seed}\n")
         print("| trajectory | texture | path m | vel. err mean / σ m/s | yaw err mean ° | drift % | quality | ms/frame |")
         print("|---|---|---|---|---|---|---|---|")
         for trajectory in TRAJECTORIES:
@@ -52,7 +55,7 @@ def main():
                 out = os.path.join(root, f"{trajectory}-{texture}")
                 subprocess.run(
                     [args.piflow, "sim", "--trajectory", trajectory, "--texture", texture,
-                     "--duration", str(args.duration), "--noise", args.noise,
+                     "--duration", str(args.duration), "--rest", str(args.rest), "--noise", args.noise,
                      "--seed", str(args.seed), "--out", out],
                     check=True, capture_output=True,
                 )

@@ -110,13 +110,14 @@ def wait_for(conn, type_, timeout=5.0, cond=None):
 
 
 def make_dataset(out, trajectory, duration, seed=1, noise="none", texture="grass", extra=()):
-    """A simulated dataset written by `piflow sim` (reused when present)."""
+    """A simulated dataset written by `piflow sim` (reused when present),
+    moving from the first frame (no still period)."""
     out = Path(out)
     if not (out / "meta.json").exists():
         subprocess.run(
             [str(PIFLOW), "sim", "--trajectory", trajectory, "--texture", texture,
              "--duration", str(duration), "--noise", noise, "--seed", str(seed),
-             "--out", str(out), *extra],
+             "--rest", "0", "--out", str(out), *extra],
             check=True, capture_output=True,
         )
     return out

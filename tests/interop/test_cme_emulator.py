@@ -37,7 +37,7 @@ def simulate(out, trajectory, texture, noise):
     CPU time per frame (ms) from the summary line."""
     done = subprocess.run(
         [str(PIFLOW), "sim", "--trajectory", trajectory, "--texture", texture,
-         "--noise", noise, "--duration", "1.5", "--width", "320", "--height", "240",
+         "--noise", noise, "--duration", "1.5", "--rest", "0", "--width", "320", "--height", "240",
          "--frames", "--out", str(out)],
         check=True, capture_output=True, text=True)
     cme_ms = float(re.search(r"CME ([0-9.]+) ms", done.stdout).group(1))
@@ -104,7 +104,7 @@ def test_rendered_distortion_follows_opencv_model(tmp_path):
     distortion adds; the opposite distortion must make it worse."""
     subprocess.run(
         [str(PIFLOW), "sim", "--trajectory", "squares", "--texture", "gravel", "--noise", "none",
-         "--duration", "4", "--frames", "--out", str(tmp_path)],
+         "--duration", "4", "--rest", "0", "--frames", "--out", str(tmp_path)],
         check=True, capture_output=True)
     meta = json.loads((tmp_path / "meta.json").read_text())
     truth = np.genfromtxt(tmp_path / "truth.csv", delimiter=",", names=True)

@@ -213,7 +213,7 @@ def test_simulated_rig_in_real_time(daemon_factory):
     port = free_udp_port()
     conn = gcs(port)
     d = daemon_factory(
-        ["--source=sim:hover-yaw,noise=none,size=240x240,fps=20", f"--link=udpout:127.0.0.1:{port}"],
+        ["--source=sim:hover-yaw,noise=none,size=240x240,fps=20,rest=0", f"--link=udpout:127.0.0.1:{port}"],
         duration=3,
     )
     msgs = collect(conn, 3.5)

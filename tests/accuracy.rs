@@ -6,10 +6,11 @@
 //! a table at 0.46 m: mean velocity error ≤ 0.02 m/s, drift ≤ 1 %, mean
 //! yaw error ≤ 0.5°; flight: drift ≤ 2 %).
 //!
-//! The squares run lasts 30 s: the gyro bias is learnt online, and until
-//! it settles (about 2 s) the roll/pitch derotation is off by the bias,
-//! which costs a fixed ~1.5 cm of position at the start; over a 12 s run
-//! (1.9 m of path) that alone is 0.8 % of drift.
+//! Every run starts with the simulator's 2 s still period, in which the
+//! pipeline calibrates the gyro bias; the errors are scored after it. The
+//! yaw then follows the gyro, so its error is the calibration's: a bias
+//! known to ~1e-4 rad/s from 2 s of L3GD20H noise, i.e. a few tenths of a
+//! degree over half a minute at worst.
 
 use std::path::Path;
 
@@ -59,6 +60,7 @@ fn assert_table_bars(name: &str, e: &Evaluation) {
     assert_eq!(e.valid_frames, e.frames, "{name}: frames failed");
     assert!(e.vel_err_mean_mps <= 0.02, "{name}: velocity error {e:?}");
     assert!(e.drift_pct <= 1.0, "{name}: drift {e:?}");
+    assert!(e.yaw_err_mean_deg <= 0.5, "{name}: yaw error {e:?}");
 }
 
 #[test]
@@ -72,7 +74,6 @@ fn squares_on_grass() {
         dir.path(),
     );
     assert_table_bars("squares/grass", &e);
-    assert!(e.yaw_err_mean_deg <= 0.5, "squares/grass: yaw error {e:?}");
 }
 
 #[test]
@@ -81,7 +82,7 @@ fn circles_on_gravel() {
     let e = run(
         Trajectory::Circles,
         TextureSpec::Name("gravel".into()),
-        12.0,
+        20.0,
         2,
         dir.path(),
     );
@@ -91,8 +92,6 @@ fn circles_on_gravel() {
 #[test]
 fn flight_over_procedural_ground() {
     let dir = tempfile::tempdir().expect("tempdir");
-    // Long enough for the online gyro bias estimate to settle: the flight
-    // starts wobbling at once, with no still period to calibrate in.
     let e = run(
         Trajectory::Flight,
         TextureSpec::Procedural,
@@ -101,4 +100,21 @@ fn flight_over_procedural_ground() {
         dir.path(),
     );
     assert!(e.drift_pct <= 2.0, "flight drift {e:?}");
+}
+
+#[test]
+fn turning_in_place_keeps_the_heading() {
+    // No bar in the reference; the turns start and stop slowly, which the
+    // 2-px vectors alone lose (this run from the first frame, without the
+    // still start: 0.38°; 30 s with seed 1: 1.4–1.6°).
+    let dir = tempfile::tempdir().expect("tempdir");
+    let e = run(
+        Trajectory::HoverYaw,
+        TextureSpec::Name("gravel".into()),
+        15.0,
+        4,
+        dir.path(),
+    );
+    assert_eq!(e.valid_frames, e.frames, "hover-yaw: frames failed");
+    assert!(e.yaw_err_mean_deg <= 0.5, "hover-yaw: yaw error {e:?}");
 }

@@ -343,10 +343,17 @@ impl Pipeline {
     }
 
     /// The current gyro bias estimate (rad/s): about x and y the one
-    /// calibrated at rest while it lasts, else the long-term mean.
+    /// calibrated at rest while it lasts, else the mean of a still period
+    /// under way (so that standing still reads as still from its first
+    /// frames), else the long-term mean.
     pub fn gyro_bias(&self) -> [f32; 3] {
         let level = self.bias.value();
-        let [x, y] = [0, 1].map(|axis| self.heading.calibrated(axis).unwrap_or(level[axis]));
+        let [x, y] = [0, 1].map(|axis| {
+            let h = &self.heading;
+            h.calibrated(axis)
+                .or_else(|| h.provisional(axis))
+                .unwrap_or(level[axis])
+        });
         [x, y, self.heading.bias()]
     }
 
@@ -528,12 +535,9 @@ impl Pipeline {
         field: &MotionField,
         dt: f32,
     ) {
-        let (still, image_rate) = match fit {
-            Ok(f) => (Some(image_still(f, field)), Some(-f.model.angle() / dt)),
-            // An empty field (intra frame) says nothing: the gyro decides.
-            Err(FrameStatus::NoMotionInfo) => (None, None),
-            Err(_) => (Some(false), None),
-        };
+        // An empty field (intra frame) says nothing: the gyro decides.
+        let still = (!field.vectors.is_empty()).then(|| image_still(field));
+        let image_rate = fit.as_ref().ok().map(|f| -f.model.angle() / dt);
         self.heading.update(raw_rate, dt, still, image_rate);
     }
 
@@ -680,22 +684,19 @@ impl Pipeline {
     }
 }
 
-/// Image motion (pixels) up to which a frame counts as still: below one
-/// 2-px step of CME, everywhere in the frame.
+/// Displacement (pixels, per axis) below which a vector shows no motion:
+/// under one 2-px step of CME.
 const STILL_IMAGE_PX: f32 = 0.5;
 
-/// Whether the fitted motion moves no point of the frame by more than
-/// [`STILL_IMAGE_PX`].
-fn image_still(fit: &Fit, field: &MotionField) -> bool {
-    let m = &fit.model;
-    let radius = 0.5 * libm::hypotf(field.width as f32, field.height as f32);
-    let turn = libm::fabsf(m.angle()) * radius;
-    let zoom = libm::fabsf(m.scale() - 1.0) * radius;
-    [m.tx, m.ty]
-        .iter()
-        .all(|t| libm::fabsf(*t) <= STILL_IMAGE_PX)
-        && turn <= STILL_IMAGE_PX
-        && zoom <= STILL_IMAGE_PX
+/// Whether most vectors of the raw field show no motion. Judged before
+/// derotation, so an unknown gyro bias cannot make a still image move; a
+/// minority of wrong vectors does not count.
+fn image_still(field: &MotionField) -> bool {
+    let moving = |v: &&crate::flow::FlowVector| {
+        (0..2).any(|axis| libm::fabsf(v.prev[axis] - v.cur[axis]) >= STILL_IMAGE_PX)
+    };
+    let moving = field.vectors.iter().filter(moving).count();
+    2 * moving < field.vectors.len()
 }
 
 /// Uncompensated flow angles about x and y: the direction, in the previous

@@ -654,3 +654,35 @@ fn a_still_start_calibrates_the_gyro_and_the_yaw_follows_it() {
         "{image_only} vs {calibrated} rad"
     );
 }
+
+#[test]
+fn standing_still_reads_as_still_despite_an_unknown_gyro_bias() {
+    // 1.7 °/s of bias about x and y would derotate a still image into
+    // ~0.5 px of false motion per frame (0.013 m/s at 0.46 m).
+    let bias = Vector3::new(0.03, -0.03, 0.01);
+    let pose = Pose::level(0.46, 0.0);
+    let still_field = quantized(field(&camera(), &pose, &pose));
+    let samples = gyro(bias, 40 * DT_US);
+    let mut pipeline = Pipeline::new(learning());
+    let mut last = None;
+    for k in 0..30u64 {
+        let e = pipeline.process(
+            &still_field,
+            k * DT_US,
+            (k + 1) * DT_US,
+            &samples,
+            Some(0.46),
+        );
+        if k >= 2 {
+            let speed = e.velocity[0].hypot(e.velocity[1]);
+            assert!(speed < 1e-3, "frame {k}: {:?}", e.velocity);
+        }
+        last = Some(e);
+    }
+    let e = last.unwrap();
+    assert!(
+        e.position[0].hypot(e.position[1]) < 2e-3,
+        "{:?}",
+        e.position
+    );
+}

@@ -61,6 +61,8 @@ const STILL_START: f32 = 1.75e-2;
 const STILL_SIGMAS: f32 = 5.0;
 /// Intervals a run needs before its noise estimate is used.
 const NOISE_MIN_INTERVALS: u32 = 8;
+/// Intervals of a still run after which its mean serves as a provisional bias.
+pub const PROVISIONAL_INTERVALS: u32 = 2;
 /// Still intervals waiting for the guard time to pass.
 const PENDING: usize = 256;
 
@@ -228,6 +230,13 @@ impl Heading {
     pub fn calibrated(&self, axis: usize) -> Option<f32> {
         let trust = self.config.trust_sigma * self.config.trust_sigma;
         (self.variance[axis] <= trust).then_some(self.bias[axis])
+    }
+
+    /// The mean rate of `axis` over the still run under way, once it has
+    /// [`PROVISIONAL_INTERVALS`]: the bias to use before the run is long
+    /// enough to calibrate.
+    pub fn provisional(&self, axis: usize) -> Option<f32> {
+        (self.rest.count >= PROVISIONAL_INTERVALS).then_some(self.rest.mean[axis])
     }
 
     /// Uncertainty of the z bias estimate (rad/s, 1σ).

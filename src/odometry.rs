@@ -12,7 +12,7 @@ pub mod heading;
 
 use nalgebra::{UnitQuaternion, Vector3};
 
-use crate::flow::{MotionField, MAX_VECTORS};
+use crate::flow::{FlowVector, MotionField, MAX_VECTORS};
 use crate::motion::camera::UndistortMap;
 use crate::motion::gyro::{self, Derotation, IntervalRotation};
 use crate::motion::{CameraModel, Fit, Ransac, RansacConfig};
@@ -117,7 +117,8 @@ pub struct PipelineConfig {
     /// rest); the online estimate starts from it instead of from scratch.
     /// With the online estimates off it is trusted as exact.
     pub gyro_bias: Option<[f32; 3]>,
-    /// The z bias filter and when the yaw follows the gyro.
+    /// The gyro calibration in still periods, the z bias learnt from the
+    /// image, and when the yaw follows the gyro.
     pub heading: HeadingConfig,
 }
 
@@ -330,8 +331,9 @@ impl Pipeline {
         }
     }
 
-    /// The z bias filter for `config`: from scratch, from a configured bias
-    /// to refine, or fixed at a configured bias with the online estimates off.
+    /// The bias filter for `config`: from scratch, from a configured bias
+    /// to refine, or from a configured bias taken as exact with the online
+    /// estimates off.
     fn heading(config: &PipelineConfig) -> Heading {
         let learn = config.gyro_bias_tau_s.is_some();
         let (bias, sigma) = match config.gyro_bias {
@@ -692,7 +694,7 @@ const STILL_IMAGE_PX: f32 = 0.5;
 /// derotation, so an unknown gyro bias cannot make a still image move; a
 /// minority of wrong vectors does not count.
 fn image_still(field: &MotionField) -> bool {
-    let moving = |v: &&crate::flow::FlowVector| {
+    let moving = |v: &&FlowVector| {
         (0..2).any(|axis| libm::fabsf(v.prev[axis] - v.cur[axis]) >= STILL_IMAGE_PX)
     };
     let moving = field.vectors.iter().filter(moving).count();

@@ -32,7 +32,8 @@ pub struct HeadingConfig {
     pub image_rate_gate: f32,
     /// Random walk of the gyro bias (rad/s/√s): how fast it may drift.
     pub bias_drift: f32,
-    /// Uncertainty (rad/s, 1σ) of the bias below which the yaw follows the gyro.
+    /// Uncertainty (rad/s, 1σ) below which an axis' bias counts as
+    /// calibrated; about z the yaw then follows the gyro.
     pub trust_sigma: f32,
     /// Uncertainty (rad/s, 1σ) of the bias before any measurement.
     pub prior_sigma: f32,
@@ -118,7 +119,7 @@ impl RestDetector {
         mut accept: impl FnMut(StillReading),
     ) {
         if image_still == Some(false) || !self.gyro_still(rate) {
-            *self = Self::default();
+            self.reset();
             return;
         }
         self.add(rate, dt);
@@ -135,6 +136,15 @@ impl RestDetector {
                 variance,
             });
         }
+    }
+
+    /// Ends the run under way.
+    fn reset(&mut self) {
+        self.run_s = 0.0;
+        self.count = 0;
+        self.mean = [0.0; 3];
+        self.diff_sq = [0.0; 3];
+        self.pending.clear();
     }
 
     /// Whether `rate` stays within the run's noise of the run's mean.
@@ -262,10 +272,10 @@ impl Heading {
         let drift = self.config.bias_drift * self.config.bias_drift * dt;
         self.variance.iter_mut().for_each(|v| *v += drift);
         let Some(rate) = rate else {
-            self.rest = RestDetector::default();
+            self.rest.reset();
             return;
         };
-        let (mut bias, mut variance) = (self.bias, self.variance);
+        let (bias, variance) = (&mut self.bias, &mut self.variance);
         self.rest.step(
             rate,
             dt,
@@ -278,7 +288,6 @@ impl Heading {
                 }
             },
         );
-        (self.bias, self.variance) = (bias, variance);
         let gate = self.config.image_rate_gate;
         if let Some(image) = image_rate.filter(|r| self.learn_from_image && r.abs() <= gate) {
             let sigma = self.config.image_angle_sigma / dt.max(1e-3);

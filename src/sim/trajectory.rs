@@ -292,12 +292,7 @@ impl CircleArc {
     fn new(period: f64, phase: f64) -> Self {
         let omega = TAU / period;
         let ramp = ArcTable::new(START_RAMP_S, |t| {
-            let rate = if t < START_RAMP_S {
-                (1.0 - (PI * t / START_RAMP_S).cos()) / 2.0
-            } else {
-                1.0
-            };
-            rate * Self::cruise(omega, phase, t)
+            fade_in(t, START_RAMP_S) * Self::cruise(omega, phase, t)
         });
         Self { omega, phase, ramp }
     }

@@ -11,8 +11,8 @@
 //! - `truth.csv` (optional, simulator only): [`TruthRow`] per frame;
 //! - `frames/NNNNNN.pgm` (optional): the raw gray frames.
 
-use crate::sensors::{GyroSample, RangeSample};
-use crate::time::Micros;
+use crate::estimation::time::Micros;
+use crate::estimation::{GyroSample, RangeSample};
 use serde::{Deserialize, Serialize};
 use std::fs::File;
 use std::io::{BufRead, BufReader, BufWriter, Write};
@@ -139,7 +139,7 @@ impl Meta {
 
     /// Size of one frame's CME buffer in `vectors.imv`.
     pub fn cme_frame_bytes(&self) -> usize {
-        crate::flow::cme::frame_bytes(self.width, self.height)
+        crate::estimation::flow::cme::frame_bytes(self.width, self.height)
     }
 }
 

@@ -1,28 +1,37 @@
 //! piflow: optical-flow odometry for drones, a drop-in PX4Flow replacement.
 //!
-//! The data flow of one frame (see `docs/` and the README):
-//! [`flow`] (motion fields from CME buffers and CPU sources) → [`motion`]
-//! (undistortion, derotation, robust similarity fit) → [`odometry`]
-//! (metric velocity, yaw, quality, position) → outputs ([`link`]).
+//! The modules form layers; a module only imports from layers below its own
+//! (`tests/layers.rs` checks it):
 //!
-//! The estimation core (`flow`, `motion`, `odometry`, `sensors`) builds
-//! without `std` (`--no-default-features`).
+//! | layer | modules |
+//! |---|---|
+//! | estimation core (no_std) | [`estimation`]: flow fields, motion fit, odometry, the frame processor |
+//! | drivers (no_std) | [`drivers`]: L3GD20H, HRLV-EZ4, SC16IS752 |
+//! | platform (Linux) | [`platform`] (clock, tty, I2C/SPI/GPIO, real time, log), [`params`] |
+//! | services | [`sensors`] (reader threads), [`link`] (MAVLink), [`dataset`] |
+//! | simulation | [`sim`] (the simulated rig and chip models) |
+//! | application | [`app`] (the daemon) |
+//! | entry points | [`system`] (PID 1), [`tool`] (host subcommands) |
+//!
+//! The estimation core and the drivers build without `std`
+//! (`--no-default-features`).
 #![cfg_attr(not(feature = "std"), no_std)]
 
-pub mod flow;
-pub mod motion;
-pub mod odometry;
-pub mod sensors;
-pub mod time;
+pub mod drivers;
+pub mod estimation;
 
 #[cfg(feature = "std")]
-pub mod camera;
+pub mod app;
 #[cfg(feature = "std")]
 pub mod dataset;
 #[cfg(feature = "std")]
 pub mod link;
 #[cfg(feature = "std")]
 pub mod params;
+#[cfg(feature = "std")]
+pub mod platform;
+#[cfg(feature = "std")]
+pub mod sensors;
 #[cfg(feature = "std")]
 pub mod sim;
 #[cfg(feature = "std")]

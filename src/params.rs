@@ -123,7 +123,7 @@ param_table! {
     SonarKalL1 = "SONAR_KAL_L1", Real, [0, 1], [], 0.8461, "", RW, Live, "alpha-beta filter position gain";
     SonarKalL2 = "SONAR_KAL_L2", Real, [0, 100], [], 6.2034, "", RW, Live, "alpha-beta filter velocity gain";
     SonarTimeout = "SONAR_TIMEOUT", Int, [50, 10000], [], 500, "ms", RW, Live, "age after which the distance is reported unknown (-1)";
-    SonarBaud = "SONAR_BAUD", Int, [1200, 115200], [], 9600, "Bd", RW, Restart, "sonar serial speed";
+    SonarBaud = "SONAR_BAUD", Int, [1200, 115200], [1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200], 9600, "Bd", RW, Restart, "sonar serial speed";
     ThrCamPrio = "THR_CAM_PRIO", Int, [0, 99], [], 50, "", RW, Restart, "SCHED_FIFO priority of the camera/pipeline thread (0: normal)";
     ThrCamCore = "THR_CAM_CORE", Int, [-1, 63], [], 2, "", RW, Restart, "CPU core of the camera/pipeline thread (-1: any)";
     ThrGyroPrio = "THR_GYRO_PRIO", Int, [0, 99], [], 60, "", RW, Restart, "SCHED_FIFO priority of the gyro thread";

@@ -1,9 +1,9 @@
 //! The SC16IS752 driver and byte-stream port against the register model.
 
 use embedded_hal::spi::{ErrorType, Operation, SpiDevice};
-use piflow::sensors::sc16is752::model::Sc16is752Model;
-use piflow::sensors::sc16is752::port::{BridgePort, BridgeSpec};
-use piflow::sensors::sc16is752::{reg, Channel, Error, Sc16is752, DEFAULT_XTAL_HZ};
+use piflow::drivers::sc16is752::{reg, Channel, Error, Sc16is752, DEFAULT_XTAL_HZ};
+use piflow::platform::bridge::{BridgePort, BridgeSpec};
+use piflow::sim::chips::sc16is752::Sc16is752Model;
 use std::io::{ErrorKind, Read, Write};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;

@@ -3,11 +3,13 @@
 //! with the plane, known velocity and rotation.
 
 use nalgebra::{UnitQuaternion, Vector3};
-use piflow::flow::cme::{self, CmeFrame};
-use piflow::flow::{FlowVector, MotionField};
-use piflow::motion::CameraModel;
-use piflow::odometry::{latest_range, latest_range_reading, FrameStatus, Pipeline, PipelineConfig};
-use piflow::sensors::{GyroSample, RangeSample};
+use piflow::estimation::flow::cme::{self, CmeFrame};
+use piflow::estimation::flow::{FlowVector, MotionField};
+use piflow::estimation::motion::CameraModel;
+use piflow::estimation::odometry::{
+    latest_range, latest_range_reading, FrameStatus, Pipeline, PipelineConfig,
+};
+use piflow::estimation::{GyroSample, RangeSample};
 
 const DT_US: u64 = 33_333;
 
@@ -106,7 +108,7 @@ fn run(
     motion: Motion,
     frames: usize,
     corrupt: impl Fn(usize, &mut MotionField),
-) -> (Vec<piflow::odometry::Estimate>, Pose) {
+) -> (Vec<piflow::estimation::odometry::Estimate>, Pose) {
     run_biased(config, start, motion, frames, Vector3::zeros(), corrupt).0
 }
 
@@ -119,7 +121,10 @@ fn run_biased(
     frames: usize,
     bias: Vector3<f32>,
     corrupt: impl Fn(usize, &mut MotionField),
-) -> ((Vec<piflow::odometry::Estimate>, Pose), [f32; 3]) {
+) -> (
+    (Vec<piflow::estimation::odometry::Estimate>, Pose),
+    [f32; 3],
+) {
     let cam = config.camera;
     let samples = gyro(motion.rate + bias, DT_US * frames as u64 + DT_US);
     let mut pipeline = Pipeline::new(config);

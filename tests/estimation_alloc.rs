@@ -1,11 +1,11 @@
 //! The per-frame path (CME selection + `Pipeline::process`) must not touch
 //! the heap: a counting global allocator proves it.
 
-use piflow::flow::cme::{self, CmeFrame};
-use piflow::flow::MotionField;
-use piflow::motion::CameraModel;
-use piflow::odometry::{FrameStatus, Pipeline, PipelineConfig};
-use piflow::sensors::GyroSample;
+use piflow::estimation::flow::cme::{self, CmeFrame};
+use piflow::estimation::flow::MotionField;
+use piflow::estimation::motion::CameraModel;
+use piflow::estimation::odometry::{FrameStatus, Pipeline, PipelineConfig};
+use piflow::estimation::GyroSample;
 
 mod common;
 use common::alloc_counter::allocations;

@@ -1,10 +1,10 @@
 //! The L3GD20H driver and reader against the register-level chip model.
 
-use piflow::sensors::gyro::{AxisMap, GyroEvent, GyroReader, Wake};
-use piflow::sensors::l3gd20h::model::{Clock, L3gd20hModel, ManualClock};
-use piflow::sensors::l3gd20h::{self, reg, Config, Error, FifoBurst, FullScale, L3gd20h, Odr};
-use piflow::sensors::linux::StdDelay;
-use piflow::sensors::GyroSample;
+use piflow::drivers::gyro::{AxisMap, GyroEvent, GyroReader, Wake};
+use piflow::drivers::l3gd20h::{self, reg, Config, Error, FifoBurst, FullScale, L3gd20h, Odr};
+use piflow::estimation::GyroSample;
+use piflow::platform::hal::StdDelay;
+use piflow::sim::chips::l3gd20h::{Clock, L3gd20hModel, ManualClock};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -30,7 +30,7 @@ fn service(
     wake: Wake,
     samples: &mut Vec<GyroSample>,
     gaps: &mut Vec<(u64, u64)>,
-) -> Result<usize, Error<piflow::sensors::l3gd20h::model::ModelBusError>> {
+) -> Result<usize, Error<piflow::sim::chips::l3gd20h::ModelBusError>> {
     let mut now = || {
         clock.advance(40);
         clock.now_us()

@@ -1,13 +1,13 @@
 //! The gyro thread on the chip model in real time: polling fallback, an
 //! absent chip, a consumer that falls behind.
 
-use piflow::sensors::gyro_buffer::{GyroBuffer, Incomplete};
+use piflow::drivers::gyro_buffer::{GyroBuffer, Incomplete};
+use piflow::drivers::l3gd20h::ADDRESS_SA0_HIGH;
+use piflow::estimation::GyroSample;
+use piflow::platform::rt::ThreadRt;
 use piflow::sensors::gyro_source::{spawn_gyro, BiasSource, GyroSourceConfig};
 use piflow::sensors::health::Health;
-use piflow::sensors::l3gd20h::model::{L3gd20hModel, ModelInt2, MonotonicClock};
-use piflow::sensors::l3gd20h::ADDRESS_SA0_HIGH;
-use piflow::sensors::GyroSample;
-use piflow::system::rt::ThreadRt;
+use piflow::sim::chips::l3gd20h::{L3gd20hModel, ModelInt2, MonotonicClock};
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};

@@ -5,13 +5,13 @@
 use std::sync::Arc;
 
 use mavlink::dialects::common::MavSeverity;
-use piflow::camera::{FrameSource, ReplaySource, SensorFrame, SimSource};
+use piflow::app::source::{FrameSource, ReplaySource, SensorFrame, SimSource};
 use piflow::dataset::{DatasetWriter, Meta};
+use piflow::estimation::odometry::Estimate;
+use piflow::estimation::RangeSample;
 use piflow::link::flow_window::FlowAccumulator;
 use piflow::link::hub::{Hub, Identity, Sink};
 use piflow::link::messages::{self, FlowContext};
-use piflow::odometry::Estimate;
-use piflow::sensors::RangeSample;
 use piflow::sim::{NoiseLevel, Rig, Scenario, Trajectory};
 
 mod common;

@@ -7,9 +7,9 @@ use std::time::{Duration, Instant};
 
 use mavlink::dialects::common::MavMessage;
 use mavlink::MavlinkReader;
-use piflow::camera::{SimSource, SourceSpec};
+use piflow::app::source::{SimSource, SourceSpec};
+use piflow::app::{config, run_with_source, Exit, Overrides};
 use piflow::link::client::{Client, ClientError};
-use piflow::link::{config, run_with_source, Exit, Overrides};
 use piflow::params::TABLE;
 
 fn free_port() -> u16 {

@@ -9,11 +9,11 @@
 use mavlink::dialects::common::MavMessage;
 use mavlink::{MavlinkReader, Message};
 use nix::pty::openpty;
-use piflow::link::{config, run_daemon, Overrides};
-use piflow::sensors::inputs::{GyroSpec, SensorSpec};
-use piflow::sensors::l3gd20h::model::{L3gd20hModel, MonotonicClock};
-use piflow::sensors::l3gd20h::ADDRESS_SA0_HIGH;
-use piflow::system::rt::monotonic_us;
+use piflow::app::inputs::{GyroSpec, SensorSpec};
+use piflow::app::{config, run_daemon, Overrides};
+use piflow::drivers::l3gd20h::ADDRESS_SA0_HIGH;
+use piflow::platform::clock::monotonic_us;
+use piflow::sim::chips::l3gd20h::{L3gd20hModel, MonotonicClock};
 use std::fs::File;
 use std::io::Write;
 use std::net::UdpSocket;

@@ -7,14 +7,15 @@
 //! unknown distance while the sonar is silent, and each loss reported once.
 
 use nix::pty::openpty;
-use piflow::sensors::gyro_buffer::GyroBuffer;
+use piflow::drivers::gyro_buffer::GyroBuffer;
+use piflow::drivers::l3gd20h::ADDRESS_SA0_HIGH;
+use piflow::estimation::GyroSample;
+use piflow::platform::clock::monotonic_us;
+use piflow::platform::rt::ThreadRt;
 use piflow::sensors::gyro_source::{spawn_gyro, BiasSource, GyroSourceConfig};
 use piflow::sensors::health::{Health, HealthWatch};
-use piflow::sensors::l3gd20h::model::{L3gd20hModel, MonotonicClock};
-use piflow::sensors::l3gd20h::ADDRESS_SA0_HIGH;
 use piflow::sensors::sonar_source::{spawn_sonar, SonarSourceConfig};
-use piflow::sensors::GyroSample;
-use piflow::system::rt::{monotonic_us, ThreadRt};
+use piflow::sim::chips::l3gd20h::{L3gd20hModel, MonotonicClock};
 use std::fs::File;
 use std::io::Write;
 use std::os::fd::AsRawFd;

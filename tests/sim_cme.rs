@@ -1,8 +1,8 @@
 //! The CME emulator against ground truth: buffer format, pure translation,
 //! rotation about the optical axis.
 
-use piflow::flow::cme::frame_bytes;
-use piflow::flow::cme::grid;
+use piflow::estimation::flow::cme::frame_bytes;
+use piflow::estimation::flow::cme::grid;
 use piflow::sim::camera::CameraModel;
 use piflow::sim::cme::CmeEmulator;
 use piflow::sim::ground::Ground;

@@ -1,8 +1,8 @@
 //! Dataset files: write → load roundtrip, and clear errors on damaged files.
 
 use piflow::dataset::{Dataset, DatasetWriter, Meta, ScenarioMeta, TruthRow};
-use piflow::flow::cme::frame_bytes;
-use piflow::sensors::{GyroSample, RangeSample};
+use piflow::estimation::flow::cme::frame_bytes;
+use piflow::estimation::{GyroSample, RangeSample};
 use piflow::sim::{NoiseLevel, Rig, Scenario, TextureSpec, Trajectory};
 use std::path::Path;
 

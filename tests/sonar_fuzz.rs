@@ -1,6 +1,6 @@
 //! The HRLV-EZ4 parser under arbitrary input.
 
-use piflow::sensors::hrlv::{HrlvFrame, HrlvParser};
+use piflow::drivers::hrlv::{HrlvFrame, HrlvParser};
 use proptest::prelude::*;
 
 fn frame_bytes(mm: u16) -> Vec<u8> {

@@ -1,10 +1,10 @@
 //! The sonar thread reading HRLV-EZ4 frames from a real pseudo-terminal.
 
 use nix::pty::openpty;
+use piflow::drivers::hrlv::FilterMode;
+use piflow::platform::clock::monotonic_us;
 use piflow::sensors::health::Health;
-use piflow::sensors::hrlv::FilterMode;
 use piflow::sensors::sonar_source::{spawn_sonar, SonarHandle, SonarSourceConfig};
-use piflow::system::rt::monotonic_us;
 use std::fs::File;
 use std::io::Write;
 use std::os::fd::{AsRawFd, OwnedFd};

@@ -7,9 +7,10 @@ use std::time::Duration;
 
 use clap::Parser;
 use nix::sys::signal::{self, SigHandler, Signal};
-use piflow::link::{config, run_daemon, ConfigFile, Exit, Overrides};
+use piflow::app::{config, run_daemon, ConfigFile, Exit, Overrides};
+use piflow::platform::log;
 use piflow::system::supervisor::{RestartPolicy, Supervisor, WorkerBody};
-use piflow::system::{self, log, Pid1};
+use piflow::system::{self, Pid1};
 
 /// piflow sensor daemon: optical flow, gyro and distance over MAVLink.
 ///
@@ -134,7 +135,7 @@ fn daemon_worker(cli: &Cli, overrides: &Overrides, stop: &AtomicBool) -> Result<
 /// As PID 1: bring the system up, then keep the daemon running forever.
 fn run_as_init() -> ! {
     let pid1 = Pid1::boot();
-    piflow::system::rt::lock_memory();
+    piflow::platform::rt::lock_memory();
     let args = std::iter::once("piflowd".to_string()).chain(pid1.daemon_args().iter().cloned());
     let cli = Cli::try_parse_from(args).unwrap_or_else(|error| {
         log::error(&format!(
@@ -172,7 +173,7 @@ fn main() -> ExitCode {
         }
     };
     install_signal_handlers();
-    piflow::system::rt::lock_memory();
+    piflow::platform::rt::lock_memory();
     loop {
         match cli.run_once(&overrides, Vec::new(), &STOP) {
             Ok(Exit::Reboot) if !STOP.load(Ordering::Relaxed) => {

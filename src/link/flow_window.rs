@@ -5,9 +5,9 @@
 //! it: flow and gyro angles over the frames with enough quality, the true
 //! accumulated interval, and the average quality of all frames.
 
-use crate::odometry::Estimate;
-use crate::sensors::RangeSample;
-use crate::time::Micros;
+use crate::estimation::odometry::Estimate;
+use crate::estimation::time::Micros;
+use crate::estimation::RangeSample;
 
 /// The integrated result of one output period.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]

@@ -10,9 +10,9 @@ use mavlink::dialects::common::{
 use std::sync::atomic::{AtomicU16, Ordering};
 
 use super::flow_window::FlowWindow;
+use crate::estimation::time::Micros;
+use crate::estimation::RangeSample;
 use crate::params::{ParamKind, Params, COUNT, TABLE};
-use crate::sensors::RangeSample;
-use crate::time::Micros;
 
 /// Smallest distance the HRLV-EZ4 reports (cm).
 pub const RANGE_MIN_CM: u16 = 30;

@@ -4,20 +4,19 @@
 //! promptly.
 
 use std::fmt;
-use std::fs::{File, OpenOptions};
+use std::fs::File;
 use std::io::{self, Read, Write};
 use std::net::{SocketAddr, ToSocketAddrs, UdpSocket};
 use std::os::fd::AsFd;
-use std::os::unix::fs::OpenOptionsExt;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use nix::poll::{poll, PollFd, PollFlags, PollTimeout};
-use nix::sys::termios::{self, BaudRate, SetArg};
 
-use crate::sensors::sc16is752::port::{open_link, BridgeSpec};
+use crate::platform::bridge::{open_link, BridgeSpec};
+use crate::platform::tty;
 
 /// How often blocked reads look at the stop flag.
 const STOP_POLL: Duration = Duration::from_millis(100);
@@ -150,7 +149,7 @@ pub fn open(
             udp_pair(socket, None, false, stop).map_err(fail)
         }
         LinkUrl::Serial(path, baud) => {
-            let file = open_tty(path, baud.unwrap_or(default_baud)).map_err(fail)?;
+            let file = tty::open_raw(path, baud.unwrap_or(default_baud), false).map_err(fail)?;
             let file = Arc::new(file);
             let source = TtySource {
                 file: Arc::clone(&file),
@@ -264,56 +263,6 @@ impl Write for UdpSink {
     }
 }
 
-fn baud_rate(baud: u32) -> io::Result<BaudRate> {
-    Ok(match baud {
-        1200 => BaudRate::B1200,
-        2400 => BaudRate::B2400,
-        4800 => BaudRate::B4800,
-        9600 => BaudRate::B9600,
-        19200 => BaudRate::B19200,
-        38400 => BaudRate::B38400,
-        57600 => BaudRate::B57600,
-        115200 => BaudRate::B115200,
-        230400 => BaudRate::B230400,
-        460800 => BaudRate::B460800,
-        500000 => BaudRate::B500000,
-        921600 => BaudRate::B921600,
-        1000000 => BaudRate::B1000000,
-        1500000 => BaudRate::B1500000,
-        2000000 => BaudRate::B2000000,
-        3000000 => BaudRate::B3000000,
-        _ => return Err(invalid(&format!("unsupported baud rate {baud}"))),
-    })
-}
-
-/// Opens a tty in raw 8N1 mode without flow control at `baud`.
-pub fn open_tty(path: &std::path::Path, baud: u32) -> io::Result<File> {
-    let rate = baud_rate(baud)?;
-    let file = OpenOptions::new()
-        .read(true)
-        .write(true)
-        .custom_flags(nix::libc::O_NOCTTY)
-        .open(path)?;
-    let mut tio = termios::tcgetattr(file.as_fd()).map_err(io::Error::from)?;
-    termios::cfmakeraw(&mut tio);
-    set_speed(&mut tio, rate);
-    tio.control_flags |= termios::ControlFlags::CLOCAL | termios::ControlFlags::CREAD;
-    tio.control_flags &= !(termios::ControlFlags::CRTSCTS | termios::ControlFlags::CSTOPB);
-    tio.control_chars[termios::SpecialCharacterIndices::VMIN as usize] = 0;
-    tio.control_chars[termios::SpecialCharacterIndices::VTIME as usize] = 0;
-    termios::tcsetattr(file.as_fd(), SetArg::TCSANOW, &tio).map_err(io::Error::from)?;
-    Ok(file)
-}
-
-/// Sets input and output speed in the control flags, as glibc's cfsetspeed
-/// does on Linux. (The libc crate binds cfsetspeed on 32-bit ARM glibc to
-/// the versioned symbol `cfsetspeed@GLIBC_2.4`, which the fully static
-/// image build cannot link.)
-pub fn set_speed(tio: &mut termios::Termios, rate: BaudRate) {
-    tio.control_flags &= !(termios::ControlFlags::CBAUD | termios::ControlFlags::CIBAUD);
-    tio.control_flags |= termios::ControlFlags::from_bits_retain(rate as nix::libc::tcflag_t);
-}
-
 /// Reads a tty, waking every [`STOP_POLL`] to look at the stop flag.
 struct TtySource {
     file: Arc<File>,
@@ -389,25 +338,5 @@ mod tests {
         }
         let url: LinkUrl = "serial:/dev/ttyS1:57600".parse().unwrap();
         assert_eq!(url.to_string(), "serial:/dev/ttyS1:57600");
-    }
-
-    #[test]
-    fn unsupported_baud_is_an_error() {
-        assert!(baud_rate(12345).is_err());
-        assert!(baud_rate(115200).is_ok());
-    }
-
-    #[test]
-    fn speed_set_in_the_flags_is_what_the_kernel_reports() {
-        let pty = nix::pty::openpty(None, None).unwrap();
-        for baud in [9600, 57600, 115_200, 921_600] {
-            let rate = baud_rate(baud).unwrap();
-            let mut tio = termios::tcgetattr(pty.slave.as_fd()).unwrap();
-            set_speed(&mut tio, rate);
-            termios::tcsetattr(pty.slave.as_fd(), SetArg::TCSANOW, &tio).unwrap();
-            let back = termios::tcgetattr(pty.slave.as_fd()).unwrap();
-            assert_eq!(termios::cfgetospeed(&back), rate, "{baud}");
-            assert_eq!(termios::cfgetispeed(&back), rate, "{baud}");
-        }
     }
 }

@@ -5,15 +5,16 @@
 //! gyro is marked lost, a gap is reported, and the thread keeps trying to
 //! re-detect it. Nothing here panics on bus or chip behaviour.
 
-use crate::sensors::gyro::{AxisMap, BiasEstimator, GyroEvent, GyroReader, Wake};
-use crate::sensors::gyro_buffer::GyroBuffer;
-use crate::sensors::health::{Health, HealthCell};
-use crate::sensors::l3gd20h::{self, L3gd20h};
+use crate::drivers::gyro::{AxisMap, BiasEstimator, GyroEvent, GyroReader, Wake};
+use crate::drivers::gyro_buffer::GyroBuffer;
+use crate::drivers::l3gd20h::{self, L3gd20h};
+use crate::estimation::time::Micros;
+use crate::platform::clock::monotonic_us;
 #[cfg(any(feature = "rpi", feature = "linux-hal"))]
-use crate::sensors::linux::Edge;
-use crate::sensors::linux::{EdgeSource, StdDelay};
-use crate::system::rt::{self, monotonic_us, ThreadRt};
-use crate::time::Micros;
+use crate::platform::hal::Edge;
+use crate::platform::hal::{EdgeSource, StdDelay};
+use crate::platform::rt::{self, ThreadRt};
+use crate::sensors::health::{Health, HealthCell};
 use embedded_hal::i2c::I2c;
 use heapless::spsc::{Consumer, Producer, Queue};
 use std::io;
@@ -542,12 +543,12 @@ impl<E: EdgeSource> Pump<E> {
 #[cfg(any(feature = "rpi", feature = "linux-hal"))]
 pub fn spawn_hardware_gyro(
     bus: u8,
-    int2: Option<&crate::sensors::linux::GpioLine>,
+    int2: Option<&crate::platform::hal::GpioLine>,
     config: GyroSourceConfig,
 ) -> io::Result<GyroHandle> {
-    let i2c = crate::sensors::linux::open_i2c(bus)?;
+    let i2c = crate::platform::hal::open_i2c(bus)?;
     let edges = int2.and_then(
-        |line| match crate::sensors::linux::open_edges(line, Edge::Rising) {
+        |line| match crate::platform::hal::open_edges(line, Edge::Rising) {
             Ok(edges) => Some(edges),
             Err(e) => {
                 eprintln!("piflow: warning: gyro interrupt line: {e}");

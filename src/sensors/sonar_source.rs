@@ -1,20 +1,20 @@
-//! The sonar thread: reads HRLV-EZ4 frames from a tty (raw, 9600 8N1,
+//! The sonar thread: reads HRLV-EZ4 frames from a tty (raw 8N1 at SONAR_BAUD,
 //! non-blocking with poll), filters them and hands readings to the pipeline
 //! through a lock-free SPSC queue. The device is re-opened when it vanishes;
 //! the distance becomes unknown when no frame arrived within the timeout.
 
+use crate::drivers::hrlv::{AlphaBetaGains, FilterMode, HrlvParser, RangeFilter, RangeTracker};
+use crate::estimation::time::Micros;
+use crate::estimation::RangeSample;
+use crate::platform::clock::monotonic_us;
+use crate::platform::rt::{self, ThreadRt};
+use crate::platform::tty;
 use crate::sensors::health::{Health, HealthCell};
-use crate::sensors::hrlv::{AlphaBetaGains, FilterMode, HrlvParser, RangeFilter, RangeTracker};
-use crate::sensors::RangeSample;
-use crate::system::rt::{self, monotonic_us, ThreadRt};
-use crate::time::Micros;
 use heapless::spsc::{Consumer, Producer, Queue};
-use nix::fcntl::{open, OFlag};
 use nix::poll::{poll, PollFd, PollFlags, PollTimeout};
-use nix::sys::stat::Mode;
-use nix::sys::termios::{self, BaudRate, ControlFlags, SetArg, SpecialCharacterIndices};
 use std::io;
 use std::os::fd::{AsFd, OwnedFd};
+use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU8, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -30,6 +30,8 @@ const BYTE_TIME_US: Micros = 1_042;
 pub struct SonarSourceConfig {
     /// Serial device, e.g. `/dev/ttyAMA0`.
     pub device: String,
+    /// Serial speed (SONAR_BAUD; the HRLV-EZ4 sends at 9600).
+    pub baud: u32,
     /// Filter applied to the readings.
     pub filter: FilterMode,
     /// α-β gains (SONAR_KAL_L1/L2).
@@ -47,6 +49,7 @@ impl SonarSourceConfig {
     pub fn new(device: &str) -> SonarSourceConfig {
         SonarSourceConfig {
             device: device.to_string(),
+            baud: 9600,
             filter: FilterMode::Median3,
             gains: AlphaBetaGains::default(),
             timeout: Duration::from_millis(300),
@@ -146,26 +149,6 @@ impl Drop for SonarHandle {
     }
 }
 
-/// Opens a serial device raw at 9600 8N1, non-blocking.
-pub fn open_tty(path: &str) -> io::Result<OwnedFd> {
-    let context = |e: nix::errno::Errno| io::Error::other(format!("{path}: {e}"));
-    let fd = open(
-        path,
-        OFlag::O_RDWR | OFlag::O_NOCTTY | OFlag::O_NONBLOCK | OFlag::O_CLOEXEC,
-        Mode::empty(),
-    )
-    .map_err(context)?;
-    let mut tio = termios::tcgetattr(fd.as_fd()).map_err(context)?;
-    termios::cfmakeraw(&mut tio);
-    crate::link::transport::set_speed(&mut tio, BaudRate::B9600);
-    tio.control_flags &= !(ControlFlags::PARENB | ControlFlags::CSTOPB | ControlFlags::CSIZE);
-    tio.control_flags |= ControlFlags::CS8 | ControlFlags::CLOCAL | ControlFlags::CREAD;
-    tio.control_chars[SpecialCharacterIndices::VMIN as usize] = 0;
-    tio.control_chars[SpecialCharacterIndices::VTIME as usize] = 0;
-    termios::tcsetattr(fd.as_fd(), SetArg::TCSANOW, &tio).map_err(context)?;
-    Ok(fd)
-}
-
 /// Starts the sonar thread.
 pub fn spawn_sonar(config: SonarSourceConfig) -> io::Result<SonarHandle> {
     let queue: &'static mut Queue<SonarReading, QUEUE_CAPACITY> = Box::leak(Box::new(Queue::new()));
@@ -209,7 +192,9 @@ struct SonarWorker {
 impl SonarWorker {
     fn run(mut self) {
         while !self.stop.load(Ordering::Relaxed) {
-            match open_tty(&self.config.device) {
+            match tty::open_raw(Path::new(&self.config.device), self.config.baud, true)
+                .map(OwnedFd::from)
+            {
                 Ok(fd) => {
                     self.status.opens.fetch_add(1, Ordering::Relaxed);
                     if let Err(e) = self.read_until_error(&fd) {

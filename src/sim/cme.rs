@@ -182,7 +182,7 @@ impl CmeEmulator {
     /// An emulator for `width`×`height` frames (both ≥ 16), without
     /// injected failures.
     pub fn new(width: u32, height: u32) -> Self {
-        let (cols, rows) = crate::flow::cme::grid(width, height);
+        let (cols, rows) = crate::estimation::flow::cme::grid(width, height);
         let (pw, ph) = ((cols - 1) * 16, rows * 16);
         Self {
             width: width as usize,

@@ -9,11 +9,13 @@
 //! the daemon can run a rig in real time.
 
 pub mod camera;
+pub mod chips;
 pub mod cme;
 pub mod ground;
 pub mod render;
 pub mod rng;
 pub mod sensors;
+pub mod source;
 pub mod texture;
 pub mod trajectory;
 
@@ -24,8 +26,8 @@ pub use sensors::{NoiseLevel, NoiseParams};
 pub use texture::TextureSpec;
 pub use trajectory::{Pose, Trajectory};
 
-use crate::sensors::{GyroSample, RangeSample};
-use crate::time::Micros;
+use crate::estimation::time::Micros;
+use crate::estimation::{GyroSample, RangeSample};
 use ground::Ground;
 use render::Renderer;
 use rng::Rng;

@@ -3,8 +3,8 @@
 use super::cme::CmeFaults;
 use super::rng::Rng;
 use super::trajectory::Pose;
-use crate::sensors::{GyroSample, RangeSample};
-use crate::time::Micros;
+use crate::estimation::time::Micros;
+use crate::estimation::{GyroSample, RangeSample};
 
 /// How imperfect the simulated sensors are.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -3,11 +3,11 @@
 //! reboot or power-off.
 
 use super::config::{self, SystemConfig};
-use super::log;
 use super::modules;
 use super::mounts::{self, DataState};
 use super::supervisor::{Event, Supervisor, Verdict};
 use super::watchdog::Watchdog;
+use crate::platform::log;
 use nix::poll::{poll, PollFd, PollFlags, PollTimeout};
 use nix::sys::reboot::RebootMode;
 use nix::sys::signal::{SigSet, SigmaskHow, Signal};

@@ -1,4 +1,4 @@
-//! PID-1 duties, real-time thread set-up, watchdog.
+//! PID-1 duties: mounts, modules, watchdog, supervision.
 //!
 //! On the image `piflowd` is the init process: [`Pid1::boot`] mounts the
 //! file systems, loads kernel modules and arms the watchdog, then
@@ -7,14 +7,12 @@
 //!
 //! Data flow at boot: kernel → ([`stage1`] from an initramfs, emulated
 //! board only) → [`Pid1::boot`] ([`config`] → [`modules`] → [`watchdog`] →
-//! [`mounts`] → [`log`] file) → daemon workers under [`supervisor`].
+//! [`mounts`] → [`crate::platform::log`] file) → daemon workers under [`supervisor`].
 
 pub mod config;
 mod init;
-pub mod log;
 pub mod modules;
 pub mod mounts;
-pub mod rt;
 pub mod stage1;
 pub mod supervisor;
 pub mod watchdog;

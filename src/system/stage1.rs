@@ -9,9 +9,9 @@
 //! from the root partition, without this stage.
 
 use super::config::{self, kernel_param, Stage1Config};
-use super::log;
 use super::modules;
 use super::mounts::wait_for_device;
+use crate::platform::log;
 use nix::mount::{mount, umount2, MntFlags, MsFlags};
 use std::ffi::CString;
 use std::fmt;

@@ -11,11 +11,11 @@ use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use crate::flow::{FlowVector, MotionField};
-use crate::motion::ransac::SplitMix64;
-use crate::motion::{CameraModel, Ransac, Similarity};
-use crate::odometry::{Pipeline, PipelineConfig};
-use crate::sensors::GyroSample;
+use crate::estimation::flow::{FlowVector, MotionField};
+use crate::estimation::motion::ransac::SplitMix64;
+use crate::estimation::motion::{CameraModel, Ransac, Similarity};
+use crate::estimation::odometry::{Pipeline, PipelineConfig};
+use crate::estimation::GyroSample;
 
 /// Magic and version of the field file written by `--write-fields`.
 pub const FIELD_FILE_MAGIC: &[u8; 8] = b"PFBENCH1";

@@ -486,8 +486,8 @@ pub fn run(args: &EvalArgs) -> Result<(), EvalError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::flow::cme::Selection;
-    use crate::odometry::Estimate;
+    use crate::estimation::flow::cme::Selection;
+    use crate::estimation::odometry::Estimate;
 
     fn row(
         frame: usize,

@@ -8,12 +8,12 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use crate::dataset::{Dataset, DatasetError};
-use crate::flow::cme::{self, CmeError, ImvFile, Selection};
-use crate::flow::MotionField;
-use crate::motion::{CameraModel, Intrinsics};
-use crate::odometry::{latest_range_reading, Estimate, Pipeline, PipelineConfig};
-use crate::sensors::{GyroSample, RangeSample};
-use crate::time::Micros;
+use crate::estimation::flow::cme::{self, CmeError, ImvFile, Selection};
+use crate::estimation::flow::MotionField;
+use crate::estimation::motion::{CameraModel, Intrinsics};
+use crate::estimation::odometry::{latest_range_reading, Estimate, Pipeline, PipelineConfig};
+use crate::estimation::time::Micros;
+use crate::estimation::{GyroSample, RangeSample};
 
 /// Command-line options of `piflow replay`.
 #[derive(clap::Args, Debug)]

@@ -4,9 +4,9 @@ use std::path::Path;
 
 use super::{camera_model, FrameSource, SensorFrame, SourceError};
 use crate::dataset::Dataset;
-use crate::flow::cme::{self, CmeFrame};
-use crate::motion::camera::CameraModel;
-use crate::time::Micros;
+use crate::estimation::flow::cme::{self, CmeFrame};
+use crate::estimation::motion::camera::CameraModel;
+use crate::estimation::time::Micros;
 
 /// Plays `vectors.imv`, `gyro.csv` and `range.csv` of a dataset frame by
 /// frame. At the end it starts again, with times continuing (the first

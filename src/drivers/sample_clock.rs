@@ -7,7 +7,7 @@
 //! line through the recent anchors gives the measured period and the time of
 //! any sample number, so the jitter of a single anchor is averaged away.
 
-use crate::time::Micros;
+use crate::estimation::time::Micros;
 
 /// Anchors kept for the fit (with a 16-sample watermark at 800 Hz: 0.64 s).
 pub const WINDOW: usize = 32;

@@ -3,13 +3,10 @@
 //! The driver identifies the chip, resets it, configures output data rate,
 //! bandwidth, full scale and block data update, and runs the 32-level FIFO in
 //! stream mode with a watermark signalled on INT2. Reading the FIFO is
-//! separate from timing: [`crate::sensors::gyro::GyroReader`] turns FIFO
+//! separate from timing: [`crate::drivers::gyro::GyroReader`] turns FIFO
 //! contents into timestamped samples.
 //!
 //! Register map and bit positions follow the ST L3GD20H datasheet (DocID023469).
-
-#[cfg(feature = "std")]
-pub mod model;
 
 use embedded_hal::delay::DelayNs;
 use embedded_hal::i2c::I2c;

@@ -2,8 +2,8 @@
 
 use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
 
-use crate::sensors::GyroSample;
-use crate::time::Micros;
+use crate::estimation::time::Micros;
+use crate::estimation::GyroSample;
 
 /// The camera rotation over one frame interval.
 #[derive(Clone, Copy, Debug, PartialEq)]

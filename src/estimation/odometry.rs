@@ -12,12 +12,12 @@ pub mod heading;
 
 use nalgebra::{UnitQuaternion, Vector3};
 
-use crate::flow::{FlowVector, MotionField, MAX_VECTORS};
-use crate::motion::camera::UndistortMap;
-use crate::motion::gyro::{self, Derotation, IntervalRotation};
-use crate::motion::{CameraModel, Fit, Ransac, RansacConfig};
-use crate::sensors::{GyroSample, RangeSample};
-use crate::time::Micros;
+use crate::estimation::flow::{FlowVector, MotionField, MAX_VECTORS};
+use crate::estimation::motion::camera::UndistortMap;
+use crate::estimation::motion::gyro::{self, Derotation, IntervalRotation};
+use crate::estimation::motion::{CameraModel, Fit, Ransac, RansacConfig};
+use crate::estimation::time::Micros;
+use crate::estimation::{GyroSample, RangeSample};
 use heading::{Heading, HeadingConfig};
 
 /// The estimate for one frame interval, in the sensor frame (x right in the
@@ -87,7 +87,7 @@ pub struct PipelineConfig {
     /// Robust fit settings (threshold in ideal pixels).
     pub ransac: RansacConfig,
     /// CME vectors with a larger SAD are dropped by the selection
-    /// ([`crate::flow::cme::select`]).
+    /// ([`crate::estimation::flow::cme::select`]).
     pub max_sad: u16,
     /// Fewest vectors a frame needs.
     pub min_vectors: usize,

@@ -21,10 +21,10 @@ use std::time::Duration;
 
 use serde::Deserialize;
 
-use super::transport::LinkUrl;
-use crate::camera::SourceSpec;
+use crate::app::inputs::{GyroSpec, SensorSpec};
+use crate::app::source::SourceSpec;
+use crate::link::transport::LinkUrl;
 use crate::params::{Params, Store, StoreError};
-use crate::sensors::inputs::{GyroSpec, SensorSpec};
 
 /// The TOML config file, as written.
 #[derive(Clone, Debug, Default, Deserialize)]

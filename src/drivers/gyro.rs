@@ -5,10 +5,10 @@
 //! anchors, removes the bias, maps the chip axes onto the camera axes and
 //! reports lost data as an explicit [`GyroEvent::Gap`], never silently.
 
-use crate::sensors::l3gd20h::{self, FifoStatus, L3gd20h, RawSample, FIFO_DEPTH};
-use crate::sensors::sample_clock::SampleClock;
-use crate::sensors::GyroSample;
-use crate::time::Micros;
+use crate::drivers::l3gd20h::{self, FifoStatus, L3gd20h, RawSample, FIFO_DEPTH};
+use crate::drivers::sample_clock::SampleClock;
+use crate::estimation::time::Micros;
+use crate::estimation::GyroSample;
 use embedded_hal::i2c::I2c;
 
 /// What the reader emits, in time order.

@@ -9,8 +9,8 @@
 //! overrun, and injected bus errors. It records every register write and the
 //! true production time of every sample so tests can compare against truth.
 
-use super::{reg, RawSample, FIFO_DEPTH, WHO_AM_I_L3GD20H};
-use crate::time::Micros;
+use crate::drivers::l3gd20h::{reg, RawSample, FIFO_DEPTH, WHO_AM_I_L3GD20H};
+use crate::estimation::time::Micros;
 use embedded_hal::i2c::{ErrorKind, ErrorType, I2c, NoAcknowledgeSource, Operation};
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -56,7 +56,7 @@ pub struct MonotonicClock;
 
 impl Clock for MonotonicClock {
     fn now_us(&self) -> Micros {
-        crate::system::rt::monotonic_us()
+        crate::platform::clock::monotonic_us()
     }
     fn sleep_until(&self, t_us: Micros) {
         let now = self.now_us();

@@ -5,9 +5,9 @@
 //! when an interval is not fully covered (gyro lost, FIFO overrun, not yet
 //! arrived) so the consumer reports it instead of integrating a hole.
 
-use crate::sensors::gyro::GyroEvent;
-use crate::sensors::GyroSample;
-use crate::time::Micros;
+use crate::drivers::gyro::GyroEvent;
+use crate::estimation::time::Micros;
+use crate::estimation::GyroSample;
 use heapless::spsc::Consumer;
 use heapless::Deque;
 
@@ -55,7 +55,8 @@ impl GyroWindow<'_> {
         if !self.is_complete() {
             return None;
         }
-        crate::motion::gyro::integrate(self.samples, t0, t1, 0, [0.0; 3]).map(|r| r.angle)
+        crate::estimation::motion::gyro::integrate(self.samples, t0, t1, 0, [0.0; 3])
+            .map(|r| r.angle)
     }
 }
 

@@ -5,7 +5,7 @@
 use heapless::Vec;
 
 use super::similarity::{Similarity, MIN_SAMPLE_SEPARATION};
-use crate::flow::MAX_VECTORS;
+use crate::estimation::flow::MAX_VECTORS;
 
 /// RANSAC settings.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -124,9 +124,7 @@ fn with_sink<R>(f: impl FnOnce(&mut Sink) -> R) -> R {
 
 /// Seconds since boot (CLOCK_MONOTONIC), the time stamp of every line.
 fn uptime_seconds() -> f64 {
-    nix::time::clock_gettime(nix::time::ClockId::CLOCK_MONOTONIC)
-        .map(|t| t.tv_sec() as f64 + t.tv_nsec() as f64 * 1e-9)
-        .unwrap_or(0.0)
+    crate::platform::clock::monotonic_s()
 }
 
 /// Warnings and errors not yet taken by [`take_notices`].

@@ -7,7 +7,7 @@
 //! the kernel's, taken in the interrupt handler on CLOCK_MONOTONIC (the
 //! default event clock of the GPIO character device since Linux 5.7).
 
-use crate::time::Micros;
+use crate::estimation::time::Micros;
 use std::io;
 use std::time::Duration;
 
@@ -27,9 +27,9 @@ pub enum Edge {
     Falling,
 }
 
-impl EdgeSource for crate::sensors::l3gd20h::model::ModelInt2 {
+impl EdgeSource for crate::sim::chips::l3gd20h::ModelInt2 {
     fn wait_edge(&mut self, timeout: Duration) -> io::Result<Option<Micros>> {
-        Ok(crate::sensors::l3gd20h::model::ModelInt2::wait_rising(
+        Ok(crate::sim::chips::l3gd20h::ModelInt2::wait_rising(
             self, timeout,
         ))
     }

@@ -6,19 +6,20 @@
 //! NaN) or without readings (distance unknown after SONAR_TIMEOUT), and
 //! each change of state is reported once.
 
-use crate::camera::SensorFrame;
+use crate::app::source::SensorFrame;
+use crate::drivers::gyro_buffer::GyroBuffer;
+use crate::drivers::hrlv::{AlphaBetaGains, FilterMode};
+use crate::drivers::l3gd20h::{self, FullScale, Odr};
+use crate::estimation::time::Micros;
+use crate::estimation::GyroSample;
 use crate::params::{ParamId, Params};
-use crate::sensors::gyro_buffer::GyroBuffer;
+use crate::platform::clock::monotonic_us;
+use crate::platform::hal::GpioLine;
+use crate::platform::rt::ThreadRt;
 use crate::sensors::gyro_source::{spawn_gyro, BiasSource, GyroHandle, GyroSourceConfig};
 use crate::sensors::health::HealthWatch;
-use crate::sensors::hrlv::{AlphaBetaGains, FilterMode};
-use crate::sensors::l3gd20h::model::L3gd20hModel;
-use crate::sensors::l3gd20h::{self, FullScale, Odr};
-use crate::sensors::linux::GpioLine;
 use crate::sensors::sonar_source::{spawn_sonar, SonarHandle, SonarSourceConfig};
-use crate::sensors::GyroSample;
-use crate::system::rt::{monotonic_us, ThreadRt};
-use crate::time::Micros;
+use crate::sim::chips::l3gd20h::L3gd20hModel;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
@@ -194,7 +195,7 @@ fn start_gyro(spec: &GyroSpec, params: &Params) -> Result<GyroInput, String> {
     Ok(GyroInput {
         handle,
         buffer: GyroBuffer::new(3 * (1e6 / config.chip.odr.hz() as f64) as Micros),
-        scratch: vec![GyroSample::default(); crate::sensors::gyro_buffer::CAPACITY]
+        scratch: vec![GyroSample::default(); crate::drivers::gyro_buffer::CAPACITY]
             .into_boxed_slice(),
         t_prev: None,
         max_wait_us: batch_us + GYRO_WAIT_MARGIN_US,
@@ -263,6 +264,7 @@ pub fn gyro_config(params: &Params) -> GyroSourceConfig {
 /// Sonar thread settings from the parameters.
 pub fn sonar_config(device: &str, params: &Params) -> SonarSourceConfig {
     let mut config = SonarSourceConfig::new(device);
+    config.baud = params.int(ParamId::SonarBaud) as u32;
     config.filter = if params.int(ParamId::SonarFiltered) != 0 {
         FilterMode::Median3AlphaBeta
     } else {

@@ -9,11 +9,6 @@
 //! SPI register address byte (datasheet §10): bit 7 R/W (1 = read), bits 6:3
 //! register A[3:0], bits 2:1 channel, bit 0 unused.
 
-#[cfg(feature = "std")]
-pub mod model;
-#[cfg(feature = "std")]
-pub mod port;
-
 use embedded_hal::spi::{Operation, SpiDevice};
 
 /// Register numbers (general set unless noted).

@@ -1,8 +1,8 @@
 //! The simulated rig as a frame source.
 
-use super::{camera_model, FrameSource, SensorFrame, SourceError};
-use crate::flow::cme::{self, CmeFrame};
-use crate::motion::camera::CameraModel;
+use crate::app::source::{camera_model, FrameSource, SensorFrame, SourceError};
+use crate::estimation::flow::cme::{self, CmeFrame};
+use crate::estimation::motion::camera::CameraModel;
 use crate::sim::{Rig, Scenario};
 
 /// Runs a [`Rig`]: rendered frames → CME emulator → motion field, with the

@@ -6,68 +6,16 @@
 //! time and maps its times onto CLOCK_MONOTONIC.
 
 mod replay;
-mod sim;
 
+pub use crate::sim::source::SimSource;
 pub use replay::ReplaySource;
-pub use sim::SimSource;
 
 use std::fmt;
 use std::path::PathBuf;
 
-use crate::flow::MotionField;
-use crate::motion::camera::CameraModel;
-use crate::sensors::{GyroSample, RangeSample};
+pub use crate::estimation::frame::SensorFrame;
+use crate::estimation::motion::camera::CameraModel;
 use crate::sim::{NoiseLevel, Scenario, TextureSpec, Trajectory};
-use crate::time::Micros;
-
-/// Most gyro samples a frame can carry (800 Hz at 2 fps).
-pub const MAX_GYRO_PER_FRAME: usize = 512;
-/// Most range readings a frame can carry.
-pub const MAX_RANGE_PER_FRAME: usize = 16;
-
-/// Everything the sensors produced for one camera frame.
-#[derive(Clone, Debug)]
-pub struct SensorFrame {
-    /// Frame timestamp, µs.
-    pub t_us: Micros,
-    /// The correspondences between the previous and this frame.
-    pub field: MotionField,
-    /// Gyro samples with t in (previous frame, this frame]; empty and
-    /// `gyro_present == false` without a gyro.
-    pub gyro: heapless::Vec<GyroSample, MAX_GYRO_PER_FRAME>,
-    /// Whether a gyro is present at all (an empty `gyro` then means a gap).
-    pub gyro_present: bool,
-    /// Range readings since the previous frame.
-    pub range: heapless::Vec<RangeSample, MAX_RANGE_PER_FRAME>,
-    /// Sensor temperature, if known.
-    pub temperature_c: Option<f32>,
-}
-
-impl SensorFrame {
-    /// An empty frame, heap-allocated once (the field is large).
-    pub fn boxed() -> Box<Self> {
-        Box::new(Self {
-            t_us: 0,
-            field: MotionField::new(0, 0),
-            gyro: heapless::Vec::new(),
-            gyro_present: false,
-            range: heapless::Vec::new(),
-            temperature_c: None,
-        })
-    }
-
-    /// Shifts every timestamp by `offset_us` (source time → monotonic).
-    pub fn shift_time(&mut self, offset_us: i64) {
-        let shift = |t: Micros| t.saturating_add_signed(offset_us);
-        self.t_us = shift(self.t_us);
-        for g in &mut self.gyro {
-            g.t_us = shift(g.t_us);
-        }
-        for r in &mut self.range {
-            r.t_us = shift(r.t_us);
-        }
-    }
-}
 
 /// A frame source failed.
 #[derive(Debug)]
@@ -168,7 +116,7 @@ pub fn open(spec: &SourceSpec, max_sad: u16) -> Result<Box<dyn FrameSource>, Sou
 /// The estimation core's camera model from the simulator's / dataset's one.
 pub(crate) fn camera_model(fx: f64, fy: f64, cx: f64, cy: f64, d: [f64; 5]) -> CameraModel {
     CameraModel {
-        intrinsics: crate::motion::camera::Intrinsics {
+        intrinsics: crate::estimation::motion::camera::Intrinsics {
             fx: fx as f32,
             fy: fy as f32,
             cx: cx as f32,
@@ -207,30 +155,5 @@ mod tests {
         ] {
             assert!(bad.parse::<SourceSpec>().is_err(), "{bad} accepted");
         }
-    }
-
-    #[test]
-    fn shift_time_moves_every_timestamp() {
-        let mut f = SensorFrame::boxed();
-        f.t_us = 1_000;
-        f.gyro
-            .push(GyroSample {
-                t_us: 900,
-                rate: [0.0; 3],
-            })
-            .unwrap();
-        f.range
-            .push(RangeSample {
-                t_us: 800,
-                distance_m: 1.0,
-            })
-            .unwrap();
-        f.shift_time(5_000);
-        assert_eq!(
-            (f.t_us, f.gyro[0].t_us, f.range[0].t_us),
-            (6_000, 5_900, 5_800)
-        );
-        f.shift_time(-5_000);
-        assert_eq!(f.t_us, 1_000);
     }
 }

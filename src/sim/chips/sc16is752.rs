@@ -5,7 +5,7 @@
 //! The "wire" side: bytes arriving are injected into RX, bytes sent are
 //! taken from TX at the programmed baud rate or on demand.
 
-use super::{reg, FIFO_DEPTH};
+use crate::drivers::sc16is752::{reg, FIFO_DEPTH};
 use embedded_hal::spi::{ErrorKind, ErrorType, Operation, SpiDevice};
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -297,15 +297,15 @@ pub struct ModelIrq {
     model: Sc16is752Model,
 }
 
-impl crate::sensors::linux::EdgeSource for ModelIrq {
+impl crate::platform::hal::EdgeSource for ModelIrq {
     fn wait_edge(
         &mut self,
         timeout: std::time::Duration,
-    ) -> std::io::Result<Option<crate::time::Micros>> {
+    ) -> std::io::Result<Option<crate::estimation::time::Micros>> {
         let deadline = std::time::Instant::now() + timeout;
         loop {
             if self.model.irq_asserted() {
-                return Ok(Some(crate::system::rt::monotonic_us()));
+                return Ok(Some(crate::platform::clock::monotonic_us()));
             }
             if std::time::Instant::now() >= deadline {
                 return Ok(None);

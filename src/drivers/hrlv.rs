@@ -7,8 +7,8 @@
 //! RS-232 polarity (idle low) at TTL voltage unless the TTL option is fitted,
 //! so on a UART it needs an inverter (or the TTL variant).
 
-use crate::sensors::RangeSample;
-use crate::time::Micros;
+use crate::estimation::time::Micros;
+use crate::estimation::RangeSample;
 
 /// Minimum reading, mm (targets closer than this also read 300).
 pub const MIN_MM: u16 = 300;

@@ -17,23 +17,23 @@ use std::sync::{Arc, Mutex};
 use std::thread;
 use std::time::Duration;
 
+use crate::platform::clock::monotonic_us;
 use mavlink::dialects::common::MavSeverity;
-use nix::time::{clock_gettime, ClockId};
 
 use super::config::DaemonConfig;
-use super::flow_window::FlowAccumulator;
-use super::hub::{Hub, Identity, Outbox, Sink};
-use super::messages::{self, FlowContext};
-use super::saver::{Persistence, Saver};
-use super::service::{ExitRequest, Service};
-use crate::camera::{self, FrameSource, SensorFrame};
-use crate::motion::camera::{CameraModel, Intrinsics};
-use crate::motion::ransac::RansacConfig;
-use crate::odometry::{latest_range, Pipeline, PipelineConfig};
+use crate::app::inputs::SensorInputs;
+use crate::app::source::{self, FrameSource, SensorFrame};
+use crate::estimation::motion::camera::{CameraModel, Intrinsics};
+use crate::estimation::motion::ransac::RansacConfig;
+use crate::estimation::odometry::{latest_range, Pipeline, PipelineConfig};
+use crate::estimation::time::Micros;
+use crate::estimation::RangeSample;
+use crate::link::flow_window::FlowAccumulator;
+use crate::link::hub::{Hub, Identity, Outbox, Sink};
+use crate::link::messages::{self, FlowContext};
+use crate::link::saver::{Persistence, Saver};
+use crate::link::service::{ExitRequest, Service};
 use crate::params::{ParamId, Params, Store};
-use crate::sensors::inputs::SensorInputs;
-use crate::sensors::RangeSample;
-use crate::time::Micros;
 
 /// Interval between two parameters of a streamed list.
 const PARAM_STREAM_INTERVAL_US: Micros = 10_000;
@@ -67,14 +67,6 @@ impl fmt::Display for DaemonError {
 
 impl std::error::Error for DaemonError {}
 
-/// CLOCK_MONOTONIC in µs.
-pub fn monotonic_us() -> Micros {
-    match clock_gettime(ClockId::CLOCK_MONOTONIC) {
-        Ok(t) => t.tv_sec() as Micros * 1_000_000 + t.tv_nsec() as Micros / 1_000,
-        Err(_) => 0,
-    }
-}
-
 /// Runs the daemon until stopped, `config.duration` elapses or a reboot /
 /// shutdown is commanded (`stop` is polled, so a signal handler may set
 /// it). `notices` (configuration problems) are sent as
@@ -87,7 +79,7 @@ pub fn run_daemon(
     let mut notices = notices.to_vec();
     let max_sad = config.params.int(ParamId::BflowVThld) as u16;
     let source = match &config.source {
-        Some(spec) => match camera::open(spec, max_sad) {
+        Some(spec) => match source::open(spec, max_sad) {
             Ok(s) => Some(s),
             Err(e) => {
                 notices.push(format!("camera: {e}"));
@@ -332,7 +324,7 @@ impl ServiceLoop {
     /// over all links.
     fn send_stats(&mut self, hub: &Hub, service: &Service, now: Micros, outbox: &mut Outbox) {
         let ms = ((now - self.start_us) / 1000) as u32;
-        let sum = |f: &dyn Fn(&super::hub::LinkStats) -> u64| -> i64 {
+        let sum = |f: &dyn Fn(&crate::link::hub::LinkStats) -> u64| -> i64 {
             hub.stats().iter().map(|s| f(s)).sum::<u64>() as i64
         };
         let counters = [

@@ -1,24 +1,14 @@
 //! Real-time set-up of the daemon's threads: CPU pinning, SCHED_FIFO
-//! priorities, locked memory, and the CLOCK_MONOTONIC time base.
+//! priorities, locked memory.
 //!
 //! Everything here degrades gracefully: where the kernel refuses (not root,
 //! no RT scheduling, a container), the thread keeps running with the default
 //! policy and a warning is printed once per kind of refusal.
 
-use crate::time::Micros;
 use nix::sched::{sched_setaffinity, CpuSet};
 use nix::sys::mman::{mlockall, MlockAllFlags};
-use nix::time::{clock_gettime, ClockId};
 use nix::unistd::Pid;
 use std::sync::atomic::{AtomicBool, Ordering};
-
-/// CLOCK_MONOTONIC now, in µs (0 if the clock cannot be read, which Linux never does).
-pub fn monotonic_us() -> Micros {
-    match clock_gettime(ClockId::CLOCK_MONOTONIC) {
-        Ok(ts) => ts.tv_sec() as Micros * 1_000_000 + ts.tv_nsec() as Micros / 1_000,
-        Err(_) => 0,
-    }
-}
 
 /// Scheduling wishes for one thread.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -173,14 +163,6 @@ fn memlock_unlimited() -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn monotonic_time_advances() {
-        let a = monotonic_us();
-        std::thread::sleep(std::time::Duration::from_millis(2));
-        let b = monotonic_us();
-        assert!(b >= a + 2_000, "{a} → {b}");
-    }
 
     #[test]
     fn pinning_to_core_zero_takes_effect_or_reports_failure() {

@@ -1,8 +1,8 @@
 //! The SC16IS752 as a byte stream (`std::io::Read` + `Write`), so a MAVLink
 //! link can run over it: link kind `sc16is752:/dev/spidevB.C[:BAUD[:CHANNEL]]`.
 
-use super::{Channel, Sc16is752, DEFAULT_XTAL_HZ};
-use crate::sensors::linux::{EdgeSource, GpioLine};
+use crate::drivers::sc16is752::{Channel, Sc16is752, DEFAULT_XTAL_HZ};
+use crate::platform::hal::{EdgeSource, GpioLine};
 use embedded_hal::spi::SpiDevice;
 use std::io;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -57,7 +57,7 @@ impl BridgeSpec {
             None => None,
             Some(line) => Some(GpioLine::parse(line).map_err(|e| format!("'{spec}': IRQ: {e}"))?),
         };
-        super::divisor_for(DEFAULT_XTAL_HZ, baud).map_err(|_| {
+        crate::drivers::sc16is752::divisor_for(DEFAULT_XTAL_HZ, baud).map_err(|_| {
             format!("'{spec}': baud {baud} not reachable from a 14.7456 MHz crystal")
         })?;
         Ok(BridgeSpec {
@@ -78,7 +78,7 @@ pub struct BridgePort<SPI> {
     irq: Option<Box<dyn EdgeSource>>,
 }
 
-fn io_error<E: core::fmt::Debug>(e: super::Error<E>) -> io::Error {
+fn io_error<E: core::fmt::Debug>(e: crate::drivers::sc16is752::Error<E>) -> io::Error {
     io::Error::other(e.to_string())
 }
 
@@ -193,9 +193,9 @@ pub fn open_spidev(
         .map_err(|e| io::Error::other(format!("{}: {e:?}", spec.spidev)))?;
     let port = BridgePort::open(spi, spec.channel, spec.xtal_hz, spec.baud, read_timeout)?;
     Ok(match &spec.irq {
-        Some(line) => port.with_irq(crate::sensors::linux::open_edges(
+        Some(line) => port.with_irq(crate::platform::hal::open_edges(
             line,
-            crate::sensors::linux::Edge::Falling,
+            crate::platform::hal::Edge::Falling,
         )?),
         None => port,
     })
@@ -240,9 +240,9 @@ pub fn open_spidev(
     let device = rppal::spi::SimpleHalSpiDevice::new(spi);
     let port = BridgePort::open(device, spec.channel, spec.xtal_hz, spec.baud, read_timeout)?;
     Ok(match &spec.irq {
-        Some(line) => port.with_irq(crate::sensors::linux::open_edges(
+        Some(line) => port.with_irq(crate::platform::hal::open_edges(
             line,
-            crate::sensors::linux::Edge::Falling,
+            crate::platform::hal::Edge::Falling,
         )?),
         None => port,
     })

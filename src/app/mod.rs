@@ -1,0 +1,11 @@
+//! The daemon: configuration resolution ([`config`]), the frame sources
+//! ([`source`]), the real sensors seen by the frame loop ([`inputs`]) and
+//! the main loop that ties them to the MAVLink link ([`daemon`]).
+
+pub mod config;
+pub mod daemon;
+pub mod inputs;
+pub mod source;
+
+pub use config::{ConfigFile, DaemonConfig, Overrides};
+pub use daemon::{run_daemon, run_with_source, Exit};

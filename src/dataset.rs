@@ -106,37 +106,6 @@ pub struct Meta {
 }
 
 impl Meta {
-    /// The metadata of a dataset recorded from `rig` (frame count from its scenario).
-    pub fn from_rig(rig: &crate::sim::Rig) -> Meta {
-        let s = rig.scenario();
-        let camera = rig.intrinsics();
-        Meta {
-            format_version: FORMAT_VERSION,
-            width: s.width,
-            height: s.height,
-            fps: s.fps,
-            frames: s.frames(),
-            intrinsics: Intrinsics {
-                fx: camera.fx,
-                fy: camera.fy,
-                cx: camera.cx,
-                cy: camera.cy,
-            },
-            distortion: camera.distortion,
-            scenario: Some(ScenarioMeta {
-                trajectory: s.trajectory.name().to_string(),
-                texture: s.texture.to_string(),
-                altitude_m: s
-                    .altitude_m
-                    .unwrap_or(s.trajectory.nominal_altitude() as f32),
-                noise: s.noise.name().to_string(),
-                seed: s.seed,
-                duration_s: s.duration_s,
-                rest_s: s.rest_s,
-            }),
-        }
-    }
-
     /// Size of one frame's CME buffer in `vectors.imv`.
     pub fn cme_frame_bytes(&self) -> usize {
         crate::estimation::flow::cme::frame_bytes(self.width, self.height)
@@ -449,6 +418,26 @@ fn read_csv<T>(
     Ok(out)
 }
 
+/// One frame as a dataset holds it: the CME buffer, the sensor samples
+/// since the previous frame, the ground truth and the picture.
+#[derive(Clone, Copy, Debug)]
+pub struct FrameRecord<'a> {
+    /// Frame number, from 0.
+    pub index: u32,
+    /// Frame timestamp (centre of the exposure), µs.
+    pub t_us: Micros,
+    /// This frame's VideoCore CME buffer (all zeros for the first frame).
+    pub cme: &'a [u8],
+    /// Gyro samples with t in (previous frame time, this frame time].
+    pub gyro: &'a [GyroSample],
+    /// Sonar readings since the previous frame.
+    pub range: &'a [RangeSample],
+    /// Ground truth at the frame time.
+    pub truth: TruthRow,
+    /// The frame, 8-bit gray, `width*height`, row-major.
+    pub frame: &'a [u8],
+}
+
 /// Writes a dataset directory step by step.
 pub struct DatasetWriter {
     dir: PathBuf,
@@ -493,8 +482,8 @@ impl DatasetWriter {
         })
     }
 
-    /// Appends one simulator step.
-    pub fn write_step(&mut self, step: &crate::sim::SimStep<'_>) -> Result<(), DatasetError> {
+    /// Appends one frame.
+    pub fn write_step(&mut self, step: &FrameRecord<'_>) -> Result<(), DatasetError> {
         let io = |name: &str, e: std::io::Error| error(&self.dir.join(name), None, e.to_string());
         self.imv
             .write_all(step.cme)

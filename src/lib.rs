@@ -8,7 +8,8 @@
 //! | estimation core (no_std) | [`estimation`]: flow fields, motion fit, odometry, the frame processor |
 //! | drivers (no_std) | [`drivers`]: L3GD20H, HRLV-EZ4, SC16IS752 |
 //! | platform (Linux) | [`platform`] (clock, tty, I2C/SPI/GPIO, real time, log), [`params`] |
-//! | services | [`sensors`] (reader threads), [`link`] (MAVLink), [`dataset`] |
+//! | services | [`sensors`] (reader threads), [`link`] (MAVLink), [`dataset`] (recordings) |
+//! | video | [`camera`] (video backends) |
 //! | simulation | [`sim`] (the simulated rig and chip models) |
 //! | application | [`app`] (the daemon) |
 //! | entry points | [`system`] (PID 1), [`tool`] (host subcommands) |
@@ -22,6 +23,8 @@ pub mod estimation;
 
 #[cfg(feature = "std")]
 pub mod app;
+#[cfg(feature = "std")]
+pub mod camera;
 #[cfg(feature = "std")]
 pub mod dataset;
 #[cfg(feature = "std")]

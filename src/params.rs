@@ -1,7 +1,7 @@
 //! The parameter table, validation and persistence.
 //!
 //! Every setting of the sensor is a parameter with a fixed name, type, range,
-//! default and index: the MAVLink parameter service ([`crate::link`]) serves
+//! default and index: the MAVLink parameter service serves
 //! exactly this table in this order, `piflow param describe` prints it and
 //! `docs/parameters.md` is generated from it. PX4Flow's names are kept where
 //! the meaning is the same.
@@ -93,7 +93,7 @@ param_table! {
     BflowMaxPix = "BFLOW_MAX_PIX", Int, [0, 1000], [], 64, "px", RO, Live, "largest displacement the flow source can measure per frame";
     BflowVThld = "BFLOW_V_THLD", Int, [0, 65535], [], 6000, "", RW, Restart, "block SAD above which a motion vector is discarded";
     BflowGyroCom = "BFLOW_GYRO_COM", Int, [0, 1], [], 1, "", RW, Restart, "derotate the flow with the gyro before the similarity fit (0 off, 1 on)";
-    FlowSource = "FLOW_SOURCE", Int, [0, 3], [], 0, "", RW, Restart, "flow source: 0 VideoCore CME, 1 H.264 vectors, 2 block matching, 3 Lucas-Kanade";
+    FlowSource = "FLOW_SOURCE", Int, [0, 3], [], 0, "", RO, Restart, "flow source in use: 0 VideoCore CME (the only one this build has)";
     FlowMinQual = "FLOW_MIN_QUAL", Int, [0, 255], [], 1, "", RW, Live, "frames below this quality are left out of the integrated flow";
     ImageWidth = "IMAGE_WIDTH", Int, [64, 1920], [], 480, "px", RW, Restart, "camera frame width";
     ImageHeight = "IMAGE_HEIGHT", Int, [64, 1088], [], 480, "px", RW, Restart, "camera frame height";
@@ -109,20 +109,20 @@ param_table! {
     CamK3 = "CAM_K3", Real, [-10, 10], [], 0, "", RW, Restart, "radial distortion k3";
     RansacConf = "RANSAC_CONF", Real, [0.5, 0.99999], [], 0.99, "", RW, Restart, "RANSAC confidence P for the adaptive iteration count";
     RansacMaxIt = "RANSAC_MAX_IT", Int, [1, 10000], [], 200, "", RW, Restart, "cap on RANSAC iterations per frame";
-    RansacThr = "RANSAC_THR", Real, [0.1, 50], [], 2.5, "px", RW, Restart, "inlier distance threshold of the similarity fit";
+    RansacThr = "RANSAC_THR", Real, [0.1, 50], [], 2.0, "px", RW, Restart, "inlier distance threshold of the similarity fit";
     RansacSeed = "RANSAC_SEED", Int, [0, 16_777_215], [], 1, "", RW, Restart, "seed of the RANSAC sampler (deterministic runs)";
     GyroEnable = "GYRO_ENABLE", Int, [0, 1], [], 1, "", RW, Restart, "use the gyroscope (0: flow only, gyro integrals sent as NaN)";
     GyroSensDps = "GYRO_SENS_DPS", Int, [245, 2000], [245, 500, 2000], 500, "deg/s", RW, Restart, "L3GD20H full scale";
     GyroOdr = "GYRO_ODR", Int, [100, 800], [100, 200, 400, 800], 800, "Hz", RW, Restart, "L3GD20H output data rate";
     GyroI2cAddr = "GYRO_I2C_ADDR", Int, [106, 107], [106, 107], 107, "", RW, Restart, "L3GD20H I2C address (107 = 0x6B, 106 = 0x6A with SA0 low)";
-    GyroBiasX = "GYRO_BIAS_X", Real, [-1, 1], [], 0, "rad/s", RW, Live, "calibrated gyro bias about x, subtracted from every sample";
-    GyroBiasY = "GYRO_BIAS_Y", Real, [-1, 1], [], 0, "rad/s", RW, Live, "calibrated gyro bias about y";
-    GyroBiasZ = "GYRO_BIAS_Z", Real, [-1, 1], [], 0, "rad/s", RW, Live, "calibrated gyro bias about z";
+    GyroBiasX = "GYRO_BIAS_X", Real, [-1, 1], [], 0, "rad/s", RW, Restart, "calibrated gyro bias about x, subtracted from every sample";
+    GyroBiasY = "GYRO_BIAS_Y", Real, [-1, 1], [], 0, "rad/s", RW, Restart, "calibrated gyro bias about y";
+    GyroBiasZ = "GYRO_BIAS_Z", Real, [-1, 1], [], 0, "rad/s", RW, Restart, "calibrated gyro bias about z";
     SonarEnable = "SONAR_ENABLE", Int, [0, 1], [], 1, "", RW, Restart, "use the HRLV-EZ4 rangefinder";
-    SonarFiltered = "SONAR_FILTERED", Int, [0, 1], [], 1, "", RW, Live, "send the filtered range (median of 3 + alpha-beta) instead of the raw one";
-    SonarKalL1 = "SONAR_KAL_L1", Real, [0, 1], [], 0.8461, "", RW, Live, "alpha-beta filter position gain";
-    SonarKalL2 = "SONAR_KAL_L2", Real, [0, 100], [], 6.2034, "", RW, Live, "alpha-beta filter velocity gain";
-    SonarTimeout = "SONAR_TIMEOUT", Int, [50, 10000], [], 500, "ms", RW, Live, "age after which the distance is reported unknown (-1)";
+    SonarFiltered = "SONAR_FILTERED", Int, [0, 1], [], 1, "", RW, Restart, "send the filtered range (median of 3 + alpha-beta) instead of the raw one";
+    SonarKalL1 = "SONAR_KAL_L1", Real, [0, 1], [], 0.8461, "", RW, Restart, "alpha-beta filter position gain";
+    SonarKalL2 = "SONAR_KAL_L2", Real, [0, 100], [], 6.2034, "", RW, Restart, "alpha-beta filter velocity gain";
+    SonarTimeout = "SONAR_TIMEOUT", Int, [50, 10000], [], 500, "ms", RW, Restart, "age after which the distance is reported unknown (-1)";
     SonarBaud = "SONAR_BAUD", Int, [1200, 115200], [1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200], 9600, "Bd", RW, Restart, "sonar serial speed";
     ThrCamPrio = "THR_CAM_PRIO", Int, [0, 99], [], 50, "", RW, Restart, "SCHED_FIFO priority of the camera/pipeline thread (0: normal)";
     ThrCamCore = "THR_CAM_CORE", Int, [-1, 63], [], 2, "", RW, Restart, "CPU core of the camera/pipeline thread (-1: any)";

@@ -14,7 +14,7 @@
 
 use std::path::Path;
 
-use piflow::dataset::{Dataset, DatasetWriter, Meta};
+use piflow::dataset::{Dataset, DatasetWriter};
 use piflow::sim::{NoiseLevel, Rig, Scenario, TextureSpec, Trajectory};
 use piflow::tool::eval::{evaluate, pair, rest_of, Evaluation};
 use piflow::tool::replay::{replay, PipelineArgs, Recording};
@@ -36,7 +36,7 @@ fn run(
         ..Scenario::default()
     };
     let mut rig = Rig::new(&scenario).expect("rig");
-    let mut writer = DatasetWriter::create(dir, Meta::from_rig(&rig), false).expect("dataset");
+    let mut writer = DatasetWriter::create(dir, rig.dataset_meta(), false).expect("dataset");
     while let Some(step) = rig.step() {
         writer.write_step(&step).expect("write");
     }

@@ -5,13 +5,17 @@
 use std::sync::Arc;
 
 use mavlink::dialects::common::MavSeverity;
-use piflow::app::source::{FrameSource, ReplaySource, SensorFrame, SimSource};
-use piflow::dataset::{DatasetWriter, Meta};
+use piflow::app::source::{CameraSource, FrameSource, SensorFrame};
+use piflow::camera::ReplayBackend;
+use piflow::dataset::DatasetWriter;
+use piflow::estimation::flow::cme::CmeFlow;
 use piflow::estimation::odometry::Estimate;
 use piflow::estimation::RangeSample;
 use piflow::link::flow_window::FlowAccumulator;
 use piflow::link::hub::{Hub, Identity, Sink};
 use piflow::link::messages::{self, FlowContext};
+use piflow::platform::rt::ThreadRt;
+use piflow::sim::source::SimBackend;
 use piflow::sim::{NoiseLevel, Rig, Scenario, Trajectory};
 
 mod common;
@@ -31,33 +35,35 @@ fn scenario() -> Scenario {
 #[test]
 fn frame_sources_do_not_allocate_per_frame() {
     let mut frame = SensorFrame::boxed();
-    let mut sim = SimSource::new(&scenario(), 6000).unwrap();
+    let mut sim = CameraSource::new(
+        Box::new(SimBackend::new(&scenario()).unwrap()),
+        Box::new(CmeFlow::new(6000)),
+    );
     assert!(sim.next_frame(&mut frame).unwrap());
     let before = allocations();
     for _ in 0..10 {
         assert!(sim.next_frame(&mut frame).unwrap());
     }
-    assert_eq!(allocations() - before, 0, "SimSource::next_frame allocated");
+    assert_eq!(allocations() - before, 0, "the simulated camera allocated");
 
     let dir = tempfile::tempdir().unwrap();
     let mut rig = Rig::new(&scenario()).unwrap();
-    let mut writer = DatasetWriter::create(dir.path(), Meta::from_rig(&rig), false).unwrap();
+    let mut writer = DatasetWriter::create(dir.path(), rig.dataset_meta(), false).unwrap();
     while let Some(step) = rig.step() {
         writer.write_step(&step).unwrap();
     }
     writer.finish().unwrap();
-    let mut replay = ReplaySource::open(dir.path(), 6000).unwrap();
+    let mut replay = CameraSource::new(
+        Box::new(ReplayBackend::open(dir.path()).unwrap()),
+        Box::new(CmeFlow::new(6000)),
+    );
     assert!(replay.next_frame(&mut frame).unwrap());
     let before = allocations();
     for _ in 0..60 {
         // Runs past the end of the dataset: the loop restarts it.
         assert!(replay.next_frame(&mut frame).unwrap());
     }
-    assert_eq!(
-        allocations() - before,
-        0,
-        "ReplaySource::next_frame allocated"
-    );
+    assert_eq!(allocations() - before, 0, "the replayed camera allocated");
     assert!(frame.gyro_present && !frame.gyro.is_empty());
 }
 
@@ -67,7 +73,13 @@ fn accumulating_building_and_queueing_do_not_allocate() {
     let url = format!("udpout:{}", peer.local_addr().unwrap())
         .parse()
         .unwrap();
-    let hub = Hub::open(&[url], 115_200, Arc::new(Identity::new(81, 50))).unwrap();
+    let hub = Hub::open(
+        &[url],
+        115_200,
+        Arc::new(Identity::new(81, 50)),
+        ThreadRt::default(),
+    )
+    .unwrap();
     let mut outbox = hub.outbox();
     let mut acc = FlowAccumulator::new(1);
     let estimate = Estimate {

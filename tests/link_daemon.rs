@@ -7,7 +7,8 @@ use std::time::{Duration, Instant};
 
 use mavlink::dialects::common::MavMessage;
 use mavlink::MavlinkReader;
-use piflow::app::source::{SimSource, SourceSpec};
+use piflow::app::settings::Settings;
+use piflow::app::source::{self, SourceSpec};
 use piflow::app::{config, run_with_source, Exit, Overrides};
 use piflow::link::client::{Client, ClientError};
 use piflow::params::TABLE;
@@ -52,10 +53,8 @@ fn daemon_streams_flow_and_serves_parameters() {
     let spec: SourceSpec = "sim:hover-yaw,noise=none,size=240x240,fps=20,rest=0"
         .parse()
         .unwrap();
-    let SourceSpec::Sim(scenario) = spec else {
-        panic!("not a simulator source");
-    };
-    let source = SimSource::new(&scenario, 6000).unwrap();
+    let camera = Settings::from_params(&daemon_config.params).camera;
+    let source = source::open(&spec, &camera).unwrap();
     let daemon = std::thread::spawn(move || {
         let stop = AtomicBool::new(false);
         run_with_source(&daemon_config, Some(Box::new(source)), &[], &stop)

@@ -1,6 +1,6 @@
 //! Dataset files: write → load roundtrip, and clear errors on damaged files.
 
-use piflow::dataset::{Dataset, DatasetWriter, Meta, ScenarioMeta, TruthRow};
+use piflow::dataset::{Dataset, DatasetWriter, ScenarioMeta, TruthRow};
 use piflow::estimation::flow::cme::frame_bytes;
 use piflow::estimation::{GyroSample, RangeSample};
 use piflow::sim::{NoiseLevel, Rig, Scenario, TextureSpec, Trajectory};
@@ -28,7 +28,7 @@ fn simulate(dir: &Path, frames: bool) -> Recorded {
         ..Scenario::default()
     };
     let mut rig = Rig::new(&scenario).expect("rig");
-    let mut writer = DatasetWriter::create(dir, Meta::from_rig(&rig), frames).expect("create");
+    let mut writer = DatasetWriter::create(dir, rig.dataset_meta(), frames).expect("create");
     let mut r = Recorded {
         imv: vec![],
         times: vec![],

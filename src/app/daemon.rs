@@ -22,18 +22,17 @@ use mavlink::dialects::common::MavSeverity;
 
 use super::config::DaemonConfig;
 use crate::app::inputs::SensorInputs;
+use crate::app::settings::{OutputSettings, Settings};
 use crate::app::source::{self, FrameSource, SensorFrame};
-use crate::estimation::motion::camera::{CameraModel, Intrinsics};
-use crate::estimation::motion::ransac::RansacConfig;
-use crate::estimation::odometry::{latest_range, Pipeline, PipelineConfig};
+use crate::estimation::frame::{FrameProcessor, ProcessorConfig};
 use crate::estimation::time::Micros;
-use crate::estimation::RangeSample;
 use crate::link::flow_window::FlowAccumulator;
 use crate::link::hub::{Hub, Identity, Outbox, Sink};
 use crate::link::messages::{self, FlowContext};
 use crate::link::saver::{Persistence, Saver};
 use crate::link::service::{ExitRequest, Service};
-use crate::params::{ParamId, Params, Store};
+use crate::params::Store;
+use crate::platform::rt;
 
 /// Interval between two parameters of a streamed list.
 const PARAM_STREAM_INTERVAL_US: Micros = 10_000;
@@ -77,10 +76,10 @@ pub fn run_daemon(
     stop: &AtomicBool,
 ) -> Result<Exit, DaemonError> {
     let mut notices = notices.to_vec();
-    let max_sad = config.params.int(ParamId::BflowVThld) as u16;
+    let settings = Settings::from_params(&config.params);
     let source = match &config.source {
-        Some(spec) => match source::open(spec, max_sad) {
-            Ok(s) => Some(s),
+        Some(spec) => match source::open(spec, &settings.camera) {
+            Ok(s) => Some(Box::new(s) as Box<dyn FrameSource>),
             Err(e) => {
                 notices.push(format!("camera: {e}"));
                 None
@@ -124,14 +123,16 @@ pub fn run_with_source(
     stop: &AtomicBool,
 ) -> Result<Exit, DaemonError> {
     let params = &config.params;
+    let settings = Settings::from_params(params);
     let identity = Arc::new(Identity::new(
-        params.int(ParamId::SysId) as u8,
-        params.int(ParamId::SysCompId) as u8,
+        settings.identity.system,
+        settings.identity.component,
     ));
     let mut hub = Hub::open(
         &config.links,
-        params.int(ParamId::LinkBaud) as u32,
+        settings.link_baud,
         Arc::clone(&identity),
+        settings.threads.link,
     )
     .map_err(|e| DaemonError(e.to_string()))?;
     let mut outbox = hub.outbox();
@@ -150,11 +151,11 @@ pub fn run_with_source(
     });
     let mut service = Service::new(params.clone(), persistence, identity);
     let accumulator = Arc::new(Mutex::new(FlowAccumulator::new(
-        params.int(ParamId::FlowMinQual) as u8,
+        settings.output.min_quality,
     )));
     let frames_stop = Arc::new(AtomicBool::new(false));
     let camera_alive = Arc::new(AtomicBool::new(source.is_some()));
-    let (sensors, sensor_notices) = SensorInputs::open(&config.sensors, params);
+    let (sensors, sensor_notices) = SensorInputs::open(&config.sensors, &settings);
     for n in &sensor_notices {
         eprintln!("piflowd: {n}");
         notify(&mut outbox, MavSeverity::MAV_SEVERITY_WARNING, n);
@@ -165,19 +166,25 @@ pub fn run_with_source(
         config.sensors.gyro.is_none(),
         config.sensors.sonar.is_none(),
     );
-    let frame_thread = source.map(|source| {
-        let worker = FrameWorker {
-            sensors,
-            data_watch,
-            source,
-            pipeline_params: params.clone(),
-            accumulator: Arc::clone(&accumulator),
-            outbox: hub.outbox(),
-            stop: Arc::clone(&frames_stop),
-            alive: Arc::clone(&camera_alive),
-        };
-        thread::spawn(move || worker.run())
-    });
+    let frame_thread = match source {
+        Some(source) => {
+            let worker = FrameWorker {
+                sensors,
+                data_watch,
+                processor: settings.processor_for(source.camera()),
+                range_timeout_us: settings.output.range_timeout.as_micros() as Micros,
+                source,
+                accumulator: Arc::clone(&accumulator),
+                outbox: hub.outbox(),
+                stop: Arc::clone(&frames_stop),
+                alive: Arc::clone(&camera_alive),
+            };
+            let thread = rt::spawn("frame", settings.threads.frame, move || worker.run())
+                .map_err(|e| DaemonError(format!("cannot start the frame thread: {e}")))?;
+            Some(thread)
+        }
+        None => None,
+    };
     if frame_thread.is_none() {
         let text = "no camera: sending HEARTBEAT and parameters only";
         eprintln!("piflowd: {text}");
@@ -252,24 +259,25 @@ impl ServiceLoop {
                 Some(ExitRequest::Shutdown) => return Exit::Shutdown,
                 None => {}
             }
-            let params = service.params().clone();
+            let output = OutputSettings::from_params(service.params());
             if now >= next_heartbeat {
                 let healthy = self.camera_alive.load(Ordering::Relaxed);
                 outbox.broadcast(&messages::heartbeat(healthy));
                 next_heartbeat += 1_000_000;
             }
             if now >= next_flow {
-                self.send_flow(&params, now, outbox);
-                let period = (1e6 / params.get(ParamId::BflowRate)) as Micros;
+                self.send_flow(&output, now, outbox);
+                let period = output.flow_period.as_micros() as Micros;
                 next_flow += period;
                 if next_flow <= now {
                     next_flow = now + period;
                 }
             }
-            let stat_period = params.int(ParamId::LinkStatPer) as Micros * 1_000_000;
-            if stat_period > 0 && now >= next_stats {
-                self.send_stats(hub, service, now, outbox);
-                next_stats = now + stat_period;
+            if let Some(period) = output.stats_period {
+                if now >= next_stats {
+                    self.send_stats(hub, service, now, outbox);
+                    next_stats = now + period.as_micros() as Micros;
+                }
             }
             if service.streaming() && now >= next_stream {
                 service.poll_stream(outbox);
@@ -287,30 +295,29 @@ impl ServiceLoop {
         }
     }
 
-    fn send_flow(&mut self, params: &Params, now: Micros, outbox: &mut Outbox) {
+    fn send_flow(&mut self, output: &OutputSettings, now: Micros, outbox: &mut Outbox) {
         let (window, range, temperature) = match self.accumulator.lock() {
             Ok(mut acc) => {
-                acc.set_min_quality(params.int(ParamId::FlowMinQual) as u8);
+                acc.set_min_quality(output.min_quality);
                 (acc.take(), acc.last_range(), acc.temperature_c())
             }
             Err(_) => return,
         };
         let ctx = FlowContext {
             now_us: now,
-            sensor_id: params.int(ParamId::SysSensorId) as u8,
-            focal_px: [params.f32(ParamId::CamFx), params.f32(ParamId::CamFy)],
+            sensor_id: output.sensor_id,
+            focal_px: output.focal_px,
             range,
-            range_timeout_us: params.int(ParamId::SonarTimeout) as Micros * 1_000,
+            range_timeout_us: output.range_timeout.as_micros() as Micros,
             temperature_c: temperature,
         };
-        let mask = params.int(ParamId::LinkMsgMask);
-        if mask & 1 != 0 {
+        if output.messages.optical_flow_rad {
             outbox.broadcast(&messages::optical_flow_rad(&window, &ctx));
         }
-        if mask & 2 != 0 {
+        if output.messages.optical_flow {
             outbox.broadcast(&messages::optical_flow(&window, &ctx));
         }
-        if mask & 4 != 0 {
+        if output.messages.distance_sensor {
             outbox.broadcast(&messages::distance_sensor(&ctx));
         }
         if let Some(t) = window.newest_frame_us {
@@ -348,13 +355,14 @@ impl ServiceLoop {
     }
 }
 
-/// The frame thread: source → pipeline → accumulator, in real time.
+/// The frame thread: source → frame processor → accumulator, in real time.
 struct FrameWorker {
     source: Box<dyn FrameSource>,
     sensors: SensorInputs,
     /// Whether the frame data's gyro / range are watched for gaps.
     data_watch: (bool, bool),
-    pipeline_params: Params,
+    processor: ProcessorConfig,
+    range_timeout_us: Micros,
     accumulator: Arc<Mutex<FlowAccumulator>>,
     outbox: Outbox,
     stop: Arc<AtomicBool>,
@@ -366,25 +374,14 @@ const MAX_LAG_US: i64 = 1_000_000;
 
 impl FrameWorker {
     fn run(mut self) {
-        let p = self.pipeline_params.clone();
-        let mut pipeline = Pipeline::new(pipeline_config(&p, self.source.camera()));
+        let mut processor = Box::new(FrameProcessor::new(self.processor));
         let mut frame = SensorFrame::boxed();
         let mut offset: Option<i64> = None;
-        let mut t_prev: Option<Micros> = None;
-        let mut last_range: Option<RangeSample> = None;
-        let use_gyro = p.int(ParamId::GyroEnable) != 0 && p.int(ParamId::BflowGyroCom) != 0;
-        let use_sonar = p.int(ParamId::SonarEnable) != 0;
-        let bias = [
-            p.f32(ParamId::GyroBiasX),
-            p.f32(ParamId::GyroBiasY),
-            p.f32(ParamId::GyroBiasZ),
-        ];
-        let range_timeout = p.int(ParamId::SonarTimeout) as Micros * 1_000;
         let (watch_gyro, watch_sonar) = self.data_watch;
         let mut watch = SensorWatch::new(
-            use_gyro && watch_gyro,
-            use_sonar && watch_sonar,
-            range_timeout,
+            self.processor.use_gyro && watch_gyro,
+            self.processor.use_range && watch_sonar,
+            self.range_timeout_us,
         );
         while !self.stop.load(Ordering::Relaxed) {
             match self.source.next_frame(&mut frame) {
@@ -405,7 +402,7 @@ impl FrameWorker {
                 _ => {
                     let o = now - source_t;
                     println!("piflowd: source time {source_t} us = monotonic {now} us");
-                    t_prev = None;
+                    processor.restart_interval();
                     o
                 }
             };
@@ -420,31 +417,14 @@ impl FrameWorker {
                 eprintln!("piflowd: {text}");
                 notify(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
             });
-            for g in &mut frame.gyro {
-                for (r, b) in g.rate.iter_mut().zip(bias) {
-                    *r -= b;
-                }
-            }
-            if use_sonar {
-                if let Some(r) = frame.range.last() {
-                    last_range = Some(*r);
-                }
-            }
-            let range_m = last_range.and_then(|r| latest_range(&[r], frame.t_us, range_timeout));
-            let gyro: &[_] = if use_gyro && frame.gyro_present {
-                &frame.gyro
-            } else {
-                &[]
-            };
-            watch.update(&frame, range_m.is_some(), &mut self.outbox);
-            let estimate =
-                t_prev.map(|tp| pipeline.process(&frame.field, tp, frame.t_us, gyro, range_m));
-            t_prev = Some(frame.t_us);
+            let estimate = processor.process(&frame);
+            let range_fresh = processor.range_used().is_some();
+            watch.update(&frame, range_fresh, &mut self.outbox);
             if let Ok(mut acc) = self.accumulator.lock() {
                 if let Some(e) = &estimate {
                     acc.add(e);
                 }
-                if use_sonar {
+                if self.processor.use_range {
                     for r in &frame.range {
                         acc.add_range(*r);
                     }
@@ -538,39 +518,5 @@ fn sleep_until(t_us: Micros, stop: &AtomicBool) -> bool {
             return true;
         }
         thread::sleep(Duration::from_micros((t_us - now).min(100_000)));
-    }
-}
-
-/// The pipeline settings from the parameters; `camera` (from a simulated or
-/// recorded source) replaces the CAM_* parameters.
-pub fn pipeline_config(p: &Params, camera: Option<CameraModel>) -> PipelineConfig {
-    let defaults = PipelineConfig::default();
-    let camera = camera.unwrap_or(CameraModel {
-        intrinsics: Intrinsics {
-            fx: p.f32(ParamId::CamFx),
-            fy: p.f32(ParamId::CamFy),
-            cx: p.f32(ParamId::CamCx),
-            cy: p.f32(ParamId::CamCy),
-        },
-        distortion: [
-            p.f32(ParamId::CamK1),
-            p.f32(ParamId::CamK2),
-            p.f32(ParamId::CamP1),
-            p.f32(ParamId::CamP2),
-            p.f32(ParamId::CamK3),
-        ],
-    });
-    PipelineConfig {
-        camera,
-        ransac: RansacConfig {
-            threshold: p.f32(ParamId::RansacThr),
-            confidence: p.f32(ParamId::RansacConf),
-            max_iterations: p.int(ParamId::RansacMaxIt) as u32,
-            seed: p.int(ParamId::RansacSeed) as u64,
-            ..defaults.ransac
-        },
-        max_sad: p.int(ParamId::BflowVThld) as u16,
-        range_timeout_us: p.int(ParamId::SonarTimeout) as Micros * 1_000,
-        ..defaults
     }
 }

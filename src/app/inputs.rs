@@ -6,17 +6,14 @@
 //! NaN) or without readings (distance unknown after SONAR_TIMEOUT), and
 //! each change of state is reported once.
 
+use crate::app::settings::Settings;
 use crate::app::source::SensorFrame;
 use crate::drivers::gyro_buffer::GyroBuffer;
-use crate::drivers::hrlv::{AlphaBetaGains, FilterMode};
-use crate::drivers::l3gd20h::{self, FullScale, Odr};
 use crate::estimation::time::Micros;
 use crate::estimation::GyroSample;
-use crate::params::{ParamId, Params};
 use crate::platform::clock::monotonic_us;
 use crate::platform::hal::GpioLine;
-use crate::platform::rt::ThreadRt;
-use crate::sensors::gyro_source::{spawn_gyro, BiasSource, GyroHandle, GyroSourceConfig};
+use crate::sensors::gyro_source::{spawn_gyro, GyroHandle, GyroSourceConfig};
 use crate::sensors::health::HealthWatch;
 use crate::sensors::sonar_source::{spawn_sonar, SonarHandle, SonarSourceConfig};
 use crate::sim::chips::l3gd20h::L3gd20hModel;
@@ -65,9 +62,6 @@ impl GyroSpec {
     }
 }
 
-/// FIFO watermark used by the daemon.
-const DAEMON_WATERMARK: u8 = 8;
-
 /// Frames waiting for the gyro wait at most this long beyond the FIFO batch interval.
 const GYRO_WAIT_MARGIN_US: Micros = 20_000;
 
@@ -96,20 +90,24 @@ pub struct SensorInputs {
 impl SensorInputs {
     /// Starts the sensors `spec` names (and the parameters enable); returns
     /// them with the problems met, each to be reported.
-    pub fn open(spec: &SensorSpec, params: &Params) -> (SensorInputs, Vec<String>) {
+    pub fn open(spec: &SensorSpec, settings: &Settings) -> (SensorInputs, Vec<String>) {
         let mut notices = Vec::new();
         let mut inputs = SensorInputs::default();
         if let Some(gyro) = &spec.gyro {
-            if params.int(ParamId::GyroEnable) != 0 {
-                match start_gyro(gyro, params) {
+            if let Some(config) = &settings.gyro {
+                match start_gyro(gyro, *config) {
                     Ok(input) => inputs.gyro = Some(input),
                     Err(e) => notices.push(format!("gyro: {e}")),
                 }
             }
         }
         if let Some(device) = &spec.sonar {
-            if params.int(ParamId::SonarEnable) != 0 {
-                match spawn_sonar(sonar_config(device, params)) {
+            if let Some(config) = &settings.sonar {
+                let config = SonarSourceConfig {
+                    device: device.clone(),
+                    ..config.clone()
+                };
+                match spawn_sonar(config) {
                     Ok(handle) => {
                         inputs.sonar = Some(SonarInput {
                             handle,
@@ -184,8 +182,7 @@ impl GyroInput {
     }
 }
 
-fn start_gyro(spec: &GyroSpec, params: &Params) -> Result<GyroInput, String> {
-    let config = gyro_config(params);
+fn start_gyro(spec: &GyroSpec, config: GyroSourceConfig) -> Result<GyroInput, String> {
     let batch_us = (config.chip.watermark as f64 / config.chip.odr.hz() as f64 * 1e6) as Micros;
     let handle = match spec {
         GyroSpec::Model(model) => spawn_gyro(model.clone(), Some(model.int2(30)), config),
@@ -223,70 +220,6 @@ fn spawn_i2c_gyro(
     )))
 }
 
-/// Gyro thread settings from the parameters. A calibrated bias in
-/// GYRO_BIAS_* is subtracted by the frame loop; without one the bias is
-/// estimated at rest at start-up.
-pub fn gyro_config(params: &Params) -> GyroSourceConfig {
-    let stored =
-        [ParamId::GyroBiasX, ParamId::GyroBiasY, ParamId::GyroBiasZ].map(|p| params.f32(p));
-    let bias = if stored.iter().any(|&b| b != 0.0) {
-        BiasSource::Stored([0.0; 3])
-    } else {
-        BiasSource::AtRest {
-            samples: 800,
-            max_std_rad_s: 0.5f32.to_radians(),
-            fallback: [0.0; 3],
-        }
-    };
-    let address = if params.int(ParamId::GyroI2cAddr) == l3gd20h::ADDRESS_SA0_LOW as i64 {
-        l3gd20h::ADDRESS_SA0_LOW
-    } else {
-        l3gd20h::ADDRESS_SA0_HIGH
-    };
-    GyroSourceConfig {
-        chip: l3gd20h::Config {
-            address,
-            odr: Odr::nearest(params.f32(ParamId::GyroOdr)),
-            full_scale: FullScale::covering(params.f32(ParamId::GyroSensDps)),
-            // 8 samples (10 ms at 800 Hz): frames wait less for their gyro data.
-            watermark: DAEMON_WATERMARK,
-            ..l3gd20h::Config::default()
-        },
-        bias,
-        rt: thread_rt(
-            params.int(ParamId::ThrGyroCore),
-            params.int(ParamId::ThrGyroPrio),
-        ),
-        ..GyroSourceConfig::default()
-    }
-}
-
-/// Sonar thread settings from the parameters.
-pub fn sonar_config(device: &str, params: &Params) -> SonarSourceConfig {
-    let mut config = SonarSourceConfig::new(device);
-    config.baud = params.int(ParamId::SonarBaud) as u32;
-    config.filter = if params.int(ParamId::SonarFiltered) != 0 {
-        FilterMode::Median3AlphaBeta
-    } else {
-        FilterMode::Raw
-    };
-    config.gains = AlphaBetaGains {
-        l1: params.f32(ParamId::SonarKalL1),
-        l2: params.f32(ParamId::SonarKalL2),
-    };
-    config.timeout = Duration::from_millis(params.int(ParamId::SonarTimeout).max(0) as u64);
-    config.rt = thread_rt(-1, params.int(ParamId::ThrSonarPrio));
-    config
-}
-
-/// THR_*_CORE (−1: any) and THR_*_PRIO (0: not real-time) as a [`ThreadRt`].
-fn thread_rt(core: i64, priority: i64) -> ThreadRt {
-    ThreadRt {
-        core: usize::try_from(core).ok(),
-        fifo_priority: u8::try_from(priority).ok().filter(|&p| p > 0),
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -307,35 +240,5 @@ mod tests {
         assert!(GyroSpec::parse("spi:0").is_err());
         assert!(GyroSpec::parse("i2c:x").is_err());
         assert!(GyroSpec::parse("i2c:1:y").is_err());
-    }
-
-    #[test]
-    fn parameters_map_onto_the_sensor_settings() {
-        let mut params = Params::default();
-        params.set_text("GYRO_SENS_DPS", "2000").unwrap();
-        params.set_text("GYRO_ODR", "400").unwrap();
-        params.set_text("GYRO_I2C_ADDR", "106").unwrap();
-        params.set_text("THR_GYRO_CORE", "-1").unwrap();
-        params.set_text("THR_GYRO_PRIO", "70").unwrap();
-        let g = gyro_config(&params);
-        assert_eq!(g.chip.full_scale, FullScale::Dps2000);
-        assert_eq!(g.chip.odr, Odr::Hz400);
-        assert_eq!(g.chip.address, 0x6A);
-        assert_eq!(
-            g.rt,
-            ThreadRt {
-                core: None,
-                fifo_priority: Some(70)
-            }
-        );
-        assert!(matches!(g.bias, BiasSource::AtRest { .. }));
-        params.set_text("GYRO_BIAS_Y", "0.01").unwrap();
-        assert_eq!(gyro_config(&params).bias, BiasSource::Stored([0.0; 3]));
-
-        params.set_text("SONAR_FILTERED", "0").unwrap();
-        params.set_text("SONAR_TIMEOUT", "250").unwrap();
-        let s = sonar_config("/dev/ttyX", &params);
-        assert_eq!(s.filter, FilterMode::Raw);
-        assert_eq!(s.timeout, Duration::from_millis(250));
     }
 }

@@ -5,6 +5,7 @@
 pub mod config;
 pub mod daemon;
 pub mod inputs;
+pub mod settings;
 pub mod source;
 
 pub use config::{ConfigFile, DaemonConfig, Overrides};

@@ -1,33 +1,24 @@
-//! Frame sources for the daemon: simulated rig, dataset replay, MMAL, V4L2.
+//! Frame sources for the daemon: a video backend (simulated rig, dataset
+//! replay; cameras to come) combined with a flow estimator.
 //!
 //! A [`FrameSource`] delivers one [`SensorFrame`] per camera frame: the
-//! motion field, the gyro samples and range readings since the previous
-//! frame, in the source's own time base. The daemon paces the source in real
-//! time and maps its times onto CLOCK_MONOTONIC.
+//! motion field, and the gyro samples and range readings recorded with it
+//! (simulated and recorded rigs), in the backend's own time base. The
+//! daemon paces the source in real time and maps its times onto
+//! CLOCK_MONOTONIC.
 
-mod replay;
-
-pub use crate::sim::source::SimSource;
-pub use replay::ReplaySource;
-
-use std::fmt;
 use std::path::PathBuf;
 
+pub use crate::camera::SourceError;
+use crate::camera::{ReplayBackend, VideoBackend, VideoFrame};
+use crate::estimation::flow::cme::CmeFlow;
+use crate::estimation::flow::FlowEstimator;
 pub use crate::estimation::frame::SensorFrame;
 use crate::estimation::motion::camera::CameraModel;
+use crate::sim::source::SimBackend;
 use crate::sim::{NoiseLevel, Scenario, TextureSpec, Trajectory};
 
-/// A frame source failed.
-#[derive(Debug)]
-pub struct SourceError(pub String);
-
-impl fmt::Display for SourceError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for SourceError {}
+use super::settings::CameraSettings;
 
 /// A camera (with its gyro and rangefinder) delivering frames.
 pub trait FrameSource: Send {
@@ -40,11 +31,57 @@ pub trait FrameSource: Send {
     fn camera(&self) -> Option<CameraModel>;
 }
 
+/// A video backend and the flow estimator that reads its frames, with the
+/// frame buffer between them (allocated once).
+pub struct CameraSource {
+    backend: Box<dyn VideoBackend>,
+    flow: Box<dyn FlowEstimator>,
+    video: VideoFrame,
+}
+
+impl CameraSource {
+    /// Combines `backend` with `flow`.
+    pub fn new(backend: Box<dyn VideoBackend>, flow: Box<dyn FlowEstimator>) -> Self {
+        let video = VideoFrame::with_capacity(backend.kind(), backend.max_frame_bytes());
+        Self {
+            backend,
+            flow,
+            video,
+        }
+    }
+}
+
+impl FrameSource for CameraSource {
+    fn next_frame(&mut self, frame: &mut SensorFrame) -> Result<bool, SourceError> {
+        if !self.backend.next(&mut self.video, frame)? {
+            return Ok(false);
+        }
+        frame.t_us = self.video.t_us;
+        self.flow
+            .estimate(self.video.payload(), &mut frame.field)
+            .map_err(|e| SourceError(format!("flow: {e}")))?;
+        Ok(true)
+    }
+
+    fn camera(&self) -> Option<CameraModel> {
+        self.backend.camera()
+    }
+}
+
 /// Which frame source the daemon runs, as given by `--source`.
 #[derive(Clone, Debug, PartialEq)]
 pub enum SourceSpec {
-    /// `sim:TRAJECTORY[,texture=X,noise=L,seed=N,altitude=M,fps=F,size=WxH,rest=S]`
-    Sim(Scenario),
+    /// `sim:TRAJECTORY[,texture=X,noise=L,seed=N,altitude=M,fps=F,size=WxH,rest=S]`;
+    /// without `size` and `fps` the camera settings (IMAGE_WIDTH/HEIGHT,
+    /// CAM_FPS) give them.
+    Sim {
+        /// The scenario.
+        scenario: Scenario,
+        /// `size=WxH`, if given.
+        size: Option<(u32, u32)>,
+        /// `fps=F`, if given.
+        fps: Option<f32>,
+    },
     /// `replay:DIR` — a dataset played in a loop.
     Replay(PathBuf),
 }
@@ -71,6 +108,7 @@ impl std::str::FromStr for SourceSpec {
             duration_s: 3600.0,
             ..Scenario::default()
         };
+        let (mut size, mut fps) = (None, None);
         for part in parts {
             let (key, value) = part
                 .split_once('=')
@@ -83,15 +121,16 @@ impl std::str::FromStr for SourceSpec {
                 "altitude" => {
                     scenario.altitude_m = Some(value.parse().map_err(|_| bad("not a number"))?)
                 }
-                "fps" => scenario.fps = value.parse().map_err(|_| bad("not a number"))?,
+                "fps" => fps = Some(value.parse().map_err(|_| bad("not a number"))?),
                 "duration" => {
                     scenario.duration_s = value.parse().map_err(|_| bad("not a number"))?
                 }
                 "rest" => scenario.rest_s = value.parse().map_err(|_| bad("not a number"))?,
                 "size" => {
                     let (w, h) = value.split_once('x').ok_or_else(|| bad("expected WxH"))?;
-                    scenario.width = w.parse().map_err(|_| bad("bad width"))?;
-                    scenario.height = h.parse().map_err(|_| bad("bad height"))?;
+                    let w = w.parse().map_err(|_| bad("bad width"))?;
+                    let h = h.parse().map_err(|_| bad("bad height"))?;
+                    size = Some((w, h));
                 }
                 _ => {
                     return Err(bad(
@@ -100,30 +139,38 @@ impl std::str::FromStr for SourceSpec {
                 }
             }
         }
-        Ok(Self::Sim(scenario))
+        Ok(Self::Sim {
+            scenario,
+            size,
+            fps,
+        })
     }
 }
 
-/// Opens the source described by `spec`; `max_sad` is the CME vector
-/// selection threshold (BFLOW_V_THLD).
-pub fn open(spec: &SourceSpec, max_sad: u16) -> Result<Box<dyn FrameSource>, SourceError> {
-    Ok(match spec {
-        SourceSpec::Sim(scenario) => Box::new(SimSource::new(scenario, max_sad)?),
-        SourceSpec::Replay(dir) => Box::new(ReplaySource::open(dir, max_sad)?),
-    })
-}
-
-/// The estimation core's camera model from the simulator's / dataset's one.
-pub(crate) fn camera_model(fx: f64, fy: f64, cx: f64, cy: f64, d: [f64; 5]) -> CameraModel {
-    CameraModel {
-        intrinsics: crate::estimation::motion::camera::Intrinsics {
-            fx: fx as f32,
-            fy: fy as f32,
-            cx: cx as f32,
-            cy: cy as f32,
-        },
-        distortion: d.map(|k| k as f32),
-    }
+/// Opens the source described by `spec`, its frames read by the CME flow
+/// estimator (the video backends deliver CME buffers).
+pub fn open(spec: &SourceSpec, camera: &CameraSettings) -> Result<CameraSource, SourceError> {
+    let backend: Box<dyn VideoBackend> = match spec {
+        SourceSpec::Sim {
+            scenario,
+            size,
+            fps,
+        } => {
+            let (width, height) = size.unwrap_or((camera.width, camera.height));
+            let scenario = Scenario {
+                width,
+                height,
+                fps: fps.unwrap_or(camera.fps),
+                ..scenario.clone()
+            };
+            Box::new(SimBackend::new(&scenario)?)
+        }
+        SourceSpec::Replay(dir) => Box::new(ReplayBackend::open(dir)?),
+    };
+    Ok(CameraSource::new(
+        backend,
+        Box::new(CmeFlow::new(camera.max_sad)),
+    ))
 }
 
 #[cfg(test)]
@@ -132,7 +179,11 @@ mod tests {
 
     #[test]
     fn parses_sources() {
-        let SourceSpec::Sim(s) = "sim:hover-yaw,noise=none,seed=7,size=240x240,fps=20,rest=0.5"
+        let SourceSpec::Sim {
+            scenario: s,
+            size,
+            fps,
+        } = "sim:hover-yaw,noise=none,seed=7,size=240x240,fps=20,rest=0.5"
             .parse()
             .unwrap()
         else {
@@ -140,7 +191,7 @@ mod tests {
         };
         assert_eq!(s.trajectory, Trajectory::HoverYaw);
         assert_eq!(s.noise, NoiseLevel::None);
-        assert_eq!((s.seed, s.width, s.height, s.fps), (7, 240, 240, 20.0));
+        assert_eq!((s.seed, size, fps), (7, Some((240, 240)), Some(20.0)));
         assert_eq!(s.rest_s, 0.5);
         assert_eq!(
             "replay:/data/set".parse::<SourceSpec>(),

@@ -145,7 +145,7 @@ impl Default for PipelineConfig {
 }
 
 /// Readings that vote on the latest one in [`latest_range`].
-const RANGE_VOTERS: usize = 3;
+pub const RANGE_VOTERS: usize = 3;
 
 /// The range to use at `t_us`: the latest valid reading taken at or before
 /// `t_us` and not older than `timeout_us`, unless it disagrees with the

@@ -13,6 +13,7 @@ use mavlink::dialects::common::{
 
 use super::hub::{Hub, Identity, Sink};
 use super::transport::LinkUrl;
+use crate::platform::rt::ThreadRt;
 
 /// Our own ids: a ground station (MAV_COMP_ID_MISSIONPLANNER).
 const GCS_SYSTEM: u8 = 255;
@@ -83,8 +84,13 @@ impl Client {
     /// (answers from `component`, or the first component that beats if 0).
     pub fn connect(url: &LinkUrl, component: u8, timeout: Duration) -> Result<Self, ClientError> {
         let identity = Arc::new(Identity::new(GCS_SYSTEM, GCS_COMPONENT));
-        let hub = Hub::open(std::slice::from_ref(url), 115_200, identity)
-            .map_err(|e| ClientError::Link(e.to_string()))?;
+        let hub = Hub::open(
+            std::slice::from_ref(url),
+            115_200,
+            identity,
+            ThreadRt::default(),
+        )
+        .map_err(|e| ClientError::Link(e.to_string()))?;
         let mut client = Self {
             hub,
             target: (0, component),

@@ -4,10 +4,11 @@
 //!
 //! Senders never block: a full queue drops the message and counts it.
 
+use std::io;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicU8, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender};
 use std::sync::{Arc, Condvar, Mutex};
-use std::thread::{self, JoinHandle};
+use std::thread::JoinHandle;
 use std::time::Duration;
 
 use mavlink::dialects::common::MavMessage;
@@ -15,6 +16,7 @@ use mavlink::error::MessageReadError;
 use mavlink::{MAVLinkMessageRaw, MavHeader, MavlinkReader, Message};
 
 use super::transport::{self, ByteSink, ByteSource, LinkUrl, OpenError};
+use crate::platform::rt::{self, ThreadRt};
 
 /// Capacity of each link's reply queue (messages).
 pub const TX_QUEUE: usize = 128;
@@ -203,6 +205,7 @@ impl Hub {
         urls: &[LinkUrl],
         default_baud: u32,
         identity: Arc<Identity>,
+        rt: ThreadRt,
     ) -> Result<Self, OpenError> {
         let stop = Arc::new(AtomicBool::new(false));
         let (in_tx, in_rx) = mpsc::sync_channel(RX_QUEUE);
@@ -230,9 +233,22 @@ impl Hub {
             hub.stats.push(Arc::clone(&stats));
             hub.outbox.queues.push(Arc::clone(&queue));
             hub.outbox.stats.push(Arc::clone(&stats));
-            let reader = spawn_reader(index, source, in_tx.clone(), Arc::clone(&stats));
-            let writer = spawn_writer(sink, queue, Arc::clone(&identity), stats);
-            hub.threads.extend([reader, writer]);
+            let threads = spawn_reader(index, source, in_tx.clone(), Arc::clone(&stats), rt)
+                .and_then(|reader| {
+                    let writer = spawn_writer(index, sink, queue, Arc::clone(&identity), stats, rt);
+                    hub.threads.push(reader);
+                    writer
+                });
+            match threads {
+                Ok(writer) => hub.threads.push(writer),
+                Err(source) => {
+                    hub.shutdown();
+                    return Err(OpenError {
+                        url: url.to_string(),
+                        source,
+                    });
+                }
+            }
         }
         Ok(hub)
     }
@@ -298,8 +314,9 @@ fn spawn_reader(
     source: ByteSource,
     inbound: SyncSender<Inbound>,
     stats: Arc<LinkStats>,
-) -> JoinHandle<()> {
-    thread::spawn(move || {
+    rt: ThreadRt,
+) -> io::Result<JoinHandle<()>> {
+    rt::spawn(&format!("link{link}-rx"), rt, move || {
         let counting = Counting {
             inner: source,
             stats: Arc::clone(&stats),
@@ -318,7 +335,7 @@ fn spawn_reader(
                         eprintln!("piflowd: link {link}: read error: {e}");
                         failing = true;
                     }
-                    thread::sleep(Duration::from_millis(100));
+                    std::thread::sleep(Duration::from_millis(100));
                     continue;
                 }
                 Err(MessageReadError::Parse(_)) => {
@@ -364,12 +381,14 @@ fn frame_len(raw: &MAVLinkMessageRaw) -> usize {
 }
 
 fn spawn_writer(
+    link: usize,
     mut sink: ByteSink,
     queue: Arc<TxQueue>,
     identity: Arc<Identity>,
     stats: Arc<LinkStats>,
-) -> JoinHandle<()> {
-    thread::spawn(move || {
+    rt: ThreadRt,
+) -> io::Result<JoinHandle<()>> {
+    rt::spawn(&format!("link{link}-tx"), rt, move || {
         let mut sequence: u8 = 0;
         loop {
             let message = match queue.pop(Duration::from_millis(100)) {

@@ -3,7 +3,7 @@
 //! On a Raspberry Pi (feature `rpi`) rppal provides I2C and GPIO edge
 //! interrupts; elsewhere (feature `linux-hal`) linux-embedded-hal provides
 //! `/dev/i2c-N` and the GPIO character device. Without an interrupt line the
-//! gyro is polled (see [`crate::sensors::gyro_source`]). Edge timestamps are
+//! gyro is polled (by the gyro thread). Edge timestamps are
 //! the kernel's, taken in the interrupt handler on CLOCK_MONOTONIC (the
 //! default event clock of the GPIO character device since Linux 5.7).
 
@@ -25,14 +25,6 @@ pub enum Edge {
     Rising,
     /// High → low (SC16IS752 IRQ, active low).
     Falling,
-}
-
-impl EdgeSource for crate::sim::chips::l3gd20h::ModelInt2 {
-    fn wait_edge(&mut self, timeout: Duration) -> io::Result<Option<Micros>> {
-        Ok(crate::sim::chips::l3gd20h::ModelInt2::wait_rising(
-            self, timeout,
-        ))
-    }
 }
 
 /// `embedded_hal::delay::DelayNs` on `std::thread::sleep`.

@@ -20,6 +20,7 @@ pub mod texture;
 pub mod trajectory;
 
 pub use crate::dataset::TruthRow;
+use crate::dataset::{self, Meta};
 pub use camera::CameraModel;
 pub use cme::{CmeEmulator, CmeFaults};
 pub use sensors::{NoiseLevel, NoiseParams};
@@ -149,24 +150,8 @@ impl std::fmt::Display for SimError {
 
 impl std::error::Error for SimError {}
 
-/// Everything the rig produced for one camera frame.
-#[derive(Debug)]
-pub struct SimStep<'a> {
-    /// Frame number, from 0.
-    pub index: u32,
-    /// Frame timestamp (centre of the exposure), µs.
-    pub t_us: Micros,
-    /// This frame's VideoCore CME buffer (all zeros for the first frame).
-    pub cme: &'a [u8],
-    /// Gyro samples with t in (previous frame time, this frame time].
-    pub gyro: &'a [GyroSample],
-    /// Sonar readings since the previous step.
-    pub range: &'a [RangeSample],
-    /// Ground truth at the frame time.
-    pub truth: TruthRow,
-    /// The rendered frame, 8-bit gray, `width*height`, row-major.
-    pub frame: &'a [u8],
-}
+/// One step of the rig: a frame as a dataset records it.
+pub type SimStep<'a> = crate::dataset::FrameRecord<'a>;
 
 /// The simulated sensor rig, stepping through a [`Scenario`] frame by frame.
 pub struct Rig {
@@ -229,6 +214,38 @@ impl std::fmt::Debug for Rig {
 }
 
 impl Rig {
+    /// The metadata of a dataset recorded from this rig (frame count from
+    /// its scenario).
+    pub fn dataset_meta(&self) -> Meta {
+        let s = self.scenario();
+        let camera = self.intrinsics();
+        Meta {
+            format_version: dataset::FORMAT_VERSION,
+            width: s.width,
+            height: s.height,
+            fps: s.fps,
+            frames: s.frames(),
+            intrinsics: dataset::Intrinsics {
+                fx: camera.fx,
+                fy: camera.fy,
+                cx: camera.cx,
+                cy: camera.cy,
+            },
+            distortion: camera.distortion,
+            scenario: Some(dataset::ScenarioMeta {
+                trajectory: s.trajectory.name().to_string(),
+                texture: s.texture.to_string(),
+                altitude_m: s
+                    .altitude_m
+                    .unwrap_or(s.trajectory.nominal_altitude() as f32),
+                noise: s.noise.name().to_string(),
+                seed: s.seed,
+                duration_s: s.duration_s,
+                rest_s: s.rest_s,
+            }),
+        }
+    }
+
     /// Loads the texture, draws the trajectory and sensor errors from the
     /// seed and allocates every buffer.
     pub fn new(scenario: &Scenario) -> Result<Rig, SimError> {

@@ -1,45 +1,56 @@
-//! The simulated rig as a frame source.
+//! The simulated rig as a video backend.
 
-use crate::app::source::{camera_model, FrameSource, SensorFrame, SourceError};
-use crate::estimation::flow::cme::{self, CmeFrame};
+use crate::camera::{camera_model, PayloadKind, SourceError, VideoBackend, VideoFrame};
+use crate::estimation::flow::cme;
+use crate::estimation::frame::SensorFrame;
 use crate::estimation::motion::camera::CameraModel;
 use crate::sim::{Rig, Scenario};
 
-/// Runs a [`Rig`]: rendered frames → CME emulator → motion field, with the
+/// Runs a [`Rig`]: rendered frames → CME emulator → CME buffers, with the
 /// simulated gyro and sonar.
-pub struct SimSource {
+pub struct SimBackend {
     rig: Rig,
-    max_sad: u16,
 }
 
-impl SimSource {
+impl SimBackend {
     /// Builds the rig for `scenario` (loads the texture, allocates buffers).
-    pub fn new(scenario: &Scenario, max_sad: u16) -> Result<Self, SourceError> {
+    pub fn new(scenario: &Scenario) -> Result<Self, SourceError> {
         let rig = Rig::new(scenario).map_err(|e| SourceError(format!("simulator: {e}")))?;
-        Ok(Self { rig, max_sad })
+        Ok(Self { rig })
     }
 }
 
-impl FrameSource for SimSource {
-    fn next_frame(&mut self, frame: &mut SensorFrame) -> Result<bool, SourceError> {
+impl VideoBackend for SimBackend {
+    fn kind(&self) -> PayloadKind {
+        PayloadKind::Cme
+    }
+
+    fn max_frame_bytes(&self) -> usize {
+        let s = self.rig.scenario();
+        cme::frame_bytes(s.width, s.height)
+    }
+
+    fn next(
+        &mut self,
+        video: &mut VideoFrame,
+        samples: &mut SensorFrame,
+    ) -> Result<bool, SourceError> {
         let (w, h) = (self.rig.scenario().width, self.rig.scenario().height);
         let Some(step) = self.rig.step() else {
             return Ok(false);
         };
-        frame.t_us = step.t_us;
-        let buffer = CmeFrame::parse(step.cme, w, h)
-            .map_err(|e| SourceError(format!("simulator CME buffer: {e}")))?;
-        cme::select(&buffer, self.max_sad, &mut frame.field);
-        frame.gyro.clear();
-        frame
+        video.fill(step.t_us, w, h, step.cme);
+        samples.t_us = step.t_us;
+        samples.gyro.clear();
+        samples
             .gyro
-            .extend(step.gyro.iter().copied().take(frame.gyro.capacity()));
-        frame.gyro_present = true;
-        frame.range.clear();
-        frame
+            .extend(step.gyro.iter().copied().take(samples.gyro.capacity()));
+        samples.gyro_present = true;
+        samples.range.clear();
+        samples
             .range
-            .extend(step.range.iter().copied().take(frame.range.capacity()));
-        frame.temperature_c = None;
+            .extend(step.range.iter().copied().take(samples.range.capacity()));
+        samples.temperature_c = None;
         Ok(true)
     }
 

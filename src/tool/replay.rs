@@ -7,11 +7,14 @@ use std::io::{self, BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use crate::app::settings::default_processor;
+use crate::camera::fill_samples;
 use crate::dataset::{Dataset, DatasetError};
-use crate::estimation::flow::cme::{self, CmeError, ImvFile, Selection};
-use crate::estimation::flow::MotionField;
+use crate::estimation::flow::cme::{self, CmeError, CmeFlow, ImvFile, Selection};
+use crate::estimation::flow::{FlowError, FlowEstimator, Payload};
+use crate::estimation::frame::{FrameProcessor, ProcessorConfig, SensorFrame};
 use crate::estimation::motion::{CameraModel, Intrinsics};
-use crate::estimation::odometry::{latest_range_reading, Estimate, Pipeline, PipelineConfig};
+use crate::estimation::odometry::Estimate;
 use crate::estimation::time::Micros;
 use crate::estimation::{GyroSample, RangeSample};
 
@@ -42,20 +45,19 @@ pub struct PipelineArgs {
 }
 
 impl PipelineArgs {
-    /// The pipeline settings for `camera` with these overrides.
-    pub fn config(&self, camera: CameraModel) -> PipelineConfig {
-        let mut config = PipelineConfig {
-            camera,
-            ..PipelineConfig::default()
-        };
+    /// The daemon's default frame processing for `camera`, with these
+    /// overrides.
+    pub fn config(&self, camera: CameraModel) -> ProcessorConfig {
+        let mut config = default_processor(camera);
+        let pipeline = &mut config.pipeline;
         if let Some(max_sad) = self.max_sad {
-            config.max_sad = max_sad;
+            pipeline.max_sad = max_sad;
         }
         if let Some(threshold) = self.threshold {
-            config.ransac.threshold = threshold;
+            pipeline.ransac.threshold = threshold;
         }
         if let Some(seed) = self.seed {
-            config.ransac.seed = seed;
+            pipeline.ransac.seed = seed;
         }
         config
     }
@@ -132,6 +134,12 @@ pub enum ReplayError {
     },
     /// Timestamps go backwards.
     Unsorted { file: PathBuf, index: usize },
+    /// A frame's vectors could not be read.
+    Flow {
+        file: PathBuf,
+        frame: usize,
+        error: FlowError,
+    },
     /// Writing the output failed.
     Io { file: PathBuf, error: io::Error },
 }
@@ -155,6 +163,9 @@ impl fmt::Display for ReplayError {
                 "{}: timestamp {index} is earlier than the one before",
                 file.display()
             ),
+            Self::Flow { file, frame, error } => {
+                write!(f, "{}: frame {frame}: {error}", file.display())
+            }
             Self::Io { file, error } => write!(f, "{}: {error}", file.display()),
         }
     }
@@ -180,19 +191,11 @@ fn first_unsorted(times: impl Iterator<Item = Micros>) -> Option<usize> {
     None
 }
 
-/// Gyro samples from the last one at or before `t0` to the first one at or
-/// after `t1`.
-fn gyro_window(gyro: &[GyroSample], t0: Micros, t1: Micros) -> &[GyroSample] {
-    let lo = gyro.partition_point(|s| s.t_us <= t0).saturating_sub(1);
-    let hi = (gyro.partition_point(|s| s.t_us < t1) + 1).min(gyro.len());
-    &gyro[lo..hi.max(lo)]
-}
-
 /// Runs the pipeline over every frame interval of `rec`; `progress` is
 /// called after each frame. `dir` names the dataset in errors.
 pub fn replay(
     rec: &Recording<'_>,
-    config: &PipelineConfig,
+    config: &ProcessorConfig,
     dir: &Path,
     mut progress: impl FnMut(usize),
 ) -> Result<Vec<ReplayRow>, ReplayError> {
@@ -226,24 +229,39 @@ pub fn replay(
             index,
         });
     }
-    let mut pipeline = Box::new(Pipeline::new(*config));
-    let mut field = Box::new(MotionField::new(rec.width, rec.height));
+    let mut processor = Box::new(FrameProcessor::new(*config));
+    let mut flow = CmeFlow::new(config.pipeline.max_sad);
+    let mut frame = SensorFrame::boxed();
+    let frame_bytes = cme::frame_bytes(rec.width, rec.height);
     let mut rows = Vec::with_capacity(imv.len());
-    for (frame, buffer) in imv.frames().enumerate().skip(1) {
-        let (t0, t1) = (rec.frame_times[frame - 1], rec.frame_times[frame]);
-        let gyro = gyro_window(rec.gyro, t0, t1);
-        let range = latest_range_reading(rec.range, t1, config.range_timeout_us);
+    for (index, bytes) in rec.imv.chunks_exact(frame_bytes).enumerate() {
+        let t = rec.frame_times[index];
+        let t_prev = index.checked_sub(1).map(|i| rec.frame_times[i]);
+        fill_samples(&mut frame, rec.gyro, rec.range, t_prev, t);
+        frame.t_us = t;
         let start = Instant::now();
-        let selection = cme::select(&buffer, config.max_sad, &mut field);
-        let estimate = pipeline.process_reading(&field, t0, t1, gyro, range);
+        let payload = Payload::Cme {
+            bytes,
+            width: rec.width,
+            height: rec.height,
+        };
+        flow.estimate(payload, &mut frame.field)
+            .map_err(|error| ReplayError::Flow {
+                file: imv_file.clone(),
+                frame: index,
+                error,
+            })?;
+        let estimate = processor.process(&frame);
         let elapsed_us = start.elapsed().as_secs_f64() * 1e6;
-        rows.push(ReplayRow {
-            frame,
-            estimate,
-            selection,
-            elapsed_us,
-        });
-        progress(frame);
+        if let (Some(estimate), Some(selection)) = (estimate, flow.last) {
+            rows.push(ReplayRow {
+                frame: index,
+                estimate,
+                selection,
+                elapsed_us,
+            });
+        }
+        progress(index);
     }
     Ok(rows)
 }
@@ -320,21 +338,6 @@ pub fn run(args: &ReplayArgs) -> Result<(), ReplayError> {
 mod tests {
     use super::*;
 
-    #[test]
-    fn gyro_window_brackets_the_interval() {
-        let gyro: Vec<GyroSample> = (0..10)
-            .map(|i| GyroSample {
-                t_us: i * 1000,
-                rate: [0.0; 3],
-            })
-            .collect();
-        let w = gyro_window(&gyro, 2500, 5200);
-        assert_eq!((w[0].t_us, w[w.len() - 1].t_us), (2000, 6000));
-        let w = gyro_window(&gyro, 3000, 5000);
-        assert_eq!((w[0].t_us, w[w.len() - 1].t_us), (3000, 5000));
-        assert!(gyro_window(&[], 0, 10).is_empty());
-    }
-
     fn recording<'a>(times: &'a [Micros], imv: &'a [u8]) -> Recording<'a> {
         Recording {
             width: 64,
@@ -353,7 +356,7 @@ mod tests {
         let bytes = vec![0u8; cme::frame_bytes(64, 32) * 2 + 3];
         let err = replay(
             &recording(&[0, 1], &bytes),
-            &PipelineConfig::default(),
+            &ProcessorConfig::default(),
             dir,
             |_| {},
         )
@@ -366,7 +369,7 @@ mod tests {
         let bytes = vec![0u8; cme::frame_bytes(64, 32) * 2];
         let err = replay(
             &recording(&[0], &bytes),
-            &PipelineConfig::default(),
+            &ProcessorConfig::default(),
             dir,
             |_| {},
         )
@@ -378,7 +381,7 @@ mod tests {
 
         let err = replay(
             &recording(&[5, 1], &bytes),
-            &PipelineConfig::default(),
+            &ProcessorConfig::default(),
             dir,
             |_| {},
         )
@@ -396,7 +399,7 @@ mod tests {
         let times = [0, 33_333, 66_666, 100_000];
         let rows = replay(
             &recording(&times, &bytes),
-            &PipelineConfig::default(),
+            &ProcessorConfig::default(),
             Path::new("."),
             |_| {},
         )

@@ -1,6 +1,6 @@
 //! `piflow sim`: simulate a scenario and write it as a dataset.
 
-use crate::dataset::{DatasetError, DatasetWriter, Meta};
+use crate::dataset::{DatasetError, DatasetWriter};
 use crate::sim::{NoiseLevel, Rig, Scenario, SimError, TextureSpec, Trajectory};
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -104,7 +104,7 @@ pub fn run(args: &SimArgs) -> Result<(), SimToolError> {
     let mut rig = Rig::new(&scenario)?;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     rig.set_render_threads(cores.min(4));
-    let mut writer = DatasetWriter::create(&args.out, Meta::from_rig(&rig), args.frames)?;
+    let mut writer = DatasetWriter::create(&args.out, rig.dataset_meta(), args.frames)?;
     let progress = if std::io::stderr().is_terminal() {
         let bar = indicatif::ProgressBar::new(scenario.frames() as u64);
         if let Ok(style) =

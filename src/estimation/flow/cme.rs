@@ -8,7 +8,7 @@
 
 use core::fmt;
 
-use super::{FlowVector, MotionField};
+use super::{FlowError, FlowEstimator, FlowVector, MotionField, Payload};
 
 /// Bytes per macroblock entry.
 pub const ENTRY_BYTES: usize = 4;
@@ -301,6 +301,46 @@ impl<'a> ImvFile<'a> {
     /// Iterates the frames in order.
     pub fn frames(&self) -> impl Iterator<Item = CmeFrame<'a>> + '_ {
         (0..self.len()).filter_map(|i| self.frame(i))
+    }
+}
+
+/// The VideoCore's motion vectors as a flow estimator: each CME buffer is
+/// parsed and its vectors selected ([`select`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CmeFlow {
+    /// Vectors with a larger SAD are dropped (BFLOW_V_THLD).
+    pub max_sad: u16,
+    /// What the last selection did.
+    pub last: Option<Selection>,
+}
+
+impl CmeFlow {
+    /// An estimator dropping vectors whose SAD exceeds `max_sad`.
+    pub fn new(max_sad: u16) -> Self {
+        Self {
+            max_sad,
+            last: None,
+        }
+    }
+}
+
+impl FlowEstimator for CmeFlow {
+    fn estimate(&mut self, payload: Payload<'_>, field: &mut MotionField) -> Result<(), FlowError> {
+        let Payload::Cme {
+            bytes,
+            width,
+            height,
+        } = payload
+        else {
+            field.clear();
+            return Err(FlowError::Unsupported {
+                estimator: "CME",
+                payload: payload.kind(),
+            });
+        };
+        let frame = CmeFrame::parse(bytes, width, height).map_err(FlowError::Cme)?;
+        self.last = Some(select(&frame, self.max_sad, field));
+        Ok(())
     }
 }
 

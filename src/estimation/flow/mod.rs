@@ -51,3 +51,73 @@ impl MotionField {
         self.vectors.clear();
     }
 }
+
+/// What a video backend captured for one frame, borrowed from its buffer.
+#[derive(Clone, Copy, Debug)]
+pub enum Payload<'a> {
+    /// A VideoCore CME buffer (`{i8 x, i8 y, u16 sad}` per macroblock, one
+    /// padding column; see [`cme`]).
+    Cme {
+        /// The buffer.
+        bytes: &'a [u8],
+        /// Frame width in pixels.
+        width: u32,
+        /// Frame height in pixels.
+        height: u32,
+    },
+    /// One H.264 access unit (Annex B).
+    H264(&'a [u8]),
+    /// An 8-bit luma plane, row-major, `width` bytes per row.
+    Luma {
+        /// The pixels.
+        pixels: &'a [u8],
+        /// Frame width in pixels.
+        width: u32,
+        /// Frame height in pixels.
+        height: u32,
+    },
+}
+
+impl Payload<'_> {
+    /// The name of the payload's kind, for messages.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Self::Cme { .. } => "CME vectors",
+            Self::H264(_) => "H.264 access unit",
+            Self::Luma { .. } => "luma plane",
+        }
+    }
+}
+
+/// A flow estimator could not turn a payload into a motion field.
+#[derive(Clone, Debug, PartialEq)]
+pub enum FlowError {
+    /// The estimator does not take this kind of payload.
+    Unsupported {
+        /// The estimator.
+        estimator: &'static str,
+        /// The payload's kind ([`Payload::kind`]).
+        payload: &'static str,
+    },
+    /// A CME buffer does not fit the frame size.
+    Cme(cme::CmeError),
+}
+
+impl core::fmt::Display for FlowError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            Self::Unsupported { estimator, payload } => {
+                write!(f, "the {estimator} flow estimator cannot read a {payload}")
+            }
+            Self::Cme(e) => write!(f, "CME buffer: {e}"),
+        }
+    }
+}
+
+/// Turns what a video backend captured into a [`MotionField`]. Created
+/// once with its buffers; [`FlowEstimator::estimate`] allocates nothing.
+pub trait FlowEstimator: Send {
+    /// Fills `field` with the motion between the previous payload and this
+    /// one (empty when there is none, e.g. the first frame).
+    fn estimate(&mut self, payload: Payload<'_>, field: &mut MotionField) -> Result<(), FlowError>;
+}

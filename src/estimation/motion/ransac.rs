@@ -46,7 +46,7 @@ impl Default for RansacConfig {
             max_iterations: 200,
             refinements: 3,
             min_separation: 32.0,
-            seed: 0x5eed_f10e,
+            seed: 1,
             quantization: Some(1.0),
             quantization_rounds: 8,
         }

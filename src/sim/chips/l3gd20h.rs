@@ -585,3 +585,9 @@ impl ModelInt2 {
         }
     }
 }
+
+impl crate::platform::hal::EdgeSource for ModelInt2 {
+    fn wait_edge(&mut self, timeout: Duration) -> std::io::Result<Option<Micros>> {
+        Ok(self.wait_rising(timeout))
+    }
+}

@@ -1,0 +1,166 @@
+//! Video backends: where camera frames come from.
+//!
+//! A [`VideoBackend`] yields, per camera frame, a timestamp and what the
+//! camera captured ([`VideoFrame`]: a CME vector buffer, an H.264 access
+//! unit or a luma plane); a flow estimator
+//! ([`crate::estimation::flow::FlowEstimator`]) turns that into a motion
+//! field. The application combines the two. Backends that replay or
+//! simulate a whole rig (dataset replay, the simulator) also deliver the
+//! gyro samples and range readings recorded with each frame.
+
+pub mod replay;
+
+use std::fmt;
+
+use crate::estimation::flow::Payload;
+use crate::estimation::frame::SensorFrame;
+use crate::estimation::motion::camera::{CameraModel, Intrinsics};
+use crate::estimation::time::Micros;
+use crate::estimation::{GyroSample, RangeSample};
+
+pub use replay::ReplayBackend;
+
+/// The kind of data a backend captures.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PayloadKind {
+    /// VideoCore CME vector buffers.
+    Cme,
+    /// H.264 access units.
+    H264,
+    /// 8-bit luma planes.
+    Luma,
+}
+
+/// One captured frame. The buffer is allocated once, for the largest
+/// frame the backend delivers, and refilled in place.
+#[derive(Clone, Debug)]
+pub struct VideoFrame {
+    /// Capture time, µs (CLOCK_MONOTONIC for cameras; the recording's or
+    /// the simulation's own time base for replay and simulation).
+    pub t_us: Micros,
+    /// Frame width in pixels.
+    pub width: u32,
+    /// Frame height in pixels.
+    pub height: u32,
+    /// What `data` holds.
+    pub kind: PayloadKind,
+    /// The captured bytes.
+    pub data: Vec<u8>,
+}
+
+impl VideoFrame {
+    /// An empty frame whose buffer holds `capacity` bytes.
+    pub fn with_capacity(kind: PayloadKind, capacity: usize) -> Self {
+        Self {
+            t_us: 0,
+            width: 0,
+            height: 0,
+            kind,
+            data: Vec::with_capacity(capacity),
+        }
+    }
+
+    /// Replaces the contents with `bytes` (no allocation while they fit the
+    /// capacity).
+    pub fn fill(&mut self, t_us: Micros, width: u32, height: u32, bytes: &[u8]) {
+        self.t_us = t_us;
+        self.width = width;
+        self.height = height;
+        self.data.clear();
+        self.data.extend_from_slice(bytes);
+    }
+
+    /// The contents as a flow estimator reads them.
+    pub fn payload(&self) -> Payload<'_> {
+        let (width, height) = (self.width, self.height);
+        match self.kind {
+            PayloadKind::Cme => Payload::Cme {
+                bytes: &self.data,
+                width,
+                height,
+            },
+            PayloadKind::H264 => Payload::H264(&self.data),
+            PayloadKind::Luma => Payload::Luma {
+                pixels: &self.data,
+                width,
+                height,
+            },
+        }
+    }
+}
+
+/// A video backend failed.
+#[derive(Debug)]
+pub struct SourceError(pub String);
+
+impl fmt::Display for SourceError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for SourceError {}
+
+/// A camera, or a recording or simulation of one.
+pub trait VideoBackend: Send {
+    /// What the backend captures.
+    fn kind(&self) -> PayloadKind;
+
+    /// Bytes of the largest frame it delivers (to size the buffer).
+    fn max_frame_bytes(&self) -> usize;
+
+    /// Fills `video` with the next frame. Backends that carry a whole rig
+    /// put the gyro samples and range readings recorded since the previous
+    /// frame into `samples` (its `gyro`, `gyro_present`, `range`); cameras
+    /// leave them empty. `Ok(false)` when the source has ended. Must not
+    /// allocate.
+    fn next(
+        &mut self,
+        video: &mut VideoFrame,
+        samples: &mut SensorFrame,
+    ) -> Result<bool, SourceError>;
+
+    /// The camera model of the frames, when the backend knows it better
+    /// than the CAM_* parameters (simulated and recorded data).
+    fn camera(&self) -> Option<CameraModel>;
+}
+
+/// Puts the samples of `gyro` and `range` taken in (`t_prev`, `t`] into
+/// `frame` (both slices sorted by time; at most the frame's capacity).
+pub fn fill_samples(
+    frame: &mut SensorFrame,
+    gyro: &[GyroSample],
+    range: &[RangeSample],
+    t_prev: Option<Micros>,
+    t: Micros,
+) {
+    let after = |ts: Micros| t_prev.is_none_or(|p| ts > p);
+    let start = gyro.partition_point(|g| !after(g.t_us));
+    frame.gyro.clear();
+    frame.gyro_present = !gyro.is_empty();
+    for g in gyro[start..].iter().take_while(|g| g.t_us <= t) {
+        if frame.gyro.push(*g).is_err() {
+            break;
+        }
+    }
+    let start = range.partition_point(|r| !after(r.t_us));
+    frame.range.clear();
+    for r in range[start..].iter().take_while(|r| r.t_us <= t) {
+        if frame.range.push(*r).is_err() {
+            break;
+        }
+    }
+}
+
+/// The estimation core's camera model from the simulator's / dataset's one.
+pub fn camera_model(fx: f64, fy: f64, cx: f64, cy: f64, d: [f64; 5]) -> CameraModel {
+    CameraModel {
+        intrinsics: Intrinsics {
+            fx: fx as f32,
+            fy: fy as f32,
+            cx: cx as f32,
+            cy: cy as f32,
+        },
+        distortion: d.map(|k| k as f32),
+    }
+}

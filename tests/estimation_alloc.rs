@@ -1,11 +1,15 @@
-//! The per-frame path (CME selection + `Pipeline::process`) must not touch
-//! the heap: a counting global allocator proves it.
+//! The per-frame path (the CME flow estimator + `FrameProcessor::process`
+//! with the daemon's defaults) must not touch the heap: a counting global
+//! allocator proves it.
 
-use piflow::estimation::flow::cme::{self, CmeFrame};
-use piflow::estimation::flow::MotionField;
+use piflow::app::settings::default_processor;
+use piflow::camera::fill_samples;
+use piflow::estimation::flow::cme::{self, CmeFlow};
+use piflow::estimation::flow::{FlowEstimator, Payload};
+use piflow::estimation::frame::{FrameProcessor, SensorFrame};
 use piflow::estimation::motion::CameraModel;
-use piflow::estimation::odometry::{FrameStatus, Pipeline, PipelineConfig};
-use piflow::estimation::GyroSample;
+use piflow::estimation::odometry::FrameStatus;
+use piflow::estimation::{GyroSample, RangeSample};
 
 mod common;
 use common::alloc_counter::allocations;
@@ -41,15 +45,19 @@ fn per_frame_path_does_not_allocate() {
             rate: [0.1, -0.05, 0.2],
         })
         .collect();
-    let config = PipelineConfig {
-        camera: CameraModel {
-            distortion: [0.05, -0.01, 0.0004, -0.0003, 0.0],
-            ..CameraModel::default()
-        },
-        ..PipelineConfig::default()
-    };
-    let mut pipeline = Box::new(Pipeline::new(config));
-    let mut field = Box::new(MotionField::new(480, 480));
+    let range: Vec<RangeSample> = (0..frames as u64 / 3 + 1)
+        .map(|i| RangeSample {
+            t_us: i * 100_000,
+            distance_m: 0.5,
+        })
+        .collect();
+    let config = default_processor(CameraModel {
+        distortion: [0.05, -0.01, 0.0004, -0.0003, 0.0],
+        ..CameraModel::default()
+    });
+    let mut processor = Box::new(FrameProcessor::new(config));
+    let mut flow = CmeFlow::new(config.pipeline.max_sad);
+    let mut frame = SensorFrame::boxed();
     let mut ok = 0;
 
     // The counter sees allocations of this thread.
@@ -59,15 +67,23 @@ fn per_frame_path_does_not_allocate() {
 
     let before = allocations();
     for (k, buf) in bufs.iter().enumerate() {
-        let t0 = k as u64 * 33_333;
-        if let Ok(frame) = CmeFrame::parse(buf, 480, 480) {
-            cme::select(&frame, config.max_sad, &mut field);
+        let t = k as u64 * 33_333;
+        let t_prev = k.checked_sub(1).map(|p| p as u64 * 33_333);
+        fill_samples(&mut frame, &gyro, &range, t_prev, t);
+        frame.t_us = t;
+        let payload = Payload::Cme {
+            bytes: buf,
+            width: 480,
+            height: 480,
+        };
+        flow.estimate(payload, &mut frame.field)
+            .expect("CME buffer");
+        if let Some(est) = processor.process(&frame) {
+            ok += usize::from(est.status == FrameStatus::Ok);
         }
-        let est = pipeline.process(&field, t0, t0 + 33_333, &gyro, Some(0.5));
-        ok += usize::from(est.status == FrameStatus::Ok);
     }
     let after = allocations();
 
-    assert_eq!(ok, frames, "every frame should be measured");
+    assert_eq!(ok, frames - 1, "every interval should be measured");
     assert_eq!(after - before, 0, "the per-frame path allocated");
 }

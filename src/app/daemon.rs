@@ -424,10 +424,8 @@ impl FrameWorker {
                 if let Some(e) = &estimate {
                     acc.add(e);
                 }
-                if self.processor.use_range {
-                    for r in &frame.range {
-                        acc.add_range(*r);
-                    }
+                if let Some(r) = processor.range_used() {
+                    acc.add_range(r);
                 }
                 acc.set_temperature(frame.temperature_c);
             }

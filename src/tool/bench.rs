@@ -4,18 +4,21 @@
 //! Two figures: the robust similarity fit alone (the work OpenCV's
 //! `estimateAffinePartial2D` does; `tests/interop/bench_similarity.py`
 //! measures OpenCV on the same fields, written with `--write-fields`) and
-//! the whole `Pipeline::process` (undistortion, derotation, fit, odometry).
+//! the whole per-frame path, [`FrameProcessor::process`] with the daemon's
+//! default settings (undistortion, derotation, fit, odometry).
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use crate::app::settings::default_processor;
 use crate::estimation::flow::{FlowVector, MotionField};
+use crate::estimation::frame::{FrameProcessor, ProcessorConfig, SensorFrame};
 use crate::estimation::motion::ransac::SplitMix64;
 use crate::estimation::motion::{CameraModel, Ransac, Similarity};
-use crate::estimation::odometry::{Pipeline, PipelineConfig};
-use crate::estimation::GyroSample;
+use crate::estimation::odometry::PipelineConfig;
+use crate::estimation::{GyroSample, RangeSample};
 
 /// Magic and version of the field file written by `--write-fields`.
 pub const FIELD_FILE_MAGIC: &[u8; 8] = b"PFBENCH1";
@@ -178,28 +181,50 @@ fn motion_fields(fields: &[BenchField], camera: &CameraModel) -> Vec<MotionField
         .collect()
 }
 
-/// Times the whole [`Pipeline::process`] per frame (µs).
-pub fn measure_pipeline(fields: &[BenchField], passes: usize, config: PipelineConfig) -> f64 {
-    let motion = motion_fields(fields, &config.camera);
+/// Gyro period of the benchmark frames (800 Hz), µs.
+const GYRO_PERIOD_US: u64 = 1250;
+
+/// Times the whole [`FrameProcessor::process`] per frame (µs): each field
+/// as a 30 fps frame with 800 Hz gyro samples and a range reading.
+pub fn measure_pipeline(fields: &[BenchField], passes: usize, config: ProcessorConfig) -> f64 {
     let dt = 33_333u64;
-    let frames = (fields.len() * passes.max(1)) as u64;
-    let gyro: Vec<GyroSample> = (0..=(frames + 2) * dt / 1250)
-        .map(|i| GyroSample {
-            t_us: i * 1250,
-            rate: [0.05, -0.03, 0.1],
+    let mut frames: Vec<Box<SensorFrame>> = motion_fields(fields, &config.pipeline.camera)
+        .into_iter()
+        .zip(1u64..)
+        .map(|(field, i)| {
+            let mut frame = SensorFrame::boxed();
+            let t = i * dt;
+            frame.t_us = t;
+            frame.field = field;
+            frame.gyro_present = true;
+            for k in (t - dt) / GYRO_PERIOD_US + 1..=t / GYRO_PERIOD_US {
+                let sample = GyroSample {
+                    t_us: k * GYRO_PERIOD_US,
+                    rate: [0.05, -0.03, 0.1],
+                };
+                // 27 samples per frame: far below the capacity.
+                let _ = frame.gyro.push(sample);
+            }
+            let _ = frame.range.push(RangeSample {
+                t_us: t,
+                distance_m: 0.5,
+            });
+            frame
         })
         .collect();
-    let mut pipeline = Box::new(Pipeline::new(config));
+    let pass_us = (frames.len() as u64 * dt) as i64;
+    let mut processor = Box::new(FrameProcessor::new(config));
     let start = Instant::now();
-    let mut t = 0;
     for _ in 0..passes.max(1) {
-        for f in &motion {
-            let e = pipeline.process(f, t, t + dt, &gyro, Some(0.5));
-            std::hint::black_box(e);
-            t += dt;
+        for frame in &frames {
+            std::hint::black_box(processor.process(frame));
+        }
+        for frame in &mut frames {
+            frame.shift_time(pass_us);
         }
     }
-    start.elapsed().as_secs_f64() * 1e6 / frames as f64
+    let count = (fields.len() * passes.max(1)) as f64;
+    start.elapsed().as_secs_f64() * 1e6 / count
 }
 
 /// Writes the fields: magic, u32 field count, u32 points per field, then per
@@ -241,14 +266,11 @@ pub fn run(args: &BenchArgs) -> Result<(), std::io::Error> {
             std::io::Error::new(e.kind(), format!("writing {}: {e}", path.display()))
         })?;
     }
-    let config = PipelineConfig {
-        camera: CameraModel {
-            distortion: [0.05, -0.01, 0.0004, -0.0003, 0.0],
-            ..CameraModel::default()
-        },
-        ..PipelineConfig::default()
-    };
-    let fit = measure_fit(&fields, args.passes, &config);
+    let config = default_processor(CameraModel {
+        distortion: [0.05, -0.01, 0.0004, -0.0003, 0.0],
+        ..CameraModel::default()
+    });
+    let fit = measure_fit(&fields, args.passes, &config.pipeline);
     let pipeline_us = measure_pipeline(&fields, args.passes, config);
     let report = BenchReport {
         fields: fields.len(),

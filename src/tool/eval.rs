@@ -264,7 +264,8 @@ fn span(values: impl Iterator<Item = f64>) -> std::ops::Range<f64> {
     lo - margin..hi + margin
 }
 
-/// Draws the trajectory (left) and the velocities over time (right).
+/// Draws the trajectory (left) and, over time (right), the velocities, the
+/// heading (truth and estimate, unwrapped, degrees) and the quality.
 pub fn plot(paired: &[Paired<'_>], file: &Path) -> Result<(), EvalError> {
     let text = register_font();
     if !text {
@@ -299,9 +300,11 @@ struct Panel<'a> {
 }
 
 fn draw(paired: &[Paired<'_>], file: &Path, text: bool) -> DrawResult {
-    let root = BitMapBackend::new(file, (1400, 600)).into_drawing_area();
+    let root = BitMapBackend::new(file, (1400, 1000)).into_drawing_area();
     root.fill(&WHITE)?;
     let (left, right) = root.split_horizontally(620);
+    let (velocity_area, rest) = right.split_vertically(400);
+    let (heading_area, quality_area) = rest.split_vertically(340);
     let est_pos: Vec<(f64, f64)> = paired
         .iter()
         .map(|p| {
@@ -363,9 +366,62 @@ fn draw(paired: &[Paired<'_>], file: &Path, text: bool) -> DrawResult {
         xs: span(paired.iter().map(t)),
         ys: span(vel.iter().flat_map(|s| s.points.iter().map(|p| p.1))),
     };
-    draw_panel(&right, &panel, &vel, text)?;
+    draw_panel(&velocity_area, &panel, &vel, text)?;
+
+    let heading = [
+        line(unwrapped_degrees(paired, t, |p| p.yaw), BLACK, "true"),
+        line(
+            unwrapped_degrees(paired, t, |p| f64::from(p.row.estimate.yaw)),
+            RED,
+            "estimated",
+        ),
+    ];
+    let panel = Panel {
+        title: "heading",
+        x_label: "t (s)",
+        y_label: "deg",
+        xs: span(paired.iter().map(t)),
+        ys: span(heading.iter().flat_map(|s| s.points.iter().map(|p| p.1))),
+    };
+    draw_panel(&heading_area, &panel, &heading, text)?;
+
+    let quality = [line(
+        paired
+            .iter()
+            .map(|p| (t(p), f64::from(p.row.estimate.quality)))
+            .collect(),
+        BLUE,
+        "quality",
+    )];
+    let panel = Panel {
+        title: "quality (0-255)",
+        x_label: "t (s)",
+        y_label: "",
+        xs: span(paired.iter().map(t)),
+        ys: -5.0..260.0,
+    };
+    draw_panel(&quality_area, &panel, &quality, text)?;
     root.present()?;
     Ok(())
+}
+
+/// `(t, angle)` over every frame, in degrees, without the ±180° jumps.
+fn unwrapped_degrees(
+    paired: &[Paired<'_>],
+    t: impl Fn(&Paired<'_>) -> f64,
+    angle: impl Fn(&Paired<'_>) -> f64,
+) -> Vec<(f64, f64)> {
+    let mut previous: Option<f64> = None;
+    let mut total = 0.0;
+    paired
+        .iter()
+        .map(|p| {
+            let a = angle(p);
+            total += previous.map_or(a, |prev| wrap(a - prev));
+            previous = Some(a);
+            (t(p), total.to_degrees())
+        })
+        .collect()
 }
 
 fn draw_panel(
@@ -507,6 +563,7 @@ mod tests {
                 ..Estimate::default()
             },
             selection: Selection::NoMotionInfo,
+            range: None,
             elapsed_us: 500.0,
         }
     }

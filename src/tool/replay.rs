@@ -115,6 +115,9 @@ pub struct ReplayRow {
     pub estimate: Estimate,
     /// What the CME selection did.
     pub selection: Selection,
+    /// The range reading the frame used (voted; see
+    /// [`FrameProcessor::range_used`]), which the daemon also reports.
+    pub range: Option<RangeSample>,
     /// Time spent on selection and estimation (µs).
     pub elapsed_us: f64,
 }
@@ -258,6 +261,7 @@ pub fn replay(
                 frame: index,
                 estimate,
                 selection,
+                range: processor.range_used(),
                 elapsed_us,
             });
         }
@@ -267,16 +271,19 @@ pub fn replay(
 }
 
 /// Header of the replay CSV.
-pub const CSV_HEADER: &str = "t_us,vx,vy,yaw_rate,yaw,quality,inliers,x,y";
+pub const CSV_HEADER: &str =
+    "t_us,vx,vy,yaw_rate,yaw,quality,inliers,x,y,dt_us,flow_x,flow_y,gyro_x,gyro_y,gyro_z,range_m";
 
 /// Writes the rows as CSV ([`CSV_HEADER`]).
 pub fn write_csv(rows: &[ReplayRow], mut w: impl Write) -> io::Result<()> {
     writeln!(w, "{CSV_HEADER}")?;
     for r in rows {
         let e = &r.estimate;
+        let gyro = e.gyro_rad.unwrap_or([f32::NAN; 3]);
+        let range = r.range.map_or(-1.0, |r| r.distance_m);
         writeln!(
             w,
-            "{},{:.5},{:.5},{:.5},{:.5},{},{},{:.5},{:.5}",
+            "{},{:.5},{:.5},{:.5},{:.5},{},{},{:.5},{:.5},{},{:e},{:e},{:e},{:e},{:e},{}",
             e.t_us,
             e.velocity[0],
             e.velocity[1],
@@ -285,7 +292,14 @@ pub fn write_csv(rows: &[ReplayRow], mut w: impl Write) -> io::Result<()> {
             e.quality,
             e.inliers,
             e.position[0],
-            e.position[1]
+            e.position[1],
+            e.dt_us,
+            e.flow_rad[0],
+            e.flow_rad[1],
+            gyro[0],
+            gyro[1],
+            gyro[2],
+            range
         )?;
     }
     w.flush()

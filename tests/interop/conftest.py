@@ -56,7 +56,7 @@ class Daemon:
 
     def time_offsets(self):
         """(source µs, monotonic µs) anchors printed by the frame thread."""
-        pairs = re.findall(r"source time (\d+) us = monotonic (\d+) us", self.stdout)
+        pairs = re.findall(r"source time (\d+) us = monotonic (\d+) us", self.stdout + self.stderr)
         return [(int(a), int(b)) for a, b in pairs]
 
 

@@ -28,26 +28,34 @@ pub struct TruthRow {
     pub frame: u32,
     /// Frame timestamp, µs.
     pub t_us: Micros,
-    /// Position along the sensor x axis at the first frame (local level
-    /// frame fixed at the first frame's heading), m.
-    pub x: f64,
-    /// Position along the sensor y axis at the first frame, m.
-    pub y: f64,
-    /// Height of the camera above the ground, m.
-    pub altitude: f64,
-    /// Roll (about sensor x), rad.
-    pub roll: f64,
-    /// Pitch (about sensor y), rad.
-    pub pitch: f64,
-    /// Heading change since the first frame, rad, right-hand about +z
-    /// (pointing to the ground), unwrapped.
-    pub yaw: f64,
+    /// The camera's pose relative to the first frame: x, y along the
+    /// first frame's sensor axes (a local level frame fixed at its
+    /// heading), yaw the heading change since then (right-hand about +z,
+    /// pointing to the ground, unwrapped).
+    pub pose: Pose,
     /// Horizontal velocity along the current heading's sensor x axis, m/s.
     pub vx: f64,
     /// Horizontal velocity along the current heading's sensor y axis, m/s.
     pub vy: f64,
-    /// Rate of change of `yaw`, rad/s.
+    /// Rate of change of the yaw, rad/s.
     pub yaw_rate: f64,
+}
+
+/// Position and attitude of the camera.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Pose {
+    /// x, metres.
+    pub x: f64,
+    /// y, metres.
+    pub y: f64,
+    /// Height of the camera above the ground, metres.
+    pub altitude: f64,
+    /// Rotation about the sensor x axis, rad.
+    pub roll: f64,
+    /// Rotation about the sensor y axis, rad.
+    pub pitch: f64,
+    /// Rotation about the (downward) z axis, rad, unwrapped.
+    pub yaw: f64,
 }
 
 /// Pinhole intrinsics in pixels.
@@ -278,12 +286,14 @@ fn load_truth(path: &Path, frame_times: &[Micros]) -> Result<Vec<TruthRow>, Data
             TruthRow {
                 frame: r.u32(0)?,
                 t_us: r.u64(1)?,
-                x: r.f64(2)?,
-                y: r.f64(3)?,
-                altitude: r.f64(4)?,
-                roll: r.f64(5)?,
-                pitch: r.f64(6)?,
-                yaw: r.f64(7)?,
+                pose: Pose {
+                    x: r.f64(2)?,
+                    y: r.f64(3)?,
+                    altitude: r.f64(4)?,
+                    roll: r.f64(5)?,
+                    pitch: r.f64(6)?,
+                    yaw: r.f64(7)?,
+                },
                 vx: r.f64(8)?,
                 vy: r.f64(9)?,
                 yaw_rate: r.f64(10)?,
@@ -506,7 +516,17 @@ impl DatasetWriter {
         writeln!(
             self.truth_csv,
             "{},{},{},{},{},{},{},{},{},{},{}",
-            t.frame, t.t_us, t.x, t.y, t.altitude, t.roll, t.pitch, t.yaw, t.vx, t.vy, t.yaw_rate
+            t.frame,
+            t.t_us,
+            t.pose.x,
+            t.pose.y,
+            t.pose.altitude,
+            t.pose.roll,
+            t.pose.pitch,
+            t.pose.yaw,
+            t.vx,
+            t.vy,
+            t.yaw_rate
         )
         .map_err(|e| io("truth.csv", e))?;
         if self.write_frames {

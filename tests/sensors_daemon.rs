@@ -6,18 +6,18 @@
 //! and an unknown distance while a sensor is missing, accurate values
 //! otherwise, and one STATUSTEXT per change.
 
+#[path = "common/pty.rs"]
+mod pty;
 use mavlink::dialects::common::MavMessage;
 use mavlink::{MavlinkReader, Message};
-use nix::pty::openpty;
 use piflow::app::inputs::{GyroSpec, SensorSpec};
 use piflow::app::{config, run_daemon, Overrides};
 use piflow::drivers::l3gd20h::ADDRESS_SA0_HIGH;
 use piflow::platform::clock::monotonic_us;
 use piflow::sim::chips::l3gd20h::{L3gd20hModel, MonotonicClock};
-use std::fs::File;
+use pty::Pty;
 use std::io::Write;
 use std::net::UdpSocket;
-use std::os::fd::AsRawFd;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
@@ -51,15 +51,12 @@ fn daemon_keeps_its_rate_and_flags_missing_sensors() {
         }
     });
 
-    let pair = openpty(None, None).unwrap();
-    let tty = std::fs::read_link(format!("/proc/self/fd/{}", pair.slave.as_raw_fd()))
-        .unwrap()
-        .to_string_lossy()
-        .into_owned();
+    let pty = Pty::open();
+    let tty = pty.path.clone();
     let running = Arc::new(AtomicBool::new(true));
     let sonar_writer = {
         let running = running.clone();
-        let mut master = File::from(pair.master);
+        let mut master = pty.master;
         std::thread::spawn(move || {
             // Give the daemon time to open and configure the tty.
             std::thread::sleep(Duration::from_millis(300));

@@ -6,7 +6,8 @@
 //! intervals before and after, flagged-incomplete ones during the fault,
 //! unknown distance while the sonar is silent, and each loss reported once.
 
-use nix::pty::openpty;
+#[path = "common/pty.rs"]
+mod pty;
 use piflow::drivers::gyro_buffer::GyroBuffer;
 use piflow::drivers::l3gd20h::ADDRESS_SA0_HIGH;
 use piflow::estimation::GyroSample;
@@ -16,9 +17,8 @@ use piflow::sensors::gyro_source::{spawn_gyro, BiasSource, GyroSourceConfig};
 use piflow::sensors::health::{Health, HealthWatch};
 use piflow::sensors::sonar_source::{spawn_sonar, SonarSourceConfig};
 use piflow::sim::chips::l3gd20h::{L3gd20hModel, MonotonicClock};
-use std::fs::File;
+use pty::Pty;
 use std::io::Write;
-use std::os::fd::AsRawFd;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
@@ -69,11 +69,8 @@ fn gyro_and_sonar_faults_are_flagged_and_recovered() {
     let mut gyro = spawn_gyro(model.clone(), Some(model.int2(40)), config).unwrap();
 
     // Sonar on a pty: frames every 100 ms except between 2.0 and 3.0 s.
-    let pair = openpty(None, None).unwrap();
-    let path = std::fs::read_link(format!("/proc/self/fd/{}", pair.slave.as_raw_fd()))
-        .unwrap()
-        .to_string_lossy()
-        .into_owned();
+    let pty = Pty::open();
+    let path = pty.path.clone();
     let mut sonar = spawn_sonar(SonarSourceConfig::new(&path)).unwrap();
     while sonar.status().opens.load(Ordering::Relaxed) == 0 {
         std::thread::sleep(Duration::from_millis(2));
@@ -81,7 +78,7 @@ fn gyro_and_sonar_faults_are_flagged_and_recovered() {
     let running = Arc::new(AtomicBool::new(true));
     let writer = {
         let running = running.clone();
-        let mut master = File::from(pair.master);
+        let mut master = pty.master;
         std::thread::spawn(move || {
             while running.load(Ordering::Relaxed) {
                 let t = since(monotonic_us());

@@ -429,7 +429,7 @@ fn truth_velocity_integrates_to_truth_position_and_gyro_to_yaw() {
         for w in truth.windows(2) {
             let dt = (w[1].t_us - w[0].t_us) as f64 * 1e-6;
             let start_frame = |r: &piflow::dataset::TruthRow| {
-                let (s, c) = r.yaw.sin_cos();
+                let (s, c) = r.pose.yaw.sin_cos();
                 (c * r.vx - s * r.vy, s * r.vx + c * r.vy)
             };
             let (a, b) = (start_frame(&w[0]), start_frame(&w[1]));
@@ -439,14 +439,14 @@ fn truth_velocity_integrates_to_truth_position_and_gyro_to_yaw() {
         let last = truth.last().expect("frames");
         let path: f64 = truth
             .windows(2)
-            .map(|w| (w[1].x - w[0].x).hypot(w[1].y - w[0].y))
+            .map(|w| (w[1].pose.x - w[0].pose.x).hypot(w[1].pose.y - w[0].pose.y))
             .sum();
-        let error = (x - last.x).hypot(y - last.y);
+        let error = (x - last.pose.x).hypot(y - last.pose.y);
         assert!(
             error < 0.002 * path.max(1.0),
             "{trajectory}: integrated {x:.3},{y:.3} vs {:.3},{:.3}",
-            last.x,
-            last.y
+            last.pose.x,
+            last.pose.y
         );
         // Gyro z (no noise, no bias) integrates to the heading change; the
         // small tilt makes body z differ slightly from the vertical.
@@ -456,12 +456,12 @@ fn truth_velocity_integrates_to_truth_position_and_gyro_to_yaw() {
             .iter()
             .map(|g| g.rate[2] as f64 * 1.25e-3)
             .sum();
-        let tolerance = 0.02 * last.yaw.abs() + 0.02;
+        let tolerance = 0.02 * last.pose.yaw.abs() + 0.02;
         assert!(
-            (yaw - last.yaw).abs() < tolerance,
+            (yaw - last.pose.yaw).abs() < tolerance,
             "{trajectory}: gyro yaw {yaw:.4} vs truth {:.4}",
-            last.yaw
+            last.pose.yaw
         );
-        assert!(truth.iter().all(|r| r.altitude > 0.3));
+        assert!(truth.iter().all(|r| r.pose.altitude > 0.3));
     }
 }

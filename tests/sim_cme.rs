@@ -473,8 +473,8 @@ fn velocity_agreement(trajectory: Trajectory) -> f64 {
         let my = median(e.iter().map(|v| v.1 as i32).collect()) as f64;
         // prev = cur + v = f·(velocity·dt)/Z along the sensor axes.
         let t = &step.truth;
-        let ex = camera.fx * t.vx / scenario.fps as f64 / t.altitude;
-        let ey = camera.fy * t.vy / scenario.fps as f64 / t.altitude;
+        let ex = camera.fx * t.vx / scenario.fps as f64 / t.pose.altitude;
+        let ey = camera.fy * t.vy / scenario.fps as f64 / t.pose.altitude;
         total += 1;
         good += ((mx - ex).abs() <= 1.6 && (my - ey).abs() <= 1.6) as usize;
     }

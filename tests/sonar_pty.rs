@@ -1,33 +1,19 @@
 //! The sonar thread reading HRLV-EZ4 frames from a real pseudo-terminal.
 
-use nix::pty::openpty;
 use piflow::drivers::hrlv::FilterMode;
 use piflow::platform::clock::monotonic_us;
 use piflow::sensors::health::Health;
 use piflow::sensors::sonar_source::{spawn_sonar, SonarHandle, SonarSourceConfig};
-use std::fs::File;
 use std::io::Write;
-use std::os::fd::{AsRawFd, OwnedFd};
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
-struct Pty {
-    master: File,
-    _slave: OwnedFd,
-    path: String,
-}
+#[path = "common/pty.rs"]
+mod pty;
+use pty::Pty;
 
 fn pty() -> Pty {
-    let pair = openpty(None, None).expect("openpty");
-    let path = std::fs::read_link(format!("/proc/self/fd/{}", pair.slave.as_raw_fd()))
-        .expect("pty name")
-        .to_string_lossy()
-        .into_owned();
-    Pty {
-        master: File::from(pair.master),
-        _slave: pair.slave,
-        path,
-    }
+    Pty::open()
 }
 
 /// Starts the reader and waits until it has the tty open and configured

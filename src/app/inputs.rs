@@ -183,7 +183,7 @@ impl GyroInput {
 }
 
 fn start_gyro(spec: &GyroSpec, config: GyroSourceConfig) -> Result<GyroInput, String> {
-    let batch_us = (config.chip.watermark as f64 / config.chip.odr.hz() as f64 * 1e6) as Micros;
+    let batch_us = config.chip.batch_interval_us();
     let handle = match spec {
         GyroSpec::Model(model) => spawn_gyro(model.clone(), Some(model.int2(30)), config),
         GyroSpec::I2c { bus, int2 } => spawn_i2c_gyro(*bus, int2.as_ref(), config),

@@ -204,6 +204,14 @@ pub struct Config {
     pub burst: FifoBurst,
 }
 
+impl Config {
+    /// Time the FIFO takes to fill to the watermark: the interval between
+    /// two INT2 edges, µs.
+    pub fn batch_interval_us(&self) -> u64 {
+        (f64::from(self.watermark) / f64::from(self.odr.hz()) * 1e6) as u64
+    }
+}
+
 impl Default for Config {
     fn default() -> Self {
         Config {

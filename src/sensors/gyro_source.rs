@@ -534,7 +534,7 @@ impl<E: EdgeSource> Pump<E> {
     }
 
     fn expected_interval_us(&self) -> Micros {
-        (self.config.chip.watermark as f64 / self.config.chip.odr.hz() as f64 * 1e6) as Micros
+        self.config.chip.batch_interval_us()
     }
 }
 

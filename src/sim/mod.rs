@@ -430,12 +430,12 @@ impl Rig {
         TruthRow {
             frame: index,
             t_us,
-            x: c0 * dx + s0 * dy,
-            y: -s0 * dx + c0 * dy,
-            altitude: pose.altitude,
-            roll: pose.roll,
-            pitch: pose.pitch,
-            yaw: pose.yaw - self.start.yaw,
+            pose: Pose {
+                x: c0 * dx + s0 * dy,
+                y: -s0 * dx + c0 * dy,
+                yaw: pose.yaw - self.start.yaw,
+                ..pose
+            },
             vx: c * vwx + s * vwy,
             vy: -s * vwx + c * vwy,
             yaw_rate: (after.yaw - before.yaw) / dt,
@@ -485,7 +485,12 @@ mod tests {
             let t = sim_seconds(step.t_us);
             let r = step.truth;
             if t < 1.0 {
-                assert_eq!((r.x, r.y, r.yaw), (0.0, 0.0, 0.0), "frame {}", step.index);
+                assert_eq!(
+                    (r.pose.x, r.pose.y, r.pose.yaw),
+                    (0.0, 0.0, 0.0),
+                    "frame {}",
+                    step.index
+                );
                 assert_eq!((r.vx, r.vy, r.yaw_rate), (0.0, 0.0, 0.0));
                 still.extend(
                     step.gyro

@@ -65,22 +65,7 @@ impl std::str::FromStr for Trajectory {
     }
 }
 
-/// Position and attitude of the camera.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct Pose {
-    /// World x, metres.
-    pub x: f64,
-    /// World y, metres.
-    pub y: f64,
-    /// Height of the camera above the ground, metres.
-    pub altitude: f64,
-    /// Rotation about the sensor x axis, rad.
-    pub roll: f64,
-    /// Rotation about the sensor y axis, rad.
-    pub pitch: f64,
-    /// Rotation about the (downward) z axis, rad, unwrapped.
-    pub yaw: f64,
-}
+pub use crate::dataset::Pose;
 
 impl Pose {
     /// Rotation matrix sensor → world (row-major), `Rz(yaw)·Ry(pitch)·Rx(roll)`.

@@ -290,11 +290,13 @@ mod tests {
         });
         let mut supervisor = Supervisor::new(quick_policy());
         supervisor.spawn("flow", body).unwrap();
+        // The third run has started once its thread counted itself.
         let events = poll_until(&mut supervisor, |e| {
             e.iter()
                 .filter(|e| matches!(e, Event::Restarted { .. }))
                 .count()
                 == 2
+                && runs.load(Ordering::SeqCst) == 3
         });
         let reasons: Vec<_> = events
             .iter()

@@ -141,8 +141,8 @@ pub fn pair<'a>(
             let t = &truth[at];
             Ok(Paired {
                 row,
-                position: [t.x - origin.x, t.y - origin.y],
-                yaw: t.yaw - origin.yaw,
+                position: [t.pose.x - origin.pose.x, t.pose.y - origin.pose.y],
+                yaw: t.pose.yaw - origin.pose.yaw,
                 since_start_us: t.t_us.saturating_sub(origin.t_us),
                 truth: t,
             })
@@ -542,6 +542,7 @@ pub fn run(args: &EvalArgs) -> Result<(), EvalError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::dataset::Pose;
     use crate::estimation::flow::cme::Selection;
     use crate::estimation::odometry::Estimate;
 
@@ -572,9 +573,12 @@ mod tests {
         TruthRow {
             frame,
             t_us: u64::from(frame) * 100_000,
-            x,
+            pose: Pose {
+                x,
+                yaw,
+                ..Pose::default()
+            },
             vx,
-            yaw,
             ..TruthRow::default()
         }
     }

@@ -120,7 +120,7 @@ pub fn run(args: &SimArgs) -> Result<(), SimToolError> {
     let mut last: Option<(f64, f64)> = None;
     while let Some(step) = rig.step() {
         writer.write_step(&step)?;
-        let (x, y) = (step.truth.x, step.truth.y);
+        let (x, y) = (step.truth.pose.x, step.truth.pose.y);
         if let Some((lx, ly)) = last {
             path_length += ((x - lx).powi(2) + (y - ly).powi(2)).sqrt();
         }

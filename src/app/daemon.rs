@@ -10,6 +10,13 @@
 //!
 //! Nothing in the frame path allocates or waits for I/O: estimates go into
 //! the accumulator under a short lock, messages into fixed-capacity queues.
+//! The one exception is a change of a sensor's or the camera's state, which
+//! is logged (and sent as STATUSTEXT) once.
+//!
+//! What the daemon tells the operator it logs and sends as STATUSTEXT
+//! itself ([`report`]); other warnings and errors logged anywhere in the
+//! process are forwarded as STATUSTEXT by the service thread (see
+//! [`crate::platform::log`] for the rule).
 
 use std::fmt;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -18,6 +25,7 @@ use std::thread;
 use std::time::Duration;
 
 use crate::platform::clock::monotonic_us;
+use crate::platform::log::{take_notices, REPORTED};
 use mavlink::dialects::common::MavSeverity;
 
 use super::config::DaemonConfig;
@@ -136,16 +144,12 @@ pub fn run_with_source(
     .map_err(|e| DaemonError(e.to_string()))?;
     let mut outbox = hub.outbox();
     for n in notices {
-        eprintln!("piflowd: {n}");
-        for m in messages::statustext_chunks(MavSeverity::MAV_SEVERITY_WARNING, n) {
-            outbox.broadcast(&m);
-        }
+        report(&mut outbox, MavSeverity::MAV_SEVERITY_WARNING, n);
     }
     let persistence = config.data_dir.as_ref().map(|dir| {
         let mut reports = hub.outbox();
         Persistence::Async(Saver::start(Store::new(dir), move |text| {
-            eprintln!("piflowd: {text}");
-            notify(&mut reports, MavSeverity::MAV_SEVERITY_WARNING, text);
+            report(&mut reports, MavSeverity::MAV_SEVERITY_WARNING, text);
         }))
     });
     let mut service = Service::new(params.clone(), persistence, identity);
@@ -156,8 +160,7 @@ pub fn run_with_source(
     let camera_alive = Arc::new(AtomicBool::new(source.is_some()));
     let (sensors, sensor_notices) = SensorInputs::open(&config.sensors, params);
     for n in &sensor_notices {
-        eprintln!("piflowd: {n}");
-        notify(&mut outbox, MavSeverity::MAV_SEVERITY_WARNING, n);
+        report(&mut outbox, MavSeverity::MAV_SEVERITY_WARNING, n);
     }
     // Real sensors report their own state changes; the data watch covers
     // the sensors that come with the frame source.
@@ -179,11 +182,11 @@ pub fn run_with_source(
         thread::spawn(move || worker.run())
     });
     if frame_thread.is_none() {
-        let text = "no camera: sending HEARTBEAT and parameters only";
-        eprintln!("piflowd: {text}");
-        for m in messages::statustext_chunks(MavSeverity::MAV_SEVERITY_WARNING, text) {
-            outbox.broadcast(&m);
-        }
+        report(
+            &mut outbox,
+            MavSeverity::MAV_SEVERITY_WARNING,
+            "no camera: sending HEARTBEAT and parameters only",
+        );
     }
     let mut service_loop = ServiceLoop {
         start_us: monotonic_us(),
@@ -208,8 +211,8 @@ pub fn run_with_source(
     }
     hub.shutdown();
     let l = service_loop.latency;
-    eprintln!(
-        "piflowd: frame-to-message latency: mean {} us, max {} us over {} messages",
+    log::info!(
+        "frame-to-message latency: mean {} us, max {} us over {} messages",
         l.mean_us(),
         l.max_us,
         l.count
@@ -251,6 +254,13 @@ impl ServiceLoop {
                 Some(ExitRequest::Reboot) => return Exit::Reboot,
                 Some(ExitRequest::Shutdown) => return Exit::Shutdown,
                 None => {}
+            }
+            for notice in take_notices() {
+                let severity = match notice.level {
+                    log::Level::Error => MavSeverity::MAV_SEVERITY_ERROR,
+                    _ => MavSeverity::MAV_SEVERITY_WARNING,
+                };
+                notify(outbox, severity, &notice.text);
             }
             let params = service.params().clone();
             if now >= next_heartbeat {
@@ -404,7 +414,7 @@ impl FrameWorker {
                 Some(o) if now - (source_t + o) <= MAX_LAG_US => o,
                 _ => {
                     let o = now - source_t;
-                    println!("piflowd: source time {source_t} us = monotonic {now} us");
+                    log::info!("source time {source_t} us = monotonic {now} us");
                     t_prev = None;
                     o
                 }
@@ -417,8 +427,7 @@ impl FrameWorker {
             self.sensors.fill(&mut frame, &self.stop);
             let outbox = &mut self.outbox;
             self.sensors.health_changes(|text| {
-                eprintln!("piflowd: {text}");
-                notify(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
+                report(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
             });
             for g in &mut frame.gyro {
                 for (r, b) in g.rate.iter_mut().zip(bias) {
@@ -455,9 +464,8 @@ impl FrameWorker {
     }
 
     fn lost(&mut self, text: &str) {
-        eprintln!("piflowd: {text}");
         self.alive.store(false, Ordering::Relaxed);
-        notify(&mut self.outbox, MavSeverity::MAV_SEVERITY_CRITICAL, text);
+        report(&mut self.outbox, MavSeverity::MAV_SEVERITY_CRITICAL, text);
     }
 }
 
@@ -465,7 +473,7 @@ impl FrameWorker {
 const GYRO_LOST_FRAMES: u32 = 3;
 
 /// Reports the gyro and the sonar going silent and coming back, once per
-/// change, as STATUSTEXT (no allocation: fixed texts).
+/// change, logged and as STATUSTEXT (fixed texts).
 struct SensorWatch {
     use_gyro: bool,
     use_sonar: bool,
@@ -505,7 +513,7 @@ impl SensorWatch {
                 } else {
                     "gyro back"
                 };
-                notify(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
+                report(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
             }
         }
         let settled = frame.t_us.saturating_sub(first) > self.range_timeout_us;
@@ -516,9 +524,24 @@ impl SensorWatch {
             } else {
                 "sonar back"
             };
-            notify(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
+            report(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
         }
     }
+}
+
+/// Tells the operator: logs `text` (error for ERROR and worse, warning
+/// otherwise) as already reported and sends it as STATUSTEXT.
+fn report(outbox: &mut Outbox, severity: MavSeverity, text: &str) {
+    use MavSeverity::*;
+    let level = match severity {
+        MAV_SEVERITY_EMERGENCY
+        | MAV_SEVERITY_ALERT
+        | MAV_SEVERITY_CRITICAL
+        | MAV_SEVERITY_ERROR => log::Level::Error,
+        _ => log::Level::Warn,
+    };
+    log::log!(target: REPORTED, level, "{text}");
+    notify(outbox, severity, text);
 }
 
 fn notify(outbox: &mut Outbox, severity: MavSeverity, text: &str) {

@@ -8,7 +8,7 @@ use std::time::Duration;
 use clap::Parser;
 use nix::sys::signal::{self, SigHandler, Signal};
 use piflow::app::{config, run_daemon, ConfigFile, Exit, Overrides};
-use piflow::platform::log;
+use piflow::platform::log as system_log;
 use piflow::system::supervisor::{RestartPolicy, Supervisor, WorkerBody};
 use piflow::system::{self, Pid1};
 
@@ -81,14 +81,10 @@ impl Cli {
         })
     }
 
-    /// Loads the config file and runs the daemon once; `notices` are sent
-    /// as STATUSTEXT besides the configuration's own warnings.
-    fn run_once(
-        &self,
-        overrides: &Overrides,
-        mut notices: Vec<String>,
-        stop: &AtomicBool,
-    ) -> Result<Exit, String> {
+    /// Loads the config file and runs the daemon once; the configuration's
+    /// problems are logged and sent as STATUSTEXT.
+    fn run_once(&self, overrides: &Overrides, stop: &AtomicBool) -> Result<Exit, String> {
+        let mut notices = Vec::new();
         let file = self
             .config
             .as_ref()
@@ -115,16 +111,16 @@ fn install_signal_handlers() {
     for sig in [Signal::SIGINT, Signal::SIGTERM] {
         // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
         if let Err(e) = unsafe { signal::signal(sig, SigHandler::Handler(on_signal)) } {
-            eprintln!("piflowd: cannot handle {sig}: {e}");
+            log::error!("cannot handle {sig}: {e}");
         }
     }
 }
 
 /// The daemon as PID 1's worker: a commanded reboot or shutdown goes to
-/// PID 1, which flushes and unmounts before resetting the board.
+/// PID 1, which flushes and unmounts before resetting the board. What PID 1
+/// logged as warnings or errors the daemon forwards as STATUSTEXT.
 fn daemon_worker(cli: &Cli, overrides: &Overrides, stop: &AtomicBool) -> Result<(), String> {
-    let notices = log::take_notices();
-    match cli.run_once(overrides, notices, stop)? {
+    match cli.run_once(overrides, stop)? {
         Exit::Reboot => system::request_reboot(),
         Exit::Shutdown => system::request_power_off(),
         Exit::Stopped | Exit::Elapsed => {}
@@ -138,13 +134,11 @@ fn run_as_init() -> ! {
     piflow::platform::rt::lock_memory();
     let args = std::iter::once("piflowd".to_string()).chain(pid1.daemon_args().iter().cloned());
     let cli = Cli::try_parse_from(args).unwrap_or_else(|error| {
-        log::error(&format!(
-            "daemon arguments in the system configuration: {error}; using none"
-        ));
+        log::error!("daemon arguments in the system configuration: {error}; using none");
         Cli::parse_from(["piflowd"])
     });
     let overrides = cli.overrides().unwrap_or_else(|error| {
-        log::error(&format!("daemon arguments: {error}; ignoring them"));
+        log::error!("daemon arguments: {error}; ignoring them");
         Overrides::default()
     });
     let stop = Arc::new(AtomicBool::new(false));
@@ -152,12 +146,13 @@ fn run_as_init() -> ! {
     let body: WorkerBody = Arc::new(move || daemon_worker(&cli, &overrides, &worker_stop));
     let mut workers = Supervisor::new(RestartPolicy::default());
     if let Err(error) = workers.spawn("daemon", body) {
-        log::error(&format!("starting the daemon thread: {error}"));
+        log::error!("starting the daemon thread: {error}");
     }
     pid1.supervise(workers, stop)
 }
 
 fn main() -> ExitCode {
+    system_log::install();
     if system::stage1::is_stage1() {
         system::stage1::run();
     }
@@ -168,21 +163,21 @@ fn main() -> ExitCode {
     let overrides = match cli.overrides() {
         Ok(overrides) => overrides,
         Err(error) => {
-            eprintln!("piflowd: {error}");
+            log::error!("{error}");
             return ExitCode::FAILURE;
         }
     };
     install_signal_handlers();
     piflow::platform::rt::lock_memory();
     loop {
-        match cli.run_once(&overrides, Vec::new(), &STOP) {
+        match cli.run_once(&overrides, &STOP) {
             Ok(Exit::Reboot) if !STOP.load(Ordering::Relaxed) => {
-                eprintln!("piflowd: restarting");
+                log::info!("restarting");
                 continue;
             }
             Ok(_) => return ExitCode::SUCCESS,
             Err(e) => {
-                eprintln!("piflowd: {e}");
+                log::error!("{e}");
                 return ExitCode::FAILURE;
             }
         }

@@ -315,7 +315,7 @@ fn spawn_reader(
                 Err(MessageReadError::Io(e)) => {
                     // Reported once per failure streak; retried until stopped.
                     if !failing {
-                        eprintln!("piflowd: link {link}: read error: {e}");
+                        log::warn!("link {link}: read error: {e}");
                         failing = true;
                     }
                     thread::sleep(Duration::from_millis(100));

@@ -25,6 +25,7 @@ use super::hub::{Identity, Inbound, Sink};
 use super::messages;
 use super::saver::Persistence;
 use crate::params::{self, ParamError, ParamId, Params, COUNT, TABLE};
+use crate::platform::log::REPORTED;
 
 /// Why the daemon should leave its main loop.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -230,8 +231,9 @@ impl Service {
     fn autosave(&mut self, link: usize, sink: &mut dyn Sink) {
         if let Some(persistence) = &self.persistence {
             if let Err(e) = persistence.autosave(&self.params) {
-                eprintln!("piflowd: {e}");
-                warn(sink, link, &format!("save failed: {e}"));
+                let text = format!("save failed: {e}");
+                log::warn!(target: REPORTED, "{text}");
+                warn(sink, link, &text);
             }
         }
     }

@@ -112,7 +112,7 @@ impl<SPI: SpiDevice> BridgePort<SPI> {
         match self.irq.as_mut() {
             Some(irq) => {
                 if let Err(e) = irq.wait_edge(left) {
-                    eprintln!("piflow: warning: SC16IS752 IRQ line failed ({e}); polling instead");
+                    log::warn!("SC16IS752 IRQ line failed ({e}); polling instead");
                     self.irq = None;
                 }
             }
@@ -308,9 +308,7 @@ impl<SPI: SpiDevice> io::Read for BridgeReader<SPI> {
             match self.irq.as_mut() {
                 Some(irq) => {
                     if let Err(e) = irq.wait_edge(STOP_POLL) {
-                        eprintln!(
-                            "piflow: warning: SC16IS752 IRQ line failed ({e}); polling instead"
-                        );
+                        log::warn!("SC16IS752 IRQ line failed ({e}); polling instead");
                         self.irq = None;
                     }
                 }

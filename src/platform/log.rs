@@ -1,32 +1,34 @@
-//! The system log: every line goes to the console (stderr) and, once the
-//! data partition is mounted, to a size-bounded, rotated file on it.
+//! The system log, backend of the `log` facade: every line goes to the
+//! console (stderr) and, once the data partition is mounted, to a
+//! size-bounded, rotated file on it. [`install`] makes it the backend;
+//! `piflowd` does so first thing, as PID 1 and as an ordinary process.
 //!
 //! Lines logged before a file is attached are kept (up to a bound) and
 //! written to the file when it is attached, so the boot is on record too.
+//! A line reads `[   12.345] piflowd warn: message` (seconds since boot,
+//! level `info`, `warn` or `error`); debug and trace records are dropped.
+//!
+//! Every warning and error reaches the ground station as one STATUSTEXT,
+//! by exactly one of two paths:
+//! - what the daemon tells the operator itself (sensor and camera state,
+//!   configuration problems, failed saves) it sends as STATUSTEXT at once,
+//!   with its severity, and logs under the target [`REPORTED`]; the log
+//!   keeps no notice of those;
+//! - every other warning or error (PID 1, links, sensor threads, real-time
+//!   set-up) is kept as a [`Notice`] (at most 32 pending), which the
+//!   running daemon takes with [`take_notices`] and sends; notices logged
+//!   while no daemon runs (the boot, a restart) wait for the next one.
 
-use std::fmt;
 use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
-/// How serious a line is.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Level {
-    Info,
-    Warn,
-    Error,
-}
+use log::{Level, LevelFilter, Metadata, Record};
 
-impl fmt::Display for Level {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            Level::Info => "info",
-            Level::Warn => "warn",
-            Level::Error => "error",
-        })
-    }
-}
+/// Target of the records the daemon has already sent as STATUSTEXT:
+/// logged like any other, never kept as a [`Notice`].
+pub const REPORTED: &str = "piflowd::reported";
 
 /// A log file that is renamed to `NAME.1` (`NAME.1` → `NAME.2`, …) when it
 /// would grow past `max_bytes`, keeping `keep` old files: the log never
@@ -127,26 +129,70 @@ fn uptime_seconds() -> f64 {
     crate::platform::clock::monotonic_s()
 }
 
-/// Warnings and errors not yet taken by [`take_notices`].
+/// A warning or error waiting to be sent as STATUSTEXT.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Notice {
+    /// [`Level::Warn`] or [`Level::Error`].
+    pub level: Level,
+    /// The message, without time stamp or prefix.
+    pub text: String,
+}
+
+/// Notices not yet taken by [`take_notices`].
 const NOTICES: usize = 32;
 
-static PENDING_NOTICES: Mutex<Vec<String>> = Mutex::new(Vec::new());
+static PENDING_NOTICES: Mutex<Vec<Notice>> = Mutex::new(Vec::new());
 
-/// Logs one line at `level`. Warnings and errors are also kept as notices
-/// for the daemon to forward (as MAVLink STATUSTEXT).
-pub fn log(level: Level, message: &str) {
-    let line = format!("[{:10.3}] piflowd {level}: {message}", uptime_seconds());
-    if level != Level::Info {
+/// The `log` backend.
+struct SystemLog;
+
+static SYSTEM_LOG: SystemLog = SystemLog;
+
+impl log::Log for SystemLog {
+    fn enabled(&self, metadata: &Metadata) -> bool {
+        metadata.level() <= Level::Info
+    }
+
+    fn log(&self, record: &Record) {
+        if self.enabled(record.metadata()) {
+            write(record.level(), record.target(), &record.args().to_string());
+        }
+    }
+
+    /// Lines are written unbuffered; [`sync`] flushes the file to storage.
+    fn flush(&self) {}
+}
+
+/// Makes the system log the backend of the `log` facade, at level info.
+/// Does nothing if a backend is already installed (this one or another).
+pub fn install() {
+    if log::set_logger(&SYSTEM_LOG).is_ok() {
+        log::set_max_level(LevelFilter::Info);
+    }
+}
+
+fn write(level: Level, target: &str, message: &str) {
+    let name = match level {
+        Level::Error => "error",
+        Level::Warn => "warn",
+        _ => "info",
+    };
+    let line = format!("[{:10.3}] piflowd {name}: {message}", uptime_seconds());
+    if level <= Level::Warn && target != REPORTED {
         let mut notices = PENDING_NOTICES
             .lock()
             .unwrap_or_else(|poisoned| poisoned.into_inner());
         if notices.len() < NOTICES {
-            notices.push(message.to_string());
+            notices.push(Notice {
+                level,
+                text: message.to_string(),
+            });
         }
     }
     // Under the lock, so lines from different threads are not interleaved.
     with_sink(|sink| {
-        eprintln!("{line}");
+        // A console that cannot be written to must not stop the logging.
+        let _ = writeln!(std::io::stderr().lock(), "{line}");
         to_file(sink, line);
     });
 }
@@ -167,21 +213,6 @@ fn to_file(sink: &mut Sink, line: String) {
     if !written {
         sink.file_errors += 1;
     }
-}
-
-/// Logs an informational line.
-pub fn info(message: &str) {
-    log(Level::Info, message);
-}
-
-/// Logs a warning.
-pub fn warn(message: &str) {
-    log(Level::Warn, message);
-}
-
-/// Logs an error.
-pub fn error(message: &str) {
-    log(Level::Error, message);
 }
 
 /// From now on, lines also go to `file`; the lines logged so far are
@@ -214,8 +245,8 @@ pub fn sync() {
     });
 }
 
-/// Takes the warnings and errors logged since the last call (oldest first).
-pub fn take_notices() -> Vec<String> {
+/// Takes the notices logged since the last call (oldest first).
+pub fn take_notices() -> Vec<Notice> {
     std::mem::take(
         &mut *PENDING_NOTICES
             .lock()
@@ -231,6 +262,57 @@ pub fn file_errors() -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use log::Log;
+
+    fn record(level: Level, target: &str, message: &str) {
+        SYSTEM_LOG.log(
+            &Record::builder()
+                .level(level)
+                .target(target)
+                .args(format_args!("{message}"))
+                .build(),
+        );
+    }
+
+    /// One test: the notices and the sink are process-wide.
+    #[test]
+    fn warnings_become_notices_unless_reported_and_reach_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("piflowd.log");
+        take_notices();
+        record(Level::Info, "piflow::x", "early line");
+        attach_file(RotatingFile::open(&path, 1 << 20, 1).unwrap());
+        record(Level::Warn, "piflow::x", "sonar wobbly");
+        record(Level::Error, "piflow::x", "link broken");
+        record(Level::Warn, REPORTED, "sonar lost");
+        record(Level::Debug, "piflow::x", "not logged");
+        let notices = take_notices();
+        assert_eq!(
+            notices,
+            [
+                Notice {
+                    level: Level::Warn,
+                    text: "sonar wobbly".into()
+                },
+                Notice {
+                    level: Level::Error,
+                    text: "link broken".into()
+                }
+            ]
+        );
+        assert!(take_notices().is_empty());
+        let text = std::fs::read_to_string(&path).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines.len(), 4, "{text}");
+        for (line, tail) in lines.iter().zip([
+            "piflowd info: early line",
+            "piflowd warn: sonar wobbly",
+            "piflowd error: link broken",
+            "piflowd warn: sonar lost",
+        ]) {
+            assert!(line.starts_with('[') && line.ends_with(tail), "{line}");
+        }
+    }
 
     #[test]
     fn rotation_bounds_the_total_size_and_keeps_the_newest_lines() {

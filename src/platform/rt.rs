@@ -34,7 +34,7 @@ static WARNED_MLOCK: AtomicBool = AtomicBool::new(false);
 
 fn warn_once(flag: &AtomicBool, message: &str) {
     if !flag.swap(true, Ordering::Relaxed) {
-        eprintln!("piflow: warning: {message}; continuing without it");
+        log::warn!("{message}; continuing without it");
     }
 }
 

@@ -296,8 +296,8 @@ impl<E: EdgeSource> Worker<E> {
     fn run<I2C: I2c>(mut self, i2c: I2C) {
         let config = self.pump.config;
         if self.pump.edges.is_none() {
-            eprintln!(
-                "piflow: warning: no gyro interrupt line configured; polling the L3GD20H FIFO every {} ms (coarser timestamps)",
+            log::warn!(
+                "no gyro interrupt line configured; polling the L3GD20H FIFO every {} ms (coarser timestamps)",
                 config.poll_interval.as_millis()
             );
         }
@@ -367,7 +367,7 @@ impl<E: EdgeSource> Worker<E> {
                 match estimator.finish(samples, max_std_rad_s) {
                     Ok(bias) => bias,
                     Err(e) => {
-                        eprintln!("piflow: warning: {e}; using the stored gyro bias");
+                        log::warn!("{e}; using the stored gyro bias");
                         self.pump.status.set_error(e.to_string());
                         fallback
                     }
@@ -551,7 +551,7 @@ pub fn spawn_hardware_gyro(
         |line| match crate::platform::hal::open_edges(line, Edge::Rising) {
             Ok(edges) => Some(edges),
             Err(e) => {
-                eprintln!("piflow: warning: gyro interrupt line: {e}");
+                log::warn!("gyro interrupt line: {e}");
                 None
             }
         },

@@ -7,7 +7,7 @@ use super::modules;
 use super::mounts::{self, DataState};
 use super::supervisor::{Event, Supervisor, Verdict};
 use super::watchdog::Watchdog;
-use crate::platform::log;
+use crate::platform::log as system_log;
 use nix::poll::{poll, PollFd, PollFlags, PollTimeout};
 use nix::sys::reboot::RebootMode;
 use nix::sys::signal::{SigSet, SigmaskHow, Signal};
@@ -92,30 +92,28 @@ impl Pid1 {
     pub fn boot() -> Self {
         let mount_errors = mounts::mount_kernel_filesystems();
         ensure_console();
-        log::info("running as PID 1");
+        log::info!("running as PID 1");
         for error in mount_errors {
-            log::error(&error.to_string());
+            log::error!("{error}");
         }
         let signals = block_signals();
         let config = load_system_config();
         load_modules(&config.modules);
         let watchdog = open_watchdog(&config);
-        log::info(&format!(
+        log::info!(
             "checking data partition {}",
             config.data.partition.device.display()
-        ));
+        );
         let data = mounts::mount_data(&config.data, DEVICE_WAIT);
         report_data_state(&data, &config);
         attach_log_file(&config);
         if !mounts::wait_for_device(&config.boot.device, DEVICE_WAIT) {
-            log::error(&format!(
+            log::error!(
                 "boot partition {} did not appear",
                 config.boot.device.display()
-            ));
+            );
         } else if let Err(error) = mounts::mount_boot(&config.boot) {
-            log::error(&format!(
-                "{error}: piflow.toml is not available, defaults are used"
-            ));
+            log::error!("{error}: piflow.toml is not available, defaults are used");
         }
         log_mount_table();
         Self {
@@ -140,7 +138,7 @@ impl Pid1 {
         loop {
             self.feed_watchdog();
             if last_log_sync.elapsed() >= LOG_SYNC_PERIOD {
-                log::sync();
+                system_log::sync();
                 last_log_sync = Instant::now();
             }
             if let Some(mode) = self.wait_for_signal(tick) {
@@ -152,10 +150,10 @@ impl Pid1 {
             if workers.gave_up() {
                 let delay =
                     Duration::from_secs(u64::from(self.config.daemon.fatal_reboot_delay_s.max(1)));
-                log::error(&format!(
+                log::error!(
                     "unrecoverable: a worker keeps failing; rebooting in {} s",
                     delay.as_secs()
-                ));
+                );
                 self.sleep_feeding(delay);
                 self.go_down(RebootMode::RB_AUTOBOOT, &mut workers, &stop);
             }
@@ -175,7 +173,7 @@ impl Pid1 {
     fn feed_watchdog(&mut self) {
         if let Some(watchdog) = self.watchdog.as_mut() {
             if let Err(error) = watchdog.feed() {
-                log::error(&format!("feeding the watchdog: {error}"));
+                log::error!("feeding the watchdog: {error}");
             }
         }
     }
@@ -206,14 +204,14 @@ impl Pid1 {
             match Signal::try_from(info.ssi_signo as i32) {
                 Ok(Signal::SIGCHLD) => reap_children(),
                 Ok(signal @ (Signal::SIGTERM | Signal::SIGINT)) => {
-                    log::info(&format!("{signal}: rebooting"));
+                    log::info!("{signal}: rebooting");
                     request = Some(RebootMode::RB_AUTOBOOT);
                 }
                 Ok(signal @ (Signal::SIGPWR | Signal::SIGUSR2)) => {
-                    log::info(&format!("{signal}: powering off"));
+                    log::info!("{signal}: powering off");
                     request = Some(RebootMode::RB_POWER_OFF);
                 }
-                Ok(signal) => log::info(&format!("{signal} ignored")),
+                Ok(signal) => log::info!("{signal} ignored"),
                 Err(_) => {}
             }
         }
@@ -229,17 +227,20 @@ impl Pid1 {
             self.feed_watchdog();
         }
         if !workers.join_all(Duration::ZERO) {
-            log::warn("workers did not stop in time");
+            log::warn!("workers did not stop in time");
         }
-        log::info(match mode {
-            RebootMode::RB_POWER_OFF => "powering off",
-            _ => "rebooting",
-        });
-        log::sync();
+        log::info!(
+            "{}",
+            match mode {
+                RebootMode::RB_POWER_OFF => "powering off",
+                _ => "rebooting",
+            }
+        );
+        system_log::sync();
         mounts::release_data(&self.config.data.partition.mount_point);
         loop {
             let Err(errno) = nix::sys::reboot::reboot(mode);
-            log::error(&format!("reboot(2) failed: {errno}"));
+            log::error!("reboot(2) failed: {errno}");
             self.sleep_feeding(Duration::from_secs(5));
         }
     }
@@ -248,7 +249,7 @@ impl Pid1 {
 fn block_signals() -> Option<SignalFd> {
     let set = handled_signals();
     if let Err(errno) = nix::sys::signal::pthread_sigmask(SigmaskHow::SIG_BLOCK, Some(&set), None) {
-        log::error(&format!("blocking signals: {errno}"));
+        log::error!("blocking signals: {errno}");
         return None;
     }
     match SignalFd::with_flags(
@@ -257,7 +258,7 @@ fn block_signals() -> Option<SignalFd> {
     ) {
         Ok(fd) => Some(fd),
         Err(errno) => {
-            log::error(&format!("signalfd: {errno}; signals will not be handled"));
+            log::error!("signalfd: {errno}; signals will not be handled");
             None
         }
     }
@@ -267,7 +268,7 @@ fn reap_children() {
     loop {
         match waitpid(None, Some(WaitPidFlag::WNOHANG)) {
             Ok(WaitStatus::StillAlive) | Err(_) => return,
-            Ok(status) => log::info(&format!("reaped {status:?}")),
+            Ok(status) => log::info!("reaped {status:?}"),
         }
     }
 }
@@ -276,7 +277,7 @@ fn load_system_config() -> SystemConfig {
     match config::load(Path::new(config::SYSTEM_CONFIG)) {
         Ok(config) => config,
         Err(error) => {
-            log::error(&format!("{error}; using built-in defaults"));
+            log::error!("{error}; using built-in defaults");
             SystemConfig::default()
         }
     }
@@ -288,37 +289,37 @@ fn load_modules(wanted: &[String]) {
     }
     let dir = modules::running_kernel_dir();
     match modules::load_modules(&dir, wanted) {
-        Ok(report) => log::info(&format!(
+        Ok(report) => log::info!(
             "modules loaded: {} (already present: {})",
             report.loaded.join(" "),
             report.present.join(" ")
-        )),
-        Err(error) => log::error(&format!("kernel modules from {}: {error}", dir.display())),
+        ),
+        Err(error) => log::error!("kernel modules from {}: {error}", dir.display()),
     }
 }
 
 fn open_watchdog(config: &SystemConfig) -> Option<Watchdog> {
     let device = &config.watchdog.device;
     if !config.watchdog.enabled {
-        log::warn("watchdog disabled in the system configuration");
+        log::warn!("watchdog disabled in the system configuration");
         return None;
     }
     if !mounts::wait_for_device(device, DEVICE_WAIT) {
-        log::warn(&format!("no watchdog: {} did not appear", device.display()));
+        log::warn!("no watchdog: {} did not appear", device.display());
         return None;
     }
-    log::info(&format!("arming watchdog {}", device.display()));
+    log::info!("arming watchdog {}", device.display());
     match Watchdog::open(device, config.watchdog.timeout_s) {
         Ok(watchdog) => {
-            log::info(&format!(
+            log::info!(
                 "watchdog {} armed, timeout {} s",
                 device.display(),
                 watchdog.timeout_s
-            ));
+            );
             Some(watchdog)
         }
         Err(error) => {
-            log::warn(&format!("no watchdog: {}: {error}", device.display()));
+            log::warn!("no watchdog: {}: {error}", device.display());
             None
         }
     }
@@ -328,28 +329,28 @@ fn report_data_state(state: &DataState, config: &SystemConfig) {
     let part = &config.data.partition;
     let (device, mount_point) = (part.device.display(), part.mount_point.display());
     match state {
-        DataState::Mounted => log::info(&format!("data partition {device} mounted read-write on {mount_point}")),
-        DataState::Recreated(reason) => log::warn(&format!(
+        DataState::Mounted => log::info!("data partition {device} mounted read-write on {mount_point}"),
+        DataState::Recreated(reason) => log::warn!(
             "data partition RECREATED: {reason}; {device} now holds an empty file system, parameters are back to defaults"
-        )),
-        DataState::InRam(reason) => log::error(&format!(
+        ),
+        DataState::InRam(reason) => log::error!(
             "data partition UNUSABLE: {reason}; {mount_point} is in RAM, nothing will persist until it is repaired"
-        )),
+        ),
     }
 }
 
 fn attach_log_file(config: &SystemConfig) {
     let path = config.data.partition.mount_point.join(&config.log.file);
-    match log::RotatingFile::open(&path, config.log.max_bytes, config.log.keep) {
-        Ok(file) => log::attach_file(file),
-        Err(error) => log::error(&format!("log file {}: {error}", path.display())),
+    match system_log::RotatingFile::open(&path, config.log.max_bytes, config.log.keep) {
+        Ok(file) => system_log::attach_file(file),
+        Err(error) => log::error!("log file {}: {error}", path.display()),
     }
 }
 
 /// One line listing what is mounted where, read-only or read-write.
 fn log_mount_table() {
     let Ok(table) = std::fs::read_to_string("/proc/self/mounts") else {
-        log::error("cannot read /proc/self/mounts");
+        log::error!("cannot read /proc/self/mounts");
         return;
     };
     let entries: Vec<String> = table
@@ -360,7 +361,7 @@ fn log_mount_table() {
             Some(format!("{}={}:{}", fields.get(1)?, fields.get(2)?, mode))
         })
         .collect();
-    log::info(&format!("mounts: {}", entries.join(" ")));
+    log::info!("mounts: {}", entries.join(" "));
 }
 
 fn log_worker_event(event: &Event) {
@@ -369,17 +370,15 @@ fn log_worker_event(event: &Event) {
             worker,
             reason,
             verdict: Verdict::RestartAfter(delay),
-        } => log::error(&format!(
+        } => log::error!(
             "worker {worker} ended ({reason}); restarting in {} ms",
             delay.as_millis()
-        )),
+        ),
         Event::Ended {
             worker,
             reason,
             verdict: Verdict::GiveUp,
-        } => log::error(&format!(
-            "worker {worker} ended ({reason}); it failed too often"
-        )),
-        Event::Restarted { worker } => log::info(&format!("worker {worker} restarted")),
+        } => log::error!("worker {worker} ended ({reason}); it failed too often"),
+        Event::Restarted { worker } => log::info!("worker {worker} restarted"),
     }
 }

@@ -11,7 +11,6 @@
 use super::config::{self, kernel_param, Stage1Config};
 use super::modules;
 use super::mounts::wait_for_device;
-use crate::platform::log;
 use nix::mount::{mount, umount2, MntFlags, MsFlags};
 use std::ffi::CString;
 use std::fmt;
@@ -47,7 +46,7 @@ pub fn run() -> ! {
         Ok(never) => match never {},
         Err(error) => error,
     };
-    log::error(&format!("first stage failed: {error}; rebooting in 10 s"));
+    log::error!("first stage failed: {error}; rebooting in 10 s");
     std::thread::sleep(Duration::from_secs(10));
     let _ = nix::sys::reboot::reboot(nix::sys::reboot::RebootMode::RB_AUTOBOOT);
     loop {
@@ -76,11 +75,11 @@ fn switch_to_root() -> Result<std::convert::Infallible, StageError> {
         ),
     )?;
     super::init::ensure_console();
-    log::info("first stage: loading the root file system's drivers");
+    log::info!("first stage: loading the root file system's drivers");
 
     let settings: Stage1Config =
         config::load(Path::new(config::STAGE1_CONFIG)).unwrap_or_else(|error| {
-            log::error(&format!("{error}; using defaults"));
+            log::error!("{error}; using defaults");
             Stage1Config::default()
         });
     let dir = modules::running_kernel_dir();
@@ -88,10 +87,7 @@ fn switch_to_root() -> Result<std::convert::Infallible, StageError> {
         "loading modules",
         modules::load_modules(&dir, &settings.modules),
     )?;
-    log::info(&format!(
-        "first stage: modules loaded: {}",
-        report.loaded.join(" ")
-    ));
+    log::info!("first stage: modules loaded: {}", report.loaded.join(" "));
 
     let cmdline = step(
         "reading /proc/cmdline",
@@ -114,9 +110,7 @@ fn switch_to_root() -> Result<std::convert::Infallible, StageError> {
         &format!("mounting {root} ({fstype})"),
         mount(Some(root), NEW_ROOT, Some(fstype), flags, None::<&str>),
     )?;
-    log::info(&format!(
-        "first stage: {root} mounted read-only; starting {init}"
-    ));
+    log::info!("first stage: {root} mounted read-only; starting {init}");
 
     free_initramfs();
     step(

@@ -55,8 +55,8 @@ class Daemon:
         return self.wait()
 
     def time_offsets(self):
-        """(source µs, monotonic µs) anchors printed by the frame thread."""
-        pairs = re.findall(r"source time (\d+) us = monotonic (\d+) us", self.stdout)
+        """(source µs, monotonic µs) anchors logged by the frame thread."""
+        pairs = re.findall(r"source time (\d+) us = monotonic (\d+) us", self.stderr)
         return [(int(a), int(b)) for a, b in pairs]
 
 

@@ -426,7 +426,7 @@ impl FrameWorker {
             }
             self.sensors.fill(&mut frame, &self.stop);
             let outbox = &mut self.outbox;
-            self.sensors.health_changes(|text| {
+            self.sensors.health_changes(monotonic_us(), |text| {
                 report(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
             });
             for g in &mut frame.gyro {

@@ -65,6 +65,9 @@ impl GyroSpec {
     }
 }
 
+/// A configured sensor not seen this long after the start is reported missing.
+const MISSING_AFTER_US: Micros = 3_000_000;
+
 /// FIFO watermark used by the daemon.
 const DAEMON_WATERMARK: u8 = 8;
 
@@ -114,7 +117,8 @@ impl SensorInputs {
                         inputs.sonar = Some(SonarInput {
                             handle,
                             last_t: None,
-                            watch: HealthWatch::new("sonar"),
+                            watch: HealthWatch::new("sonar")
+                                .missing_after(monotonic_us() + MISSING_AFTER_US),
                         })
                     }
                     Err(e) => notices.push(format!("sonar: {e}")),
@@ -143,15 +147,27 @@ impl SensorInputs {
         }
     }
 
-    /// Reports each change of a sensor's state once ("gyro lost", "gyro back", …).
-    pub fn health_changes(&mut self, mut report: impl FnMut(&str)) {
+    /// Reports each change of a sensor's state once ("gyro lost", "gyro
+    /// back", …), and a sensor not seen within 3 s of the start as
+    /// missing, with its last error; `now_us` is CLOCK_MONOTONIC.
+    pub fn health_changes(&mut self, now_us: Micros, mut report: impl FnMut(&str)) {
         if let Some(gyro) = &mut self.gyro {
-            if let Some(text) = gyro.watch.check(gyro.handle.status().health.get()) {
+            let status = gyro.handle.status();
+            let health = status.health.get();
+            if gyro.watch.check_missing(health, now_us) {
+                report(&missing("gyro", status.last_error()));
+            }
+            if let Some(text) = gyro.watch.check(health) {
                 report(&text);
             }
         }
         if let Some(sonar) = &mut self.sonar {
-            if let Some(text) = sonar.watch.check(sonar.handle.status().health.get()) {
+            let status = sonar.handle.status();
+            let health = status.health.get();
+            if sonar.watch.check_missing(health, now_us) {
+                report(&missing("sonar", status.last_error()));
+            }
+            if let Some(text) = sonar.watch.check(health) {
                 report(&text);
             }
         }
@@ -184,6 +200,13 @@ impl GyroInput {
     }
 }
 
+fn missing(sensor: &str, error: Option<String>) -> String {
+    format!(
+        "{sensor} missing: {}",
+        error.as_deref().unwrap_or("no data")
+    )
+}
+
 fn start_gyro(spec: &GyroSpec, params: &Params) -> Result<GyroInput, String> {
     let config = gyro_config(params);
     let batch_us = (config.chip.watermark as f64 / config.chip.odr.hz() as f64 * 1e6) as Micros;
@@ -199,7 +222,7 @@ fn start_gyro(spec: &GyroSpec, params: &Params) -> Result<GyroInput, String> {
             .into_boxed_slice(),
         t_prev: None,
         max_wait_us: batch_us + GYRO_WAIT_MARGIN_US,
-        watch: HealthWatch::new("gyro"),
+        watch: HealthWatch::new("gyro").missing_after(monotonic_us() + MISSING_AFTER_US),
     })
 }
 

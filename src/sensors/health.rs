@@ -1,6 +1,7 @@
 //! Sensor health shared between a sensor thread and the daemon, and a watcher
 //! that reports each change once (for a single STATUSTEXT per event).
 
+use crate::estimation::time::Micros;
 use std::sync::atomic::{AtomicU8, Ordering};
 
 /// State of a sensor as seen by its reader thread.
@@ -57,6 +58,8 @@ impl HealthCell {
 pub struct HealthWatch {
     sensor: &'static str,
     reported: Health,
+    /// When a sensor never seen counts as missing (None: no such check, or done).
+    missing_at_us: Option<Micros>,
 }
 
 impl HealthWatch {
@@ -65,13 +68,42 @@ impl HealthWatch {
         HealthWatch {
             sensor,
             reported: Health::Absent,
+            missing_at_us: None,
         }
+    }
+
+    /// Also tells, once, about a sensor still [`Health::Absent`] at
+    /// `t_us` (CLOCK_MONOTONIC µs); see [`HealthWatch::check_missing`].
+    pub fn missing_after(mut self, t_us: Micros) -> HealthWatch {
+        self.missing_at_us = Some(t_us);
+        self
+    }
+
+    /// True once if the sensor has never been seen by the time set with
+    /// [`HealthWatch::missing_after`]; it then counts as lost, so finding
+    /// it later reads as "back".
+    pub fn check_missing(&mut self, now: Health, t_us: Micros) -> bool {
+        let Some(at) = self.missing_at_us else {
+            return false;
+        };
+        if now != Health::Absent {
+            self.missing_at_us = None;
+            return false;
+        }
+        if t_us < at {
+            return false;
+        }
+        self.missing_at_us = None;
+        self.reported = Health::Lost;
+        true
     }
 
     /// A message for the operator when the state changed in a way worth telling.
     pub fn check(&mut self, now: Health) -> Option<String> {
-        // Starting is transitional: Lost → Starting → Ok reads as "back".
-        if now == self.reported || now == Health::Starting {
+        // Starting is transitional: Lost → Starting → Ok reads as "back";
+        // so is Absent after Lost (a sensor being looked for again).
+        let searching = now == Health::Absent && self.reported == Health::Lost;
+        if now == self.reported || now == Health::Starting || searching {
             return None;
         }
         let before = std::mem::replace(&mut self.reported, now);
@@ -98,6 +130,20 @@ mod tests {
         assert_eq!(watch.check(Health::Lost), None);
         assert_eq!(watch.check(Health::Starting), None);
         assert_eq!(watch.check(Health::Ok).as_deref(), Some("gyro back"));
+    }
+
+    #[test]
+    fn a_sensor_never_seen_is_missing_once_then_back() {
+        let mut watch = HealthWatch::new("sonar").missing_after(1_000);
+        assert!(!watch.check_missing(Health::Absent, 999));
+        assert!(watch.check_missing(Health::Absent, 1_000));
+        assert!(!watch.check_missing(Health::Absent, 2_000));
+        assert_eq!(watch.check(Health::Absent), None);
+        assert_eq!(watch.check(Health::Ok).as_deref(), Some("sonar back"));
+
+        let mut found = HealthWatch::new("gyro").missing_after(1_000);
+        assert!(!found.check_missing(Health::Starting, 500));
+        assert!(!found.check_missing(Health::Absent, 1_500));
     }
 
     #[test]

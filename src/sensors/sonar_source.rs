@@ -198,11 +198,13 @@ impl SonarWorker {
                 Ok(fd) => {
                     self.status.opens.fetch_add(1, Ordering::Relaxed);
                     if let Err(e) = self.read_until_error(&fd) {
-                        self.status.set_error(format!("sonar: {e}"));
+                        self.status
+                            .set_error(format!("{}: {e}", self.config.device));
                     }
                 }
                 Err(e) => {
-                    self.status.set_error(format!("sonar: {e}"));
+                    // The error names the device.
+                    self.status.set_error(e.to_string());
                     self.update_health(monotonic_us());
                     std::thread::sleep(self.config.reopen_interval);
                 }

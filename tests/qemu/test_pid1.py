@@ -88,3 +88,29 @@ def test_commanded_reboot_and_power_off_flush_the_log_and_reset_the_board(board)
         assert f"piflowd info: {said}" in board.console()
     log = read_data_file(board, "piflowd.log")
     assert "piflowd info: rebooting" in log and "piflowd info: powering off" in log, log[-1500:]
+
+
+def test_missing_sonar_is_in_the_data_log_and_sent_as_statustext(board):
+    """A sonar configured on a UART the board does not have (/dev/ttyAMA1:
+    no second PL011 is enabled) is reported once it has not appeared 3 s
+    after the daemon started: one STATUSTEXT, one line in /data/piflowd.log
+    (read after a power cut), while the flow goes on."""
+    board.write_boot_file("piflow.toml", 'source = "replay:/usr/share/piflow/dataset"\n'
+                                         'sonar = "/dev/ttyAMA1"\n'
+                                         "[params]\nSYS_ID = 81\nSYS_COMP_ID = 50\n")
+    board.boot()
+    first = board.recv("STATUSTEXT", condition=lambda m: m.text.startswith("sonar missing"))
+    assert first.text.startswith("sonar missing: /dev/ttyAMA1"), first.text
+    board.recv("OPTICAL_FLOW_RAD", timeout=10)
+    # The log reaches the data partition within the log flush period (5 s);
+    # meanwhile no second report.
+    deadline = time.monotonic() + 8
+    while time.monotonic() < deadline:
+        board.next_message()
+    texts = [m.text for m in board.received if m.get_type() == "STATUSTEXT"]
+    assert sum(t.startswith("sonar missing") for t in texts) == 1, texts
+    board.power_cut()
+    log = read_data_file(board, "piflowd.log")
+    lines = re.findall(r"\[\s*[\d.]+\] piflowd warn: sonar missing: /dev/ttyAMA1: [^\n]*", log)
+    assert len(lines) == 1, log[-2000:]
+    assert "No such file or directory" in lines[0], lines

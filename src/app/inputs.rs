@@ -62,6 +62,9 @@ impl GyroSpec {
     }
 }
 
+/// A configured sensor not seen this long after the start is reported missing.
+const MISSING_AFTER_US: Micros = 3_000_000;
+
 /// Frames waiting for the gyro wait at most this long beyond the FIFO batch interval.
 const GYRO_WAIT_MARGIN_US: Micros = 20_000;
 
@@ -112,7 +115,8 @@ impl SensorInputs {
                         inputs.sonar = Some(SonarInput {
                             handle,
                             last_t: None,
-                            watch: HealthWatch::new("sonar"),
+                            watch: HealthWatch::new("sonar")
+                                .missing_after(monotonic_us() + MISSING_AFTER_US),
                         })
                     }
                     Err(e) => notices.push(format!("sonar: {e}")),
@@ -141,15 +145,27 @@ impl SensorInputs {
         }
     }
 
-    /// Reports each change of a sensor's state once ("gyro lost", "gyro back", …).
-    pub fn health_changes(&mut self, mut report: impl FnMut(&str)) {
+    /// Reports each change of a sensor's state once ("gyro lost", "gyro
+    /// back", …), and a sensor not seen within 3 s of the start as
+    /// missing, with its last error; `now_us` is CLOCK_MONOTONIC.
+    pub fn health_changes(&mut self, now_us: Micros, mut report: impl FnMut(&str)) {
         if let Some(gyro) = &mut self.gyro {
-            if let Some(text) = gyro.watch.check(gyro.handle.status().health.get()) {
+            let status = gyro.handle.status();
+            let health = status.health.get();
+            if gyro.watch.check_missing(health, now_us) {
+                report(&missing("gyro", status.last_error()));
+            }
+            if let Some(text) = gyro.watch.check(health) {
                 report(&text);
             }
         }
         if let Some(sonar) = &mut self.sonar {
-            if let Some(text) = sonar.watch.check(sonar.handle.status().health.get()) {
+            let status = sonar.handle.status();
+            let health = status.health.get();
+            if sonar.watch.check_missing(health, now_us) {
+                report(&missing("sonar", status.last_error()));
+            }
+            if let Some(text) = sonar.watch.check(health) {
                 report(&text);
             }
         }
@@ -182,6 +198,13 @@ impl GyroInput {
     }
 }
 
+fn missing(sensor: &str, error: Option<String>) -> String {
+    format!(
+        "{sensor} missing: {}",
+        error.as_deref().unwrap_or("no data")
+    )
+}
+
 fn start_gyro(spec: &GyroSpec, config: GyroSourceConfig) -> Result<GyroInput, String> {
     let batch_us = config.chip.batch_interval_us();
     let handle = match spec {
@@ -196,7 +219,7 @@ fn start_gyro(spec: &GyroSpec, config: GyroSourceConfig) -> Result<GyroInput, St
             .into_boxed_slice(),
         t_prev: None,
         max_wait_us: batch_us + GYRO_WAIT_MARGIN_US,
-        watch: HealthWatch::new("gyro"),
+        watch: HealthWatch::new("gyro").missing_after(monotonic_us() + MISSING_AFTER_US),
     })
 }
 

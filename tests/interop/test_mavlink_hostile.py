@@ -62,6 +62,13 @@ def test_hostile_input_is_counted_and_output_rate_holds(daemon_factory, datasets
     )
     assert wait_for(watch, "HEARTBEAT", 3) is not None
     attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    # Room for every reply to the flood below, so that what is missing was
+    # dropped by the daemon (and counted), not by our socket.
+    big_buffer = getattr(socket, "SO_RCVBUFFORCE", socket.SO_RCVBUF)
+    try:
+        attacker.setsockopt(socket.SOL_SOCKET, big_buffer, 32 << 20)
+    except PermissionError:
+        attacker.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 32 << 20)
     attacker.bind(("127.0.0.1", 0))
     target = ("127.0.0.1", attack_port)
     rng = random.Random(7)

@@ -74,8 +74,57 @@ impl BridgeSpec {
 pub struct BridgePort<SPI> {
     uart: Sc16is752<SPI>,
     read_timeout: Duration,
-    idle_wait: Duration,
+    wait: DataWait,
+}
+
+/// How a port waits for received data: on the chip's IRQ line (falling
+/// edges), or by sleeping briefly and polling RXLVL again.
+struct DataWait {
     irq: Option<Box<dyn EdgeSource>>,
+    idle: Duration,
+}
+
+impl DataWait {
+    /// Blocks until the IRQ fires or `left` passes (polling: a short sleep).
+    /// A failing IRQ line is given up for polling, with a warning.
+    fn wait(&mut self, left: Duration) {
+        match self.irq.as_mut() {
+            Some(irq) => {
+                if let Err(e) = irq.wait_edge(left) {
+                    log::warn!("SC16IS752 IRQ line failed ({e}); polling instead");
+                    self.irq = None;
+                }
+            }
+            None => std::thread::sleep(self.idle.min(left)),
+        }
+    }
+}
+
+/// Sends all of `data` through `write_some` (which takes what fits in the
+/// TX FIFO), failing when nothing fits for `timeout`.
+fn send_all(
+    data: &[u8],
+    timeout: Duration,
+    idle: Duration,
+    mut write_some: impl FnMut(&[u8]) -> io::Result<usize>,
+) -> io::Result<usize> {
+    let mut sent = 0;
+    let mut deadline = Instant::now() + timeout;
+    while sent < data.len() {
+        let n = write_some(&data[sent..])?;
+        if n > 0 {
+            sent += n;
+            deadline = Instant::now() + timeout;
+        } else if Instant::now() >= deadline {
+            return Err(io::Error::new(
+                io::ErrorKind::TimedOut,
+                "SC16IS752 TX FIFO stays full",
+            ));
+        } else {
+            std::thread::sleep(idle);
+        }
+    }
+    Ok(data.len())
 }
 
 fn io_error<E: core::fmt::Debug>(e: crate::drivers::sc16is752::Error<E>) -> io::Error {
@@ -96,28 +145,27 @@ impl<SPI: SpiDevice> BridgePort<SPI> {
         Ok(BridgePort {
             uart,
             read_timeout,
-            idle_wait: Duration::from_micros(500),
-            irq: None,
+            wait: DataWait {
+                irq: None,
+                idle: Duration::from_micros(500),
+            },
         })
     }
 
     /// Waits on the chip's IRQ line (falling edges) instead of polling RXLVL.
     pub fn with_irq(mut self, irq: Box<dyn EdgeSource>) -> Self {
-        self.irq = Some(irq);
+        self.wait.irq = Some(irq);
         self
     }
 
-    /// Blocks until the IRQ fires or `left` passes; polls briefly without IRQ.
-    fn wait_for_data(&mut self, left: Duration) {
-        match self.irq.as_mut() {
-            Some(irq) => {
-                if let Err(e) = irq.wait_edge(left) {
-                    log::warn!("SC16IS752 IRQ line failed ({e}); polling instead");
-                    self.irq = None;
-                }
-            }
-            None => std::thread::sleep(self.idle_wait.min(left)),
-        }
+    /// With the IRQ line of `spec`, if it names one.
+    #[cfg(any(feature = "rpi", feature = "linux-hal"))]
+    fn with_irq_of(self, spec: &BridgeSpec) -> io::Result<Self> {
+        use crate::platform::hal::{open_edges, Edge};
+        Ok(match &spec.irq {
+            Some(line) => self.with_irq(open_edges(line, Edge::Falling)?),
+            None => self,
+        })
     }
 
     /// The underlying driver (counters, levels).
@@ -144,30 +192,17 @@ impl<SPI: SpiDevice> io::Read for BridgePort<SPI> {
                     "no data from SC16IS752",
                 ));
             }
-            self.wait_for_data(deadline - now);
+            self.wait.wait(deadline - now);
         }
     }
 }
 
 impl<SPI: SpiDevice> io::Write for BridgePort<SPI> {
     fn write(&mut self, data: &[u8]) -> io::Result<usize> {
-        if data.is_empty() {
-            return Ok(0);
-        }
-        let deadline = Instant::now() + self.read_timeout;
-        loop {
-            let n = self.uart.write(data).map_err(io_error)?;
-            if n > 0 {
-                return Ok(n);
-            }
-            if Instant::now() >= deadline {
-                return Err(io::Error::new(
-                    io::ErrorKind::TimedOut,
-                    "SC16IS752 TX FIFO stays full",
-                ));
-            }
-            std::thread::sleep(self.idle_wait);
-        }
+        let (timeout, idle) = (self.read_timeout, self.wait.idle);
+        send_all(data, timeout, idle, |rest| {
+            self.uart.write(rest).map_err(io_error)
+        })
     }
 
     fn flush(&mut self) -> io::Result<()> {
@@ -176,7 +211,7 @@ impl<SPI: SpiDevice> io::Write for BridgePort<SPI> {
 }
 
 /// Opens a spidev node (mode 0, 4 MHz) as an SC16IS752 byte stream.
-#[cfg(feature = "linux-hal")]
+#[cfg(all(feature = "linux-hal", not(feature = "rpi")))]
 pub fn open_spidev(
     spec: &BridgeSpec,
     read_timeout: Duration,
@@ -191,18 +226,13 @@ pub fn open_spidev(
         .build();
     spi.configure(&options)
         .map_err(|e| io::Error::other(format!("{}: {e:?}", spec.spidev)))?;
-    let port = BridgePort::open(spi, spec.channel, spec.xtal_hz, spec.baud, read_timeout)?;
-    Ok(match &spec.irq {
-        Some(line) => port.with_irq(crate::platform::hal::open_edges(
-            line,
-            crate::platform::hal::Edge::Falling,
-        )?),
-        None => port,
-    })
+    BridgePort::open(spi, spec.channel, spec.xtal_hz, spec.baud, read_timeout)?.with_irq_of(spec)
 }
 
-/// Opens `/dev/spidevB.S` through rppal (mode 0, 4 MHz) as an SC16IS752 byte stream.
-#[cfg(all(feature = "rpi", not(feature = "linux-hal")))]
+/// Opens `/dev/spidevB.S` through rppal (mode 0, 4 MHz) as an SC16IS752
+/// byte stream (rppal is preferred where both backends are built, as for
+/// I2C and GPIO in [`crate::platform::hal`]).
+#[cfg(feature = "rpi")]
 pub fn open_spidev(
     spec: &BridgeSpec,
     read_timeout: Duration,
@@ -238,22 +268,14 @@ pub fn open_spidev(
     let spi = Spi::new(bus, select, SPI_CLOCK_HZ, Mode::Mode0)
         .map_err(|e| io::Error::other(format!("{}: {e}", spec.spidev)))?;
     let device = rppal::spi::SimpleHalSpiDevice::new(spi);
-    let port = BridgePort::open(device, spec.channel, spec.xtal_hz, spec.baud, read_timeout)?;
-    Ok(match &spec.irq {
-        Some(line) => port.with_irq(crate::platform::hal::open_edges(
-            line,
-            crate::platform::hal::Edge::Falling,
-        )?),
-        None => port,
-    })
+    BridgePort::open(device, spec.channel, spec.xtal_hz, spec.baud, read_timeout)?.with_irq_of(spec)
 }
 
 /// Receiving half of a split [`BridgePort`]: blocks until data arrives and
 /// returns `Ok(0)` once `stop` is set.
 pub struct BridgeReader<SPI> {
     uart: Arc<Mutex<Sc16is752<SPI>>>,
-    irq: Option<Box<dyn EdgeSource>>,
-    idle_wait: Duration,
+    wait: DataWait,
     stop: Arc<AtomicBool>,
 }
 
@@ -273,19 +295,17 @@ impl<SPI: SpiDevice> BridgePort<SPI> {
     /// the SPI device through a mutex held only for single transfers.
     pub fn split(self, stop: Arc<AtomicBool>) -> (BridgeReader<SPI>, BridgeWriter<SPI>) {
         let uart = Arc::new(Mutex::new(self.uart));
-        (
-            BridgeReader {
-                uart: uart.clone(),
-                irq: self.irq,
-                idle_wait: self.idle_wait,
-                stop,
-            },
-            BridgeWriter {
-                uart,
-                idle_wait: self.idle_wait,
-                timeout: self.read_timeout,
-            },
-        )
+        let writer = BridgeWriter {
+            uart: uart.clone(),
+            idle_wait: self.wait.idle,
+            timeout: self.read_timeout,
+        };
+        let reader = BridgeReader {
+            uart,
+            wait: self.wait,
+            stop,
+        };
+        (reader, writer)
     }
 }
 
@@ -305,15 +325,7 @@ impl<SPI: SpiDevice> io::Read for BridgeReader<SPI> {
             if n > 0 {
                 return Ok(n);
             }
-            match self.irq.as_mut() {
-                Some(irq) => {
-                    if let Err(e) = irq.wait_edge(STOP_POLL) {
-                        log::warn!("SC16IS752 IRQ line failed ({e}); polling instead");
-                        self.irq = None;
-                    }
-                }
-                None => std::thread::sleep(self.idle_wait),
-            }
+            self.wait.wait(STOP_POLL);
         }
         Ok(0)
     }
@@ -321,28 +333,13 @@ impl<SPI: SpiDevice> io::Read for BridgeReader<SPI> {
 
 impl<SPI: SpiDevice> io::Write for BridgeWriter<SPI> {
     fn write(&mut self, data: &[u8]) -> io::Result<usize> {
-        let mut sent = 0;
-        let mut deadline = Instant::now() + self.timeout;
-        while sent < data.len() {
-            let n = self
-                .uart
+        send_all(data, self.timeout, self.idle_wait, |rest| {
+            self.uart
                 .lock()
                 .map_err(|_| poisoned())?
-                .write(&data[sent..])
-                .map_err(io_error)?;
-            if n > 0 {
-                sent += n;
-                deadline = Instant::now() + self.timeout;
-            } else if Instant::now() >= deadline {
-                return Err(io::Error::new(
-                    io::ErrorKind::TimedOut,
-                    "SC16IS752 TX FIFO stays full",
-                ));
-            } else {
-                std::thread::sleep(self.idle_wait);
-            }
-        }
-        Ok(data.len())
+                .write(rest)
+                .map_err(io_error)
+        })
     }
 
     fn flush(&mut self) -> io::Result<()> {

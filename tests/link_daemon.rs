@@ -57,7 +57,7 @@ fn daemon_streams_flow_and_serves_parameters() {
     let source = source::open(&spec, &camera).unwrap();
     let daemon = std::thread::spawn(move || {
         let stop = AtomicBool::new(false);
-        run_with_source(&daemon_config, Some(Box::new(source)), &[], &stop)
+        run_with_source(&daemon_config, Some(Box::new(source)), None, &[], &stop)
     });
 
     // Flow messages on the second link, at the configured rate.

@@ -9,8 +9,10 @@
 use mavlink::dialects::common::MavMessage;
 use mavlink::{MavlinkReader, Message};
 use nix::pty::openpty;
-use piflow::app::inputs::{GyroSpec, SensorSpec};
-use piflow::app::{config, run_daemon, Overrides};
+use piflow::app::inputs::GyroDevice;
+use piflow::app::settings::Settings;
+use piflow::app::source;
+use piflow::app::{config, run_with_source, Overrides};
 use piflow::drivers::l3gd20h::ADDRESS_SA0_HIGH;
 use piflow::platform::clock::monotonic_us;
 use piflow::sim::chips::l3gd20h::{L3gd20hModel, MonotonicClock};
@@ -85,14 +87,22 @@ fn daemon_keeps_its_rate_and_flags_missing_sensors() {
     };
     let (mut daemon_config, warnings) = config::resolve(None, &overrides);
     assert!(warnings.is_empty(), "{warnings:?}");
-    daemon_config.sensors = SensorSpec {
-        gyro: Some(GyroSpec::Model(gyro.clone())),
-        sonar: Some(tty),
-    };
+    daemon_config.sensors.sonar = Some(tty);
+    let camera = Settings::from_params(&daemon_config.params).camera;
+    let frames = source::open(daemon_config.source.as_ref().unwrap(), &camera).unwrap();
+    let device = GyroDevice::new(gyro.clone(), Some(gyro.int2(30)));
     let stop = Arc::new(AtomicBool::new(false));
     let daemon = {
         let stop = stop.clone();
-        std::thread::spawn(move || run_daemon(&daemon_config, &[], &stop))
+        std::thread::spawn(move || {
+            run_with_source(
+                &daemon_config,
+                Some(Box::new(frames)),
+                Some(device),
+                &[],
+                &stop,
+            )
+        })
     };
 
     let mut flows = Vec::new();

@@ -21,7 +21,7 @@ use crate::platform::clock::monotonic_us;
 use mavlink::dialects::common::MavSeverity;
 
 use super::config::DaemonConfig;
-use crate::app::inputs::SensorInputs;
+use crate::app::inputs::{GyroDevice, SensorInputs};
 use crate::app::settings::{OutputSettings, Settings};
 use crate::app::source::{self, FrameSource, SensorFrame};
 use crate::estimation::frame::{FrameProcessor, ProcessorConfig};
@@ -87,7 +87,7 @@ pub fn run_daemon(
         },
         None => None,
     };
-    run_with_source(config, source, &notices, stop)
+    run_with_source(config, source, None, &notices, stop)
 }
 
 /// Latency from a frame's timestamp to the message carrying it.
@@ -114,11 +114,13 @@ impl LatencyStats {
     }
 }
 
-/// Like [`run_daemon`] with an already opened frame source (or none):
-/// the entry point for real camera and sensor back-ends.
+/// Like [`run_daemon`] with an already opened frame source (or none) and,
+/// when given, a gyro in place of `config.sensors.gyro`: the entry point for
+/// camera and sensor back-ends that the configuration cannot name.
 pub fn run_with_source(
     config: &DaemonConfig,
     source: Option<Box<dyn FrameSource>>,
+    gyro: Option<GyroDevice>,
     notices: &[String],
     stop: &AtomicBool,
 ) -> Result<Exit, DaemonError> {
@@ -155,17 +157,17 @@ pub fn run_with_source(
     )));
     let frames_stop = Arc::new(AtomicBool::new(false));
     let camera_alive = Arc::new(AtomicBool::new(source.is_some()));
-    let (sensors, sensor_notices) = SensorInputs::open(&config.sensors, &settings);
+    // Real sensors report their own state changes; the data watch covers
+    // the sensors that come with the frame source.
+    let data_watch = (
+        gyro.is_none() && config.sensors.gyro.is_none(),
+        config.sensors.sonar.is_none(),
+    );
+    let (sensors, sensor_notices) = SensorInputs::open(&config.sensors, gyro, &settings);
     for n in &sensor_notices {
         eprintln!("piflowd: {n}");
         notify(&mut outbox, MavSeverity::MAV_SEVERITY_WARNING, n);
     }
-    // Real sensors report their own state changes; the data watch covers
-    // the sensors that come with the frame source.
-    let data_watch = (
-        config.sensors.gyro.is_none(),
-        config.sensors.sonar.is_none(),
-    );
     let frame_thread = match source {
         Some(source) => {
             let worker = FrameWorker {

@@ -12,11 +12,12 @@ use crate::drivers::gyro_buffer::GyroBuffer;
 use crate::estimation::time::Micros;
 use crate::estimation::GyroSample;
 use crate::platform::clock::monotonic_us;
-use crate::platform::hal::GpioLine;
+use crate::platform::hal::{EdgeSource, GpioLine};
 use crate::sensors::gyro_source::{spawn_gyro, GyroHandle, GyroSourceConfig};
 use crate::sensors::health::HealthWatch;
 use crate::sensors::sonar_source::{spawn_sonar, SonarHandle, SonarSourceConfig};
-use crate::sim::chips::l3gd20h::L3gd20hModel;
+use embedded_hal::i2c::I2c;
+use std::io;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
@@ -29,19 +30,14 @@ pub struct SensorSpec {
     pub sonar: Option<String>,
 }
 
-/// Where the L3GD20H is.
-#[derive(Clone, Debug)]
-pub enum GyroSpec {
-    /// On `/dev/i2c-<bus>`, INT2 on a GPIO line (None: polled). Needs a
-    /// build with the `rpi` or `linux-hal` feature.
-    I2c {
-        /// I2C bus number.
-        bus: u8,
-        /// INT2 line.
-        int2: Option<GpioLine>,
-    },
-    /// The register-level chip model (tests and demonstrations).
-    Model(L3gd20hModel),
+/// Where the L3GD20H is: on `/dev/i2c-<bus>`, INT2 on a GPIO line (None:
+/// polled). Needs a build with the `rpi` or `linux-hal` feature.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct GyroSpec {
+    /// I2C bus number.
+    pub bus: u8,
+    /// INT2 line.
+    pub int2: Option<GpioLine>,
 }
 
 impl GyroSpec {
@@ -58,7 +54,31 @@ impl GyroSpec {
             None => (rest, None),
         };
         let bus = bus.parse::<u8>().map_err(|_| usage())?;
-        Ok(GyroSpec::I2c { bus, int2 })
+        Ok(GyroSpec { bus, int2 })
+    }
+}
+
+/// An L3GD20H the caller has opened itself (a bus the configuration cannot
+/// name, a chip model in tests), started by the daemon with its GYRO_*
+/// settings exactly like a configured gyro.
+pub struct GyroDevice(Box<dyn FnOnce(GyroSourceConfig) -> io::Result<GyroHandle> + Send>);
+
+impl GyroDevice {
+    /// The chip on `i2c`, woken by its INT2 edges `int2` (polled when None).
+    pub fn new<I2C, E>(i2c: I2C, int2: Option<E>) -> GyroDevice
+    where
+        I2C: I2c + Send + 'static,
+        E: EdgeSource + 'static,
+    {
+        GyroDevice(Box::new(move |config| spawn_gyro(i2c, int2, config)))
+    }
+
+    /// The chip `spec` names, opened when the gyro thread starts.
+    fn from_spec(spec: &GyroSpec) -> GyroDevice {
+        let GyroSpec { bus, int2 } = spec.clone();
+        GyroDevice(Box::new(move |config| {
+            spawn_i2c_gyro(bus, int2.as_ref(), config)
+        }))
     }
 }
 
@@ -88,17 +108,21 @@ pub struct SensorInputs {
 }
 
 impl SensorInputs {
-    /// Starts the sensors `spec` names (and the parameters enable); returns
-    /// them with the problems met, each to be reported.
-    pub fn open(spec: &SensorSpec, settings: &Settings) -> (SensorInputs, Vec<String>) {
+    /// Starts the sensors `spec` names, the gyro `gyro` in place of
+    /// `spec.gyro` when given (each only when the parameters enable it);
+    /// returns them with the problems met, each to be reported.
+    pub fn open(
+        spec: &SensorSpec,
+        gyro: Option<GyroDevice>,
+        settings: &Settings,
+    ) -> (SensorInputs, Vec<String>) {
         let mut notices = Vec::new();
         let mut inputs = SensorInputs::default();
-        if let Some(gyro) = &spec.gyro {
-            if let Some(config) = &settings.gyro {
-                match start_gyro(gyro, *config) {
-                    Ok(input) => inputs.gyro = Some(input),
-                    Err(e) => notices.push(format!("gyro: {e}")),
-                }
+        let gyro = gyro.or_else(|| spec.gyro.as_ref().map(GyroDevice::from_spec));
+        if let (Some(device), Some(config)) = (gyro, &settings.gyro) {
+            match start_gyro(device, *config) {
+                Ok(input) => inputs.gyro = Some(input),
+                Err(e) => notices.push(format!("gyro: {e}")),
             }
         }
         if let Some(device) = &spec.sonar {
@@ -182,13 +206,9 @@ impl GyroInput {
     }
 }
 
-fn start_gyro(spec: &GyroSpec, config: GyroSourceConfig) -> Result<GyroInput, String> {
+fn start_gyro(device: GyroDevice, config: GyroSourceConfig) -> io::Result<GyroInput> {
     let batch_us = (config.chip.watermark as f64 / config.chip.odr.hz() as f64 * 1e6) as Micros;
-    let handle = match spec {
-        GyroSpec::Model(model) => spawn_gyro(model.clone(), Some(model.int2(30)), config),
-        GyroSpec::I2c { bus, int2 } => spawn_i2c_gyro(*bus, int2.as_ref(), config),
-    }
-    .map_err(|e| e.to_string())?;
+    let handle = (device.0)(config)?;
     Ok(GyroInput {
         handle,
         buffer: GyroBuffer::new(3 * (1e6 / config.chip.odr.hz() as f64) as Micros),
@@ -205,7 +225,7 @@ fn spawn_i2c_gyro(
     bus: u8,
     int2: Option<&GpioLine>,
     config: GyroSourceConfig,
-) -> std::io::Result<GyroHandle> {
+) -> io::Result<GyroHandle> {
     crate::sensors::gyro_source::spawn_hardware_gyro(bus, int2, config)
 }
 
@@ -214,8 +234,8 @@ fn spawn_i2c_gyro(
     bus: u8,
     _int2: Option<&GpioLine>,
     _config: GyroSourceConfig,
-) -> std::io::Result<GyroHandle> {
-    Err(std::io::Error::other(format!(
+) -> io::Result<GyroHandle> {
+    Err(io::Error::other(format!(
         "/dev/i2c-{bus}: this build has no hardware I2C (build with --features rpi or linux-hal)"
     )))
 }
@@ -226,17 +246,13 @@ mod tests {
 
     #[test]
     fn gyro_specs_parse() {
-        assert!(matches!(
+        assert_eq!(
             GyroSpec::parse("i2c:1"),
-            Ok(GyroSpec::I2c { bus: 1, int2: None })
-        ));
-        match GyroSpec::parse("i2c:1:24").unwrap() {
-            GyroSpec::I2c { bus, int2 } => {
-                assert_eq!(bus, 1);
-                assert_eq!(int2.unwrap().line, 24);
-            }
-            GyroSpec::Model(_) => unreachable!("parsed as a model"),
-        }
+            Ok(GyroSpec { bus: 1, int2: None })
+        );
+        let GyroSpec { bus, int2 } = GyroSpec::parse("i2c:1:24").unwrap();
+        assert_eq!(bus, 1);
+        assert_eq!(int2.unwrap().line, 24);
         assert!(GyroSpec::parse("spi:0").is_err());
         assert!(GyroSpec::parse("i2c:x").is_err());
         assert!(GyroSpec::parse("i2c:1:y").is_err());

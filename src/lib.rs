@@ -10,7 +10,7 @@
 //! | platform (Linux) | [`platform`] (clock, tty, I2C/SPI/GPIO, real time, log), [`params`] |
 //! | services | [`sensors`] (reader threads), [`link`] (MAVLink), [`dataset`] (recordings) |
 //! | video | [`camera`] (video backends) |
-//! | simulation | [`sim`] (the simulated rig and chip models) |
+//! | simulation | `sim` (the simulated rig and chip models; feature `sim`, absent from the card's build) |
 //! | application | [`app`] (the daemon) |
 //! | entry points | [`system`] (PID 1), [`tool`] (host subcommands) |
 //!
@@ -35,7 +35,7 @@ pub mod params;
 pub mod platform;
 #[cfg(feature = "std")]
 pub mod sensors;
-#[cfg(feature = "std")]
+#[cfg(feature = "sim")]
 pub mod sim;
 #[cfg(feature = "std")]
 pub mod system;

@@ -1,5 +1,6 @@
-//! Frame sources for the daemon: a video backend (simulated rig, dataset
-//! replay; cameras to come) combined with a flow estimator.
+//! Frame sources for the daemon: a video backend (dataset replay, the
+//! simulated rig with the `sim` feature; cameras to come) combined with a
+//! flow estimator.
 //!
 //! A [`FrameSource`] delivers one [`SensorFrame`] per camera frame: the
 //! motion field, and the gyro samples and range readings recorded with it
@@ -15,7 +16,9 @@ use crate::estimation::flow::cme::CmeFlow;
 use crate::estimation::flow::FlowEstimator;
 pub use crate::estimation::frame::SensorFrame;
 use crate::estimation::motion::camera::CameraModel;
+#[cfg(feature = "sim")]
 use crate::sim::source::SimBackend;
+#[cfg(feature = "sim")]
 use crate::sim::{NoiseLevel, Scenario, TextureSpec, Trajectory};
 
 use super::settings::CameraSettings;
@@ -73,7 +76,8 @@ impl FrameSource for CameraSource {
 pub enum SourceSpec {
     /// `sim:TRAJECTORY[,texture=X,noise=L,seed=N,altitude=M,fps=F,size=WxH,rest=S]`;
     /// without `size` and `fps` the camera settings (IMAGE_WIDTH/HEIGHT,
-    /// CAM_FPS) give them.
+    /// CAM_FPS) give them. Only in builds with the `sim` feature.
+    #[cfg(feature = "sim")]
     Sim {
         /// The scenario.
         scenario: Scenario,
@@ -96,61 +100,72 @@ impl std::str::FromStr for SourceSpec {
             }
             return Ok(Self::Replay(PathBuf::from(dir)));
         }
-        let Some(rest) = s.strip_prefix("sim:") else {
-            return Err(format!(
+        match s.strip_prefix("sim:") {
+            #[cfg(feature = "sim")]
+            Some(rest) => parse_sim(rest),
+            #[cfg(not(feature = "sim"))]
+            Some(_) => Err(format!(
+                "{s:?}: this build has no simulator; use replay:DIR"
+            )),
+            None if cfg!(feature = "sim") => Err(format!(
                 "bad source {s:?}: expected sim:TRAJECTORY[,key=value...] or replay:DIR"
-            ));
-        };
-        let mut parts = rest.split(',');
-        let trajectory: Trajectory = parts.next().unwrap_or("").parse()?;
-        let mut scenario = Scenario {
-            trajectory,
-            duration_s: 3600.0,
-            ..Scenario::default()
-        };
-        let (mut size, mut fps) = (None, None);
-        for part in parts {
-            let (key, value) = part
-                .split_once('=')
-                .ok_or_else(|| format!("bad sim option {part:?}: expected key=value"))?;
-            let bad = |what: &str| format!("bad sim option {key}={value:?}: {what}");
-            match key {
-                "texture" => scenario.texture = value.parse::<TextureSpec>()?,
-                "noise" => scenario.noise = value.parse::<NoiseLevel>()?,
-                "seed" => scenario.seed = value.parse().map_err(|_| bad("not an integer"))?,
-                "altitude" => {
-                    scenario.altitude_m = Some(value.parse().map_err(|_| bad("not a number"))?)
-                }
-                "fps" => fps = Some(value.parse().map_err(|_| bad("not a number"))?),
-                "duration" => {
-                    scenario.duration_s = value.parse().map_err(|_| bad("not a number"))?
-                }
-                "rest" => scenario.rest_s = value.parse().map_err(|_| bad("not a number"))?,
-                "size" => {
-                    let (w, h) = value.split_once('x').ok_or_else(|| bad("expected WxH"))?;
-                    let w = w.parse().map_err(|_| bad("bad width"))?;
-                    let h = h.parse().map_err(|_| bad("bad height"))?;
-                    size = Some((w, h));
-                }
-                _ => {
-                    return Err(bad(
-                        "unknown key (texture, noise, seed, altitude, fps, duration, size, rest)",
-                    ))
-                }
+            )),
+            None => Err(format!("bad source {s:?}: expected replay:DIR")),
+        }
+    }
+}
+
+/// The options of a `sim:` source (after the prefix).
+#[cfg(feature = "sim")]
+fn parse_sim(rest: &str) -> Result<SourceSpec, String> {
+    let mut parts = rest.split(',');
+    let trajectory: Trajectory = parts.next().unwrap_or("").parse()?;
+    let mut scenario = Scenario {
+        trajectory,
+        duration_s: 3600.0,
+        ..Scenario::default()
+    };
+    let (mut size, mut fps) = (None, None);
+    for part in parts {
+        let (key, value) = part
+            .split_once('=')
+            .ok_or_else(|| format!("bad sim option {part:?}: expected key=value"))?;
+        let bad = |what: &str| format!("bad sim option {key}={value:?}: {what}");
+        match key {
+            "texture" => scenario.texture = value.parse::<TextureSpec>()?,
+            "noise" => scenario.noise = value.parse::<NoiseLevel>()?,
+            "seed" => scenario.seed = value.parse().map_err(|_| bad("not an integer"))?,
+            "altitude" => {
+                scenario.altitude_m = Some(value.parse().map_err(|_| bad("not a number"))?)
+            }
+            "fps" => fps = Some(value.parse().map_err(|_| bad("not a number"))?),
+            "duration" => scenario.duration_s = value.parse().map_err(|_| bad("not a number"))?,
+            "rest" => scenario.rest_s = value.parse().map_err(|_| bad("not a number"))?,
+            "size" => {
+                let (w, h) = value.split_once('x').ok_or_else(|| bad("expected WxH"))?;
+                let w = w.parse().map_err(|_| bad("bad width"))?;
+                let h = h.parse().map_err(|_| bad("bad height"))?;
+                size = Some((w, h));
+            }
+            _ => {
+                return Err(bad(
+                    "unknown key (texture, noise, seed, altitude, fps, duration, size, rest)",
+                ))
             }
         }
-        Ok(Self::Sim {
-            scenario,
-            size,
-            fps,
-        })
     }
+    Ok(SourceSpec::Sim {
+        scenario,
+        size,
+        fps,
+    })
 }
 
 /// Opens the source described by `spec`, its frames read by the CME flow
 /// estimator (the video backends deliver CME buffers).
 pub fn open(spec: &SourceSpec, camera: &CameraSettings) -> Result<CameraSource, SourceError> {
     let backend: Box<dyn VideoBackend> = match spec {
+        #[cfg(feature = "sim")]
         SourceSpec::Sim {
             scenario,
             size,
@@ -178,7 +193,19 @@ mod tests {
     use super::*;
 
     #[test]
-    fn parses_sources() {
+    fn parses_replay_sources() {
+        assert_eq!(
+            "replay:/data/set".parse::<SourceSpec>(),
+            Ok(SourceSpec::Replay("/data/set".into()))
+        );
+        for bad in ["replay:", "cam"] {
+            assert!(bad.parse::<SourceSpec>().is_err(), "{bad} accepted");
+        }
+    }
+
+    #[cfg(feature = "sim")]
+    #[test]
+    fn parses_sim_sources() {
         let SourceSpec::Sim {
             scenario: s,
             size,
@@ -193,18 +220,18 @@ mod tests {
         assert_eq!(s.noise, NoiseLevel::None);
         assert_eq!((s.seed, size, fps), (7, Some((240, 240)), Some(20.0)));
         assert_eq!(s.rest_s, 0.5);
-        assert_eq!(
-            "replay:/data/set".parse::<SourceSpec>(),
-            Ok(SourceSpec::Replay("/data/set".into()))
-        );
-        for bad in [
-            "sim:nope",
-            "sim:squares,seed=x",
-            "sim:squares,foo=1",
-            "replay:",
-            "cam",
-        ] {
+        for bad in ["sim:nope", "sim:squares,seed=x", "sim:squares,foo=1"] {
             assert!(bad.parse::<SourceSpec>().is_err(), "{bad} accepted");
         }
+    }
+
+    #[cfg(not(feature = "sim"))]
+    #[test]
+    fn sim_sources_need_the_simulator() {
+        let e = "sim:squares".parse::<SourceSpec>().unwrap_err();
+        assert!(
+            e.contains("no simulator") && e.contains("replay:DIR"),
+            "{e}"
+        );
     }
 }

@@ -27,9 +27,10 @@ struct Cli {
     /// TOML config file: `source`, `links`, `data_dir`, `sonar`, `gyro` and a `[params]` table.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
-    /// Frame source: `sim:TRAJECTORY[,texture=X,noise=L,seed=N,altitude=M,fps=F,size=WxH,duration=S]`
+    /// Frame source: `replay:DIR` plays a recorded dataset in a loop;
+    /// `sim:TRAJECTORY[,texture=X,noise=L,seed=N,altitude=M,fps=F,size=WxH,duration=S,rest=S]`
     /// (squares, circles, hover-yaw, flight) runs the simulated rig in real
-    /// time; `replay:DIR` plays a recorded dataset in a loop.
+    /// time (builds with the `sim` feature, the default; not the card's).
     #[arg(long, value_name = "SOURCE")]
     source: Option<String>,
     /// MAVLink link, repeatable: `udpout:HOST:PORT`, `udpin:HOST:PORT`,

@@ -4,4 +4,5 @@ pub mod bench;
 pub mod eval;
 pub mod param;
 pub mod replay;
+#[cfg(feature = "sim")]
 pub mod sim;

@@ -308,7 +308,7 @@ fn kalman(value: &mut f32, variance: &mut f32, z: f32, r: f32) {
     *variance *= 1.0 - gain;
 }
 
-#[cfg(all(test, feature = "std"))]
+#[cfg(all(test, feature = "sim"))]
 mod tests {
     use super::*;
     use crate::sim::rng::Rng;

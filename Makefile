@@ -27,10 +27,17 @@ $(VENV)/.installed: tests/interop/requirements.txt
 	$(VENV)/bin/pip install --quiet -r tests/interop/requirements.txt
 	touch $@
 
+## make check: formatting, and clippy on every feature set that ships: the
+## host (default, with the simulator), the card (std,rpi; std alone is the
+## card without hardware access), generic Linux boards (std,linux-hal) and
+## the no_std core.
 check:
 	$(CARGO) fmt --all -- --check
 	$(CARGO) clippy --all-targets -- -D warnings
-	$(CARGO) build --lib --no-default-features
+	$(CARGO) clippy --all-targets --no-default-features --features std -- -D warnings
+	$(CARGO) clippy --all-targets --no-default-features --features std,rpi -- -D warnings
+	$(CARGO) clippy --all-targets --no-default-features --features std,linux-hal -- -D warnings
+	$(CARGO) clippy --lib --no-default-features -- -D warnings
 
 unit:
 	$(CARGO) test --release

@@ -95,9 +95,9 @@ param_table! {
     BflowGyroCom = "BFLOW_GYRO_COM", Int, [0, 1], [], 1, "", RW, Restart, "derotate the flow with the gyro before the similarity fit (0 off, 1 on)";
     FlowSource = "FLOW_SOURCE", Int, [0, 3], [], 0, "", RO, Restart, "flow source in use: 0 VideoCore CME (the only one this build has)";
     FlowMinQual = "FLOW_MIN_QUAL", Int, [0, 255], [], 1, "", RW, Live, "frames below this quality are left out of the integrated flow";
-    ImageWidth = "IMAGE_WIDTH", Int, [64, 1920], [], 480, "px", RW, Restart, "camera frame width";
-    ImageHeight = "IMAGE_HEIGHT", Int, [64, 1088], [], 480, "px", RW, Restart, "camera frame height";
-    CamFps = "CAM_FPS", Int, [1, 120], [], 30, "Hz", RW, Restart, "camera frame rate";
+    ImageWidth = "IMAGE_WIDTH", Int, [64, 1920], [], 480, "px", RW, Restart, "camera frame width (recorded datasets keep their own)";
+    ImageHeight = "IMAGE_HEIGHT", Int, [64, 1088], [], 480, "px", RW, Restart, "camera frame height (recorded datasets keep their own)";
+    CamFps = "CAM_FPS", Int, [1, 120], [], 30, "Hz", RW, Restart, "camera frame rate (recorded datasets keep their own)";
     CamFx = "CAM_FX", Real, [1, 10000], [], 531.97, "px", RW, Restart, "focal length along x";
     CamFy = "CAM_FY", Real, [1, 10000], [], 531.90, "px", RW, Restart, "focal length along y";
     CamCx = "CAM_CX", Real, [0, 2000], [], 239.5, "px", RW, Restart, "principal point x";

@@ -2,9 +2,8 @@
 //!
 //! Reads every file under `src/` (except the binaries, which sit on top),
 //! finds each `crate::MODULE` path and checks MODULE's layer against the
-//! file's own. Modules on the same layer are independent of each other.
-//! Unit-test modules at the end of a file (`#[cfg(test)]` / `#[cfg(all(test,
-//! …))]`) may use the simulator's doubles, so they are not read.
+//! file's own, unit tests included. Modules on the same layer are
+//! independent of each other.
 
 use std::collections::BTreeSet;
 use std::fs;
@@ -47,17 +46,6 @@ fn module_of(src: &Path, file: &Path) -> String {
     name.trim_end_matches(".rs").to_string()
 }
 
-/// The text of `source` before its trailing unit-test module.
-fn without_tests(source: &str) -> &str {
-    let markers = ["#[cfg(test)]\nmod tests", "#[cfg(all(test"];
-    let end = markers
-        .iter()
-        .filter_map(|m| source.find(m))
-        .min()
-        .unwrap_or(source.len());
-    &source[..end]
-}
-
 /// Every top-level module named as `crate::NAME` in `text`.
 fn imported_modules(text: &str) -> BTreeSet<String> {
     let mut found = BTreeSet::new();
@@ -92,7 +80,7 @@ fn no_module_imports_from_its_own_layer_or_above() {
         let own = layer_of(&module)
             .unwrap_or_else(|| panic!("{}: module `{module}` has no layer", file.display()));
         let source = fs::read_to_string(file).expect("read source");
-        for used in imported_modules(without_tests(&source)) {
+        for used in imported_modules(&source) {
             if used == module {
                 continue;
             }
@@ -134,10 +122,10 @@ fn every_top_level_module_has_a_layer() {
 #[test]
 fn the_checker_sees_an_upward_import() {
     let text = "use crate::link::hub;\nfn f() { crate::app::run(); }\n#[cfg(test)]\nmod tests { use crate::sim::Rig; }";
-    let found = imported_modules(without_tests(text));
+    let found = imported_modules(text);
     assert_eq!(
         found.into_iter().collect::<Vec<_>>(),
-        ["app".to_string(), "link".to_string()]
+        ["app".to_string(), "link".to_string(), "sim".to_string()]
     );
     assert!(imported_modules("$crate::x and notcrate::y").is_empty());
 }

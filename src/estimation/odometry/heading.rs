@@ -308,10 +308,29 @@ fn kalman(value: &mut f32, variance: &mut f32, z: f32, r: f32) {
     *variance *= 1.0 - gain;
 }
 
-#[cfg(all(test, feature = "sim"))]
+#[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::rng::Rng;
+    use crate::estimation::motion::ransac::SplitMix64;
+
+    /// Gaussian noise for the synthetic gyro readings (Box-Muller).
+    struct Rng(SplitMix64);
+
+    impl Rng {
+        fn new(seed: u64) -> Self {
+            Self(SplitMix64::new(seed))
+        }
+
+        fn uniform(&mut self) -> f64 {
+            (self.0.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+        }
+
+        fn gaussian(&mut self) -> f64 {
+            let u1 = 1.0 - self.uniform();
+            let u2 = self.uniform();
+            libm::sqrt(-2.0 * libm::log(u1)) * libm::cos(core::f64::consts::TAU * u2)
+        }
+    }
 
     const DT: f32 = 1.0 / 30.0;
 

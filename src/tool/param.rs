@@ -7,7 +7,7 @@ use clap::{Args, Subcommand};
 
 use crate::link::client::{Client, ClientError};
 use crate::link::transport::LinkUrl;
-use crate::params::{self, ParamKind, TABLE};
+use crate::params::{self, Apply, ParamKind, TABLE};
 
 /// Arguments of `piflow param`.
 #[derive(Args, Debug)]
@@ -28,7 +28,9 @@ pub struct ParamArgs {
 
 #[derive(Subcommand, Debug)]
 enum Action {
-    /// Print the parameter table (no sensor needed).
+    /// Print the parameter table (no sensor needed). "(restart)" marks the
+    /// parameters that take effect at the next start of piflowd; the others
+    /// act at once, "(read-only)" ones report a fact.
     Describe {
         /// Markdown, as in docs/parameters.md.
         #[arg(long)]
@@ -117,7 +119,11 @@ fn describe_text() -> String {
             d.name,
             params::format_value(d, d.default),
             d.unit,
-            if d.read_only { " (read-only)" } else { "" },
+            match (d.read_only, d.apply) {
+                (true, _) => " (read-only)",
+                (false, Apply::Restart) => " (restart)",
+                (false, Apply::Live) => "",
+            },
             d.description
         ));
     }

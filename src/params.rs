@@ -123,6 +123,8 @@ param_table! {
     SonarKalL1 = "SONAR_KAL_L1", Real, [0, 1], [], 0.8461, "", RW, Restart, "alpha-beta filter position gain";
     SonarKalL2 = "SONAR_KAL_L2", Real, [0, 100], [], 6.2034, "", RW, Restart, "alpha-beta filter velocity gain";
     SonarTimeout = "SONAR_TIMEOUT", Int, [50, 10000], [], 500, "ms", RW, Restart, "age after which the distance is reported unknown (-1)";
+    SonarMin = "SONAR_MIN", Real, [0, 2], [], 0.3, "m", RW, Restart, "shortest valid range reading (the HRLV-EZ4 reads 0.3 m for anything closer)";
+    SonarMax = "SONAR_MAX", Real, [0.5, 10], [], 5.0, "m", RW, Restart, "readings at or beyond this are no target (the HRLV-EZ4 reads 5 m)";
     SonarBaud = "SONAR_BAUD", Int, [1200, 115200], [1200, 2400, 4800, 9600, 19200, 38400, 57600, 115200], 9600, "Bd", RW, Restart, "sonar serial speed";
     ThrCamPrio = "THR_CAM_PRIO", Int, [0, 99], [], 50, "", RW, Restart, "SCHED_FIFO priority of the camera/pipeline thread (0: normal)";
     ThrCamCore = "THR_CAM_CORE", Int, [-1, 63], [], 2, "", RW, Restart, "CPU core of the camera/pipeline thread (-1: any)";

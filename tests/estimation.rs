@@ -5,6 +5,7 @@
 use nalgebra::{UnitQuaternion, Vector3};
 use piflow::estimation::flow::cme::{self, CmeFrame};
 use piflow::estimation::flow::{FlowVector, MotionField};
+use piflow::estimation::frame::{FrameProcessor, ProcessorConfig, SensorFrame};
 use piflow::estimation::motion::CameraModel;
 use piflow::estimation::odometry::{
     latest_range, latest_range_reading, FrameStatus, Pipeline, PipelineConfig,
@@ -401,7 +402,7 @@ fn hovering_is_valid_zero_motion() {
 }
 
 #[test]
-fn failures_give_quality_zero_and_no_guess() {
+fn failures_give_quality_zero_and_no_guess_and_no_range_keeps_the_image_motion() {
     let mut pipeline = Pipeline::new(config());
     let samples = gyro(Vector3::zeros(), 200_000);
     let empty = MotionField::new(480, 480);
@@ -415,7 +416,17 @@ fn failures_give_quality_zero_and_no_guess() {
     let b = a.advance(&still([0.3, 0.0, 0.0], [0.0; 3]), DT_US as f32 * 1e-6);
     let good = field(&cam, &a, &b);
     let e = pipeline.process(&good, DT_US, 2 * DT_US, &samples, None);
-    assert_eq!((e.quality, e.status), (0, FrameStatus::NoRange));
+    // Without a range the image motion stands, with the image's quality;
+    // there is just no metric velocity.
+    let mut ranged = Pipeline::new(config());
+    ranged.process(&empty, 0, DT_US, &samples, Some(0.5));
+    let with_range = ranged.process(&good, DT_US, 2 * DT_US, &samples, Some(0.5));
+    assert_eq!(e.status, FrameStatus::NoRange);
+    assert!(e.quality > 200, "{e:?}");
+    assert_eq!(
+        (e.quality, e.flow_rad),
+        (with_range.quality, with_range.flow_rad)
+    );
     assert_eq!(e.velocity, [0.0; 2]);
     assert_eq!(e.position, [0.0; 2]);
     assert_eq!(e.distance_m, None);
@@ -690,4 +701,54 @@ fn standing_still_reads_as_still_despite_an_unknown_gyro_bias() {
         "{:?}",
         e.position
     );
+}
+
+/// Frames of a camera at 0.5 m moving at 0.3 m/s along x, with `reading`
+/// as every range reading, through the frame processor.
+fn processed_with_range(reading: f32) -> Vec<piflow::estimation::odometry::Estimate> {
+    let cam = camera();
+    let mut processor = FrameProcessor::new(ProcessorConfig {
+        pipeline: config(),
+        ..ProcessorConfig::default()
+    });
+    let motion = still([0.3, 0.0, 0.0], [0.0; 3]);
+    let mut pose = Pose::level(0.5, 0.0);
+    let mut frame = SensorFrame::boxed();
+    let mut out = Vec::new();
+    for k in 0..6u64 {
+        let next = pose.advance(&motion, DT_US as f32 * 1e-6);
+        frame.t_us = k * DT_US;
+        frame.field = field(&cam, &pose, &next);
+        frame.range.clear();
+        frame
+            .range
+            .push(RangeSample {
+                t_us: frame.t_us,
+                distance_m: reading,
+            })
+            .unwrap();
+        out.extend(processor.process(&frame));
+        pose = next;
+    }
+    out
+}
+
+#[test]
+fn readings_outside_the_range_limits_are_no_distance() {
+    let good = processed_with_range(0.5);
+    assert!(good.iter().all(|e| e.status == FrameStatus::Ok), "{good:?}");
+    assert!((good[4].velocity[0] - 0.3).abs() < 0.01, "{:?}", good[4]);
+    // A no-target reading (5 m), one beyond it and nonsense: the image
+    // motion stays, the metric velocity goes.
+    for reading in [5.0, 7.0, 1e38, f32::INFINITY, 0.1, -1.0] {
+        for e in processed_with_range(reading) {
+            assert_eq!(e.status, FrameStatus::NoRange, "{reading}: {e:?}");
+            assert_eq!((e.velocity, e.distance_m), ([0.0; 2], None), "{reading}");
+            assert!(e.quality > 200, "{reading}: {e:?}");
+            assert!(
+                e.flow_rad[1].abs() > 1e-3,
+                "{reading}: the flow angles stay"
+            );
+        }
+    }
 }

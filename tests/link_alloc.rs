@@ -10,7 +10,7 @@ use piflow::camera::ReplayBackend;
 use piflow::dataset::DatasetWriter;
 use piflow::estimation::flow::cme::CmeFlow;
 use piflow::estimation::odometry::Estimate;
-use piflow::estimation::RangeSample;
+use piflow::estimation::{RangeLimits, RangeSample};
 use piflow::link::flow_window::FlowAccumulator;
 use piflow::link::hub::{Hub, Identity, Sink};
 use piflow::link::messages::{self, FlowContext};
@@ -108,6 +108,7 @@ fn accumulating_building_and_queueing_do_not_allocate() {
             focal_px: [532.0, 532.0],
             range: acc.last_range(),
             range_timeout_us: 500_000,
+            range_limits: RangeLimits::default(),
             temperature_c: None,
         };
         outbox.broadcast(&messages::optical_flow_rad(&window, &ctx));

@@ -321,6 +321,7 @@ impl ServiceLoop {
             focal_px: output.focal_px,
             range,
             range_timeout_us: output.range_timeout.as_micros() as Micros,
+            range_limits: output.range_limits,
             temperature_c: temperature,
         };
         if output.messages.optical_flow_rad {

@@ -11,6 +11,7 @@ use crate::estimation::motion::camera::{CameraModel, Intrinsics};
 use crate::estimation::motion::ransac::RansacConfig;
 use crate::estimation::odometry::PipelineConfig;
 use crate::estimation::time::Micros;
+use crate::estimation::RangeLimits;
 use crate::params::{ParamId, Params};
 use crate::platform::rt::ThreadRt;
 use crate::sensors::gyro_source::{BiasSource, GyroSourceConfig};
@@ -59,6 +60,8 @@ pub struct OutputSettings {
     pub range_timeout: Duration,
     /// Focal lengths (px) that turn flow angles into OPTICAL_FLOW's pixels.
     pub focal_px: [f32; 2],
+    /// Valid range readings (SONAR_MIN/MAX).
+    pub range_limits: RangeLimits,
 }
 
 /// The camera: frame size and rate of sources that take them (the
@@ -180,7 +183,15 @@ impl OutputSettings {
             stats_period: (stats > 0).then(|| Duration::from_secs(stats)),
             range_timeout: millis(p, ParamId::SonarTimeout),
             focal_px: [p.f32(ParamId::CamFx), p.f32(ParamId::CamFy)],
+            range_limits: range_limits(p),
         }
+    }
+}
+
+fn range_limits(p: &Params) -> RangeLimits {
+    RangeLimits {
+        min_m: p.f32(ParamId::SonarMin),
+        max_m: p.f32(ParamId::SonarMax),
     }
 }
 
@@ -223,6 +234,7 @@ fn processor(p: &Params, camera: CameraModel) -> ProcessorConfig {
         },
         use_gyro: p.int(ParamId::GyroEnable) != 0 && p.int(ParamId::BflowGyroCom) != 0,
         use_range: p.int(ParamId::SonarEnable) != 0,
+        range_limits: range_limits(p),
         gyro_offset,
     }
 }

@@ -5,7 +5,7 @@
 use super::flow::MotionField;
 use super::odometry::{latest_range_reading, Estimate, Pipeline, PipelineConfig, RANGE_VOTERS};
 use super::time::Micros;
-use super::{GyroSample, RangeSample};
+use super::{GyroSample, RangeLimits, RangeSample};
 
 /// Most gyro samples a frame can carry (800 Hz at 2 fps).
 pub const MAX_GYRO_PER_FRAME: usize = 512;
@@ -66,6 +66,8 @@ pub struct ProcessorConfig {
     pub use_gyro: bool,
     /// Whether range readings are used (metric velocity, distance).
     pub use_range: bool,
+    /// Readings outside these are not used.
+    pub range_limits: RangeLimits,
     /// A calibrated gyro bias subtracted from every sample (rad/s).
     pub gyro_offset: [f32; 3],
 }
@@ -76,6 +78,7 @@ impl Default for ProcessorConfig {
             pipeline: PipelineConfig::default(),
             use_gyro: true,
             use_range: true,
+            range_limits: RangeLimits::default(),
             gyro_offset: [0.0; 3],
         }
     }
@@ -158,17 +161,14 @@ impl FrameProcessor {
         Some(estimate)
     }
 
-    /// Keeps the latest valid readings of `frame` (all of them when the
-    /// range is not used: none).
+    /// Keeps the latest valid readings of `frame` (within the range limits;
+    /// none when the range is not used).
     fn take_ranges(&mut self, frame: &SensorFrame) {
         if !self.config.use_range {
             return;
         }
-        for r in frame
-            .range
-            .iter()
-            .filter(|r| r.distance_m.is_finite() && r.distance_m > 0.0)
-        {
+        let limits = self.config.range_limits;
+        for r in frame.range.iter().filter(|r| limits.accepts(r.distance_m)) {
             if self.ranges.is_full() {
                 self.ranges.remove(0);
             }

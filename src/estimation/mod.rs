@@ -25,6 +25,33 @@ pub struct GyroSample {
     pub rate: [f32; 3],
 }
 
+/// The distances a rangefinder can measure: readings outside are not
+/// distances (the HRLV-EZ4 reads its maximum when it sees no target).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RangeLimits {
+    /// Shortest valid reading, m.
+    pub min_m: f32,
+    /// Readings at or beyond this are no target, m.
+    pub max_m: f32,
+}
+
+impl Default for RangeLimits {
+    /// The HRLV-EZ4's: 0.3 m (closer targets also read 0.3) to 5 m (no target).
+    fn default() -> Self {
+        Self {
+            min_m: 0.3,
+            max_m: 5.0,
+        }
+    }
+}
+
+impl RangeLimits {
+    /// Whether `distance_m` is a distance the sensor measured.
+    pub fn accepts(&self, distance_m: f32) -> bool {
+        distance_m.is_finite() && distance_m >= self.min_m && distance_m < self.max_m
+    }
+}
+
 /// One rangefinder reading.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct RangeSample {

@@ -37,7 +37,8 @@ pub struct Estimate {
     /// only with the configured bias (the online z bias comes from the image);
     /// `None` without a gyro (or samples not covering the interval).
     pub gyro_rad: Option<[f32; 3]>,
-    /// Metric velocity of the sensor over the ground along x and y (m/s).
+    /// Metric velocity of the sensor over the ground along x and y (m/s);
+    /// only with status `Ok` (0 without a range).
     pub velocity: [f32; 2],
     /// Rotation rate about the optical axis (rad/s): from the gyro once its
     /// bias is known ([`heading`]), from the image until then.
@@ -46,7 +47,9 @@ pub struct Estimate {
     pub yaw: f32,
     /// Scale change of the image over the interval (1 = no change).
     pub scale: f32,
-    /// Quality 0–255; 0 means the frame failed and the motion values are void.
+    /// Quality 0–255 of the image motion (flow angles, yaw), whether or not
+    /// a range is known; 0 means the frame failed and the motion values are
+    /// void.
     pub quality: u8,
     /// Number of RANSAC inliers.
     pub inliers: u16,
@@ -55,7 +58,8 @@ pub struct Estimate {
     pub position: [f32; 2],
     /// Tilt-corrected distance to the ground used for scaling (m), if known.
     pub distance_m: Option<f32>,
-    /// What happened to the frame; anything but `Ok` comes with quality 0.
+    /// What happened to the frame; anything but `Ok` and `NoRange` comes
+    /// with quality 0.
     pub status: FrameStatus,
 }
 
@@ -74,8 +78,8 @@ pub enum FrameStatus {
     TooFewVectors,
     /// No consistent motion (too few inliers or too low an inlier ratio).
     NoConsensus,
-    /// The image motion was measured (flow, yaw) but there is no valid
-    /// range, so there is no metric velocity.
+    /// The image motion was measured (flow, yaw, quality > 0) but there is
+    /// no valid range, so there is no metric velocity.
     NoRange,
 }
 
@@ -438,6 +442,9 @@ impl Pipeline {
         self.yaw = wrap_angle(self.yaw + turn);
         est.yaw = self.yaw;
 
+        // The quality describes the image alone: the flow angles are good
+        // with or without a range (an autopilot may have its own).
+        est.quality = self.quality(&fit);
         let Some(range) = range else {
             self.hold_position(t_us, dt);
             est.position = self.position;
@@ -454,7 +461,6 @@ impl Pipeline {
             t_us,
         });
         est.position = self.position;
-        est.quality = self.quality(&fit);
         est
     }
 

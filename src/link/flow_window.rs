@@ -5,7 +5,7 @@
 //! it: flow and gyro angles over the frames with enough quality, the true
 //! accumulated interval, and the average quality of all frames.
 
-use crate::estimation::odometry::Estimate;
+use crate::estimation::odometry::{Estimate, FrameStatus};
 use crate::estimation::time::Micros;
 use crate::estimation::RangeSample;
 
@@ -23,7 +23,8 @@ pub struct FlowWindow {
     pub gyro_rad: Option<[f32; 3]>,
     /// Average quality over all frames of the window (failed frames count 0).
     pub quality: u8,
-    /// Mean metric velocity of the integrated frames (m/s).
+    /// Mean metric velocity of the integrated frames that had a range
+    /// (m/s); 0 when none had.
     pub velocity: [f32; 2],
     /// Frames seen / frames integrated.
     pub frames: u32,
@@ -40,6 +41,8 @@ pub struct FlowAccumulator {
     gyro_missing: bool,
     quality_sum: u32,
     velocity_sum: [f32; 2],
+    /// Integrated frames with a metric velocity.
+    velocity_frames: u32,
     last_range: Option<RangeSample>,
     temperature_c: Option<f32>,
 }
@@ -55,6 +58,7 @@ impl FlowAccumulator {
             gyro_missing: false,
             quality_sum: 0,
             velocity_sum: [0.0; 2],
+            velocity_frames: 0,
             last_range: None,
             temperature_c: None,
         }
@@ -86,8 +90,11 @@ impl FlowAccumulator {
                 *s += v;
             }
         }
-        self.velocity_sum[0] += e.velocity[0];
-        self.velocity_sum[1] += e.velocity[1];
+        if e.status == FrameStatus::Ok {
+            self.velocity_frames += 1;
+            self.velocity_sum[0] += e.velocity[0];
+            self.velocity_sum[1] += e.velocity[1];
+        }
     }
 
     /// Records a rangefinder reading (kept across windows).
@@ -116,8 +123,8 @@ impl FlowAccumulator {
         if let Some(q) = self.quality_sum.checked_div(w.frames) {
             w.quality = q.min(255) as u8;
         }
-        if w.integrated_frames > 0 {
-            let n = w.integrated_frames as f32;
+        if self.velocity_frames > 0 {
+            let n = self.velocity_frames as f32;
             w.velocity = [self.velocity_sum[0] / n, self.velocity_sum[1] / n];
         }
         // Unknown (not zero) when a frame lacked the gyro or no frame came.
@@ -127,6 +134,7 @@ impl FlowAccumulator {
         self.gyro_missing = false;
         self.quality_sum = 0;
         self.velocity_sum = [0.0; 2];
+        self.velocity_frames = 0;
         w
     }
 }
@@ -145,6 +153,28 @@ mod tests {
             quality,
             ..Estimate::default()
         }
+    }
+
+    #[test]
+    fn frames_without_a_range_add_flow_but_no_velocity() {
+        let mut acc = FlowAccumulator::new(1);
+        acc.add(&estimate(1_000, 200, [0.01, 0.0], None));
+        acc.add(&Estimate {
+            status: FrameStatus::NoRange,
+            velocity: [0.0; 2],
+            ..estimate(2_000, 200, [0.01, 0.0], None)
+        });
+        let w = acc.take();
+        assert_eq!(w.integrated_frames, 2);
+        assert!((w.flow_rad[0] - 0.02).abs() < 1e-6);
+        assert_eq!(w.velocity, [0.3, -0.1], "the mean of the ranged frame only");
+        acc.add(&Estimate {
+            status: FrameStatus::NoRange,
+            velocity: [0.0; 2],
+            ..estimate(3_000, 200, [0.01, 0.0], None)
+        });
+        let w = acc.take();
+        assert_eq!((w.integrated_frames, w.velocity), (1, [0.0; 2]));
     }
 
     #[test]

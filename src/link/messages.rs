@@ -11,13 +11,8 @@ use std::sync::atomic::{AtomicU16, Ordering};
 
 use super::flow_window::FlowWindow;
 use crate::estimation::time::Micros;
-use crate::estimation::RangeSample;
+use crate::estimation::{RangeLimits, RangeSample};
 use crate::params::{ParamKind, Params, COUNT, TABLE};
-
-/// Smallest distance the HRLV-EZ4 reports (cm).
-pub const RANGE_MIN_CM: u16 = 30;
-/// Largest distance the HRLV-EZ4 reports (cm).
-pub const RANGE_MAX_CM: u16 = 500;
 
 /// Parameter encoding advertised in AUTOPILOT_VERSION: values are C-cast to
 /// float (an INT32 of 12 travels as 12.0).
@@ -37,6 +32,8 @@ pub struct FlowContext {
     pub range: Option<RangeSample>,
     /// Age after which a range reading counts as lost (µs).
     pub range_timeout_us: Micros,
+    /// Readings outside these are not distances (SONAR_MIN/MAX).
+    pub range_limits: RangeLimits,
     /// Sensor temperature, if known.
     pub temperature_c: Option<f32>,
 }
@@ -46,9 +43,7 @@ impl FlowContext {
     fn valid_range(&self) -> Option<RangeSample> {
         let r = self.range?;
         let age = self.now_us.saturating_sub(r.t_us);
-        let cm = r.distance_m * 100.0;
-        // The HRLV-EZ4 reports 5000 mm when it sees no target.
-        let in_limits = cm >= RANGE_MIN_CM as f32 && cm < RANGE_MAX_CM as f32;
+        let in_limits = self.range_limits.accepts(r.distance_m);
         (age <= self.range_timeout_us && in_limits).then_some(r)
     }
 
@@ -108,18 +103,23 @@ pub fn optical_flow(w: &FlowWindow, ctx: &FlowContext) -> MavMessage {
     })
 }
 
+/// A distance in whole centimetres, as DISTANCE_SENSOR carries it.
+fn centimetres(m: f32) -> u16 {
+    (m * 100.0).round().clamp(0.0, f32::from(u16::MAX)) as u16
+}
+
 /// DISTANCE_SENSOR: downward ultrasound; a lost or out-of-range reading is
 /// sent with signal_quality 1 ("invalid").
 pub fn distance_sensor(ctx: &FlowContext) -> MavMessage {
     let range = ctx.valid_range();
     let (current, quality) = match range {
-        Some(r) => ((r.distance_m * 100.0).round() as u16, 100),
+        Some(r) => (centimetres(r.distance_m), 100),
         None => (0, 1),
     };
     MavMessage::DISTANCE_SENSOR(DISTANCE_SENSOR_DATA {
         time_boot_ms: (range.map(|r| r.t_us).unwrap_or(ctx.now_us) / 1000) as u32,
-        min_distance: RANGE_MIN_CM,
-        max_distance: RANGE_MAX_CM,
+        min_distance: centimetres(ctx.range_limits.min_m),
+        max_distance: centimetres(ctx.range_limits.max_m),
         current_distance: current,
         mavtype: MavDistanceSensor::MAV_DISTANCE_SENSOR_ULTRASOUND,
         id: ctx.sensor_id,
@@ -275,6 +275,7 @@ mod tests {
             focal_px: [500.0, 500.0],
             range,
             range_timeout_us: 500_000,
+            range_limits: RangeLimits::default(),
             temperature_c: Some(31.5),
         }
     }

@@ -8,6 +8,7 @@ use plotters::prelude::*;
 
 use super::replay::{load_and_replay, PipelineArgs, ReplayError, ReplayRow};
 use crate::dataset::{Meta, TruthRow};
+use crate::estimation::odometry::FrameStatus;
 
 /// Command-line options of `piflow eval`.
 #[derive(clap::Args, Debug)]
@@ -32,7 +33,7 @@ pub struct EvalArgs {
 pub struct Evaluation {
     /// Frame intervals evaluated.
     pub frames: usize,
-    /// Intervals with quality > 0.
+    /// Intervals with a metric velocity (status `Ok`: quality > 0 and a range).
     pub valid_frames: usize,
     /// Still period at the start, excluded from the error means (s).
     pub rest_s: f64,
@@ -168,8 +169,9 @@ pub fn evaluate(paired: &[Paired<'_>], rest_s: f64) -> Evaluation {
     for p in paired {
         let e = &p.row.estimate;
         let moving = p.since_start_us >= rest_us;
-        valid += usize::from(e.quality > 0);
-        if moving && e.quality > 0 {
+        let measured = e.status == FrameStatus::Ok;
+        valid += usize::from(measured);
+        if moving && measured {
             let dv = [
                 f64::from(e.velocity[0]) - p.truth.vx,
                 f64::from(e.velocity[1]) - p.truth.vy,
@@ -341,7 +343,7 @@ fn draw(paired: &[Paired<'_>], file: &Path, text: bool) -> DrawResult {
     let pick = |f: &dyn Fn(&Paired<'_>) -> f64| -> Vec<(f64, f64)> {
         paired
             .iter()
-            .filter(|p| p.row.estimate.quality > 0)
+            .filter(|p| p.row.estimate.status == FrameStatus::Ok)
             .map(|p| (t(p), f(p)))
             .collect()
     };
@@ -561,6 +563,11 @@ mod tests {
                 velocity,
                 yaw,
                 quality,
+                status: if quality > 0 {
+                    FrameStatus::Ok
+                } else {
+                    FrameStatus::NoConsensus
+                },
                 ..Estimate::default()
             },
             selection: Selection::NoMotionInfo,

@@ -36,7 +36,7 @@ use crate::estimation::frame::{FrameProcessor, ProcessorConfig};
 use crate::estimation::time::Micros;
 use crate::link::flow_window::FlowAccumulator;
 use crate::link::hub::{Hub, Identity, Outbox, Sink};
-use crate::link::messages::{self, FlowContext};
+use crate::link::messages::{self, DistanceCadence, FlowContext};
 use crate::link::saver::{Persistence, Saver};
 use crate::link::service::{ExitRequest, Service};
 use crate::params::Store;
@@ -206,6 +206,7 @@ pub fn run_with_source(
         camera_alive,
         latency: LatencyStats::default(),
         window_latency: LatencyStats::default(),
+        distance: DistanceCadence::default(),
     };
     let exit = service_loop.run(&mut hub, &mut service, &mut outbox, stop);
     frames_stop.store(true, Ordering::Relaxed);
@@ -237,6 +238,7 @@ struct ServiceLoop {
     camera_alive: Arc<AtomicBool>,
     latency: LatencyStats,
     window_latency: LatencyStats,
+    distance: DistanceCadence,
 }
 
 impl ServiceLoop {
@@ -330,7 +332,7 @@ impl ServiceLoop {
         if output.messages.optical_flow {
             outbox.broadcast(&messages::optical_flow(&window, &ctx));
         }
-        if output.messages.distance_sensor {
+        if output.messages.distance_sensor && self.distance.due(ctx.valid_range()) {
             outbox.broadcast(&messages::distance_sensor(&ctx));
         }
         if let Some(t) = window.newest_frame_us {

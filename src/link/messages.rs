@@ -40,7 +40,7 @@ pub struct FlowContext {
 
 impl FlowContext {
     /// The range reading if it is fresh and within the sensor's limits.
-    fn valid_range(&self) -> Option<RangeSample> {
+    pub fn valid_range(&self) -> Option<RangeSample> {
         let r = self.range?;
         let age = self.now_us.saturating_sub(r.t_us);
         let in_limits = self.range_limits.accepts(r.distance_m);
@@ -101,6 +101,31 @@ pub fn optical_flow(w: &FlowWindow, ctx: &FlowContext) -> MavMessage {
         flow_rate_x: rate[0],
         flow_rate_y: rate[1],
     })
+}
+
+/// When DISTANCE_SENSOR goes out: once per new reading, so an autopilot
+/// fuses every reading exactly once, and once when the range becomes
+/// unknown (sent as invalid), then not again until a reading arrives.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct DistanceCadence {
+    last_sent_us: Option<Micros>,
+    unknown_sent: bool,
+}
+
+impl DistanceCadence {
+    /// Whether to send DISTANCE_SENSOR now, for the valid reading `range`
+    /// ([`FlowContext::valid_range`]).
+    pub fn due(&mut self, range: Option<RangeSample>) -> bool {
+        match range {
+            Some(r) if self.last_sent_us != Some(r.t_us) => {
+                self.last_sent_us = Some(r.t_us);
+                self.unknown_sent = false;
+                true
+            }
+            Some(_) => false,
+            None => !std::mem::replace(&mut self.unknown_sent, true),
+        }
+    }
 }
 
 /// A distance in whole centimetres, as DISTANCE_SENSOR carries it.
@@ -267,6 +292,27 @@ pub fn protocol_version() -> MavMessage {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn each_reading_is_sent_once_and_a_loss_once() {
+        let mut cadence = DistanceCadence::default();
+        let reading = |t_us| RangeSample {
+            t_us,
+            distance_m: 1.0,
+        };
+        assert!(cadence.due(None), "unknown at start: said once");
+        assert!(!cadence.due(None));
+        assert!(cadence.due(Some(reading(100))));
+        assert!(!cadence.due(Some(reading(100))), "the same reading again");
+        assert!(cadence.due(Some(reading(200))));
+        assert!(cadence.due(None), "lost: said once");
+        assert!(!cadence.due(None));
+        assert!(
+            !cadence.due(Some(reading(200))),
+            "never the same reading twice"
+        );
+        assert!(cadence.due(Some(reading(300))), "back with a new reading");
+    }
 
     fn ctx(range: Option<RangeSample>) -> FlowContext {
         FlowContext {

@@ -45,7 +45,13 @@ def test_every_message_decodes_with_wire_conventions(daemon_factory, datasets):
     span = (rad[-1]._rx_us - rad[0]._rx_us) / 1e6
     rate = (len(rad) - 1) / span
     assert abs(rate - FLOW_RATE_HZ) < 1.5, f"OPTICAL_FLOW_RAD at {rate:.1f} Hz"
-    assert abs(len(flow) - len(rad)) <= 1 and abs(len(dist) - len(rad)) <= 1
+    assert abs(len(flow) - len(rad)) <= 1
+    # DISTANCE_SENSOR once per sonar reading (10 Hz, minus dropouts), so an
+    # autopilot fuses each reading once.
+    valid = [m for m in dist if m.signal_quality == 100]
+    stamps = [m.time_boot_ms for m in valid]
+    assert len(stamps) == len(set(stamps)), "a reading was sent twice"
+    assert 0.6 * 10 * span <= len(valid) <= 10 * span + 2, (len(valid), span)
 
     good = [m for m in rad if m.quality > 0]
     assert len(good) > 0.8 * len(rad), "squares on grass at nominal noise tracks"

@@ -165,19 +165,22 @@ impl Service {
         self.streams.retain(|s| s.next < COUNT);
     }
 
+    /// PARAM_REQUEST_READ: by name when `index` is −1 (the protocol's only
+    /// "use the id" value), by index otherwise.
     fn read(&mut self, link: usize, index: i16, name: &str, sink: &mut dyn Sink) {
-        let found = if index >= 0 {
-            Some(index as usize).filter(|&i| i < COUNT)
-        } else {
+        let by_name = index == -1;
+        let found = if by_name {
             params::lookup(name)
+        } else {
+            usize::try_from(index).ok().filter(|&i| i < COUNT)
         };
         match found.and_then(|i| messages::param_value(&self.params, i)) {
             Some(m) => sink.send(link, &m),
             None => {
-                let why = if index >= 0 {
-                    ParamError::BadIndex(index as i64)
-                } else {
+                let why = if by_name {
                     ParamError::Unknown(name.to_string())
+                } else {
+                    ParamError::BadIndex(i64::from(index))
                 };
                 warn(sink, link, &why.to_string());
             }
@@ -265,10 +268,9 @@ impl Service {
     }
 
     fn storage(&mut self, link: usize, action: f32, sink: &mut dyn Sink) -> MavResult {
-        let action = action as i32;
-        if !matches!(action, 0 | 1 | 2 | 4) {
+        let Some(action @ (0 | 1 | 2 | 4)) = whole(action) else {
             return MavResult::MAV_RESULT_DENIED;
-        }
+        };
         // Taken out for the duration, so that the values can change meanwhile.
         let Some(persistence) = self.persistence.take() else {
             warn(sink, link, "no data directory: storage unavailable");
@@ -314,8 +316,10 @@ impl Service {
     }
 
     fn reboot_shutdown(&mut self, autopilot: f32, computer: f32) -> MavResult {
-        let action = (autopilot as i32).max(computer as i32);
-        match action {
+        let (Some(autopilot), Some(computer)) = (whole(autopilot), whole(computer)) else {
+            return MavResult::MAV_RESULT_DENIED;
+        };
+        match autopilot.max(computer) {
             0 => MavResult::MAV_RESULT_ACCEPTED,
             1 => {
                 self.exit = Some(ExitRequest::Reboot);
@@ -337,11 +341,13 @@ impl Service {
         p: [f32; 4],
         sink: &mut dyn Sink,
     ) {
-        let reply = match p[0] as i64 {
-            0 => Some(messages::heartbeat(true)),
-            22 => messages::param_value(&self.params, p[1].max(0.0) as usize),
-            148 => Some(self.autopilot_version()),
-            300 => Some(messages::protocol_version()),
+        let reply = match whole(p[0]) {
+            Some(0) => Some(messages::heartbeat(true)),
+            Some(22) => whole(p[1])
+                .and_then(|i| usize::try_from(i).ok())
+                .and_then(|i| messages::param_value(&self.params, i)),
+            Some(148) => Some(self.autopilot_version()),
+            Some(300) => Some(messages::protocol_version()),
             _ => None,
         };
         match reply {
@@ -358,6 +364,14 @@ impl Service {
         let sw = self.params.int(ParamId::SysSwVer) as u32;
         messages::autopilot_version(sw, ((sys as u64) << 8) | comp as u64)
     }
+}
+
+/// A command parameter that stands for a whole number (an action, a
+/// message id): `None` unless finite and integral, so 2.5 or NaN selects
+/// nothing.
+fn whole(value: f32) -> Option<i32> {
+    let fits = value.is_finite() && value.fract() == 0.0 && value.abs() <= i32::MAX as f32;
+    fits.then_some(value as i32)
 }
 
 fn warn(sink: &mut dyn Sink, link: usize, text: &str) {
@@ -493,8 +507,11 @@ mod tests {
         );
         s.handle(&inbound(0, read(-1, "NO_SUCH")), &mut r);
         s.handle(&inbound(0, read(COUNT as i16, "")), &mut r);
+        // Only −1 means "by name": other negative indices are bad indices.
+        s.handle(&inbound(0, read(-2, "BFLOW_RATE")), &mut r);
+        s.handle(&inbound(0, read(i16::MIN, "BFLOW_RATE")), &mut r);
         assert_eq!(values(&r).len(), 2);
-        assert_eq!(statustexts(&r), 2);
+        assert_eq!(statustexts(&r), 4);
     }
 
     #[test]
@@ -656,6 +673,41 @@ mod tests {
             .sent
             .iter()
             .any(|(_, m)| matches!(m, MavMessage::PROTOCOL_VERSION(_))));
+    }
+
+    #[test]
+    fn whole_number_parameters_must_be_whole() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = service(Some(Store::new(dir.path())));
+        let mut r = Recorder::default();
+        let real = MavParamType::MAV_PARAM_TYPE_REAL32;
+        s.handle(&inbound(0, set_msg("BFLOW_RATE", 40.0, real, 50)), &mut r);
+        let before = r.sent.len();
+        let storage = MavCmd::MAV_CMD_PREFLIGHT_STORAGE;
+        let reboot = MavCmd::MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN;
+        let request = MavCmd::MAV_CMD_REQUEST_MESSAGE;
+        for (cmd, p1, p2) in [
+            (storage, 2.5, 0.0),
+            (storage, 4.9, 0.0),
+            (storage, f32::NAN, 0.0),
+            (reboot, 1.5, 0.0),
+            (reboot, 0.0, f32::INFINITY),
+            (request, f32::NAN, 0.0),
+            (request, 22.0, 1.5),
+        ] {
+            s.handle(&inbound(0, command(cmd, p1, p2, 50)), &mut r);
+        }
+        let results: Vec<MavResult> = acks(&r).into_iter().map(|(_, result)| result).collect();
+        assert_eq!(results, vec![MavResult::MAV_RESULT_DENIED; 7]);
+        assert_eq!(s.params().f32(ParamId::BflowRate), 40.0, "nothing reset");
+        assert_eq!(s.exit_request(), None, "no restart");
+        let replies = &r.sent[before..];
+        assert!(
+            replies
+                .iter()
+                .all(|(_, m)| matches!(m, MavMessage::COMMAND_ACK(_))),
+            "nothing but the refusals was sent"
+        );
     }
 
     #[test]

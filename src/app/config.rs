@@ -120,6 +120,24 @@ pub struct DaemonConfig {
     pub sensors: SensorSpec,
 }
 
+/// The text of a `[params]` value: a number, or `true`/`false` for a 0/1
+/// switch; any other type is an error naming the parameter.
+fn toml_number(name: &str, value: &toml::Value) -> Result<String, String> {
+    let switch = crate::params::lookup(name)
+        .and_then(|i| crate::params::TABLE.get(i))
+        .is_some_and(|d| d.kind == crate::params::ParamKind::Int && d.min == 0.0 && d.max == 1.0);
+    match value {
+        toml::Value::Integer(i) => Ok(i.to_string()),
+        toml::Value::Float(f) => Ok(f.to_string()),
+        toml::Value::Boolean(b) if switch => Ok(u8::from(*b).to_string()),
+        other => Err(format!(
+            "{name}: expected a number{}, got a {}",
+            if switch { " or true/false" } else { "" },
+            other.type_str()
+        )),
+    }
+}
+
 /// The resolved configuration and the problems met on the way (each is
 /// reported; none stops the daemon).
 pub fn resolve(file: Option<&ConfigFile>, cli: &Overrides) -> (DaemonConfig, Vec<String>) {
@@ -129,13 +147,9 @@ pub fn resolve(file: Option<&ConfigFile>, cli: &Overrides) -> (DaemonConfig, Vec
     let mut params = Params::default();
     if let Some(table) = &file.params {
         for (name, value) in table {
-            let text = match value {
-                toml::Value::Integer(i) => i.to_string(),
-                toml::Value::Float(f) => f.to_string(),
-                toml::Value::Boolean(b) => u8::from(*b).to_string(),
-                other => other.to_string(),
-            };
-            if let Err(e) = params.set_text(name, &text) {
+            let set = toml_number(name, value)
+                .and_then(|text| params.set_text(name, &text).map_err(|e| e.to_string()));
+            if let Err(e) = set {
                 warnings.push(format!("config file: {e}"));
             }
         }
@@ -252,6 +266,32 @@ mod tests {
         let (config, _) = resolve(Some(&file), &Overrides::default());
         assert_eq!(config.params.f32(ParamId::BflowRate), 10.0);
         assert_eq!(config.params.int(ParamId::SysId), 5);
+    }
+
+    #[test]
+    fn params_of_the_wrong_type_are_errors() {
+        let file = ConfigFile::parse(
+            "[params]\nBFLOW_RATE = true\nSYS_ID = \"5\"\nGYRO_ENABLE = false\nSONAR_ENABLE = 1\n",
+        )
+        .unwrap();
+        let (config, warnings) = resolve(Some(&file), &Overrides::default());
+        assert_eq!(config.params.f32(ParamId::BflowRate), 20.0, "default kept");
+        assert_eq!(config.params.int(ParamId::SysId), 81, "default kept");
+        assert_eq!(
+            config.params.int(ParamId::GyroEnable),
+            0,
+            "a switch takes false"
+        );
+        assert_eq!(config.params.int(ParamId::SonarEnable), 1);
+        assert_eq!(warnings.len(), 2, "{warnings:?}");
+        assert!(
+            warnings[0].contains("BFLOW_RATE: expected a number, got a boolean"),
+            "{warnings:?}"
+        );
+        assert!(
+            warnings[1].contains("SYS_ID: expected a number, got a string"),
+            "{warnings:?}"
+        );
     }
 
     #[test]

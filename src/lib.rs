@@ -7,7 +7,8 @@
 //! |---|---|
 //! | estimation core (no_std) | [`estimation`]: flow fields, motion fit, odometry, the frame processor |
 //! | drivers (no_std) | [`drivers`]: L3GD20H, HRLV-EZ4, SC16IS752 |
-//! | platform (Linux) | [`platform`] (clock, tty, I2C/SPI/GPIO, real time, log), [`params`] |
+//! | platform (Linux) | [`platform`] (clock, tty, I2C/SPI/GPIO, files, real time, log) |
+//! | parameters | [`params`] (the table, validation, the store) |
 //! | services | [`sensors`] (reader threads), [`link`] (MAVLink), [`dataset`] (recordings) |
 //! | video | [`camera`] (video backends) |
 //! | simulation | `sim` (the simulated rig and chip models; feature `sim`, absent from the card's build) |

@@ -15,6 +15,11 @@ use std::fs;
 use std::io::{self, Write};
 use std::path::{Path, PathBuf};
 
+use crate::platform::files::read_bounded;
+
+/// Largest store read: one line per parameter is about 2 KiB.
+const MAX_STORE_BYTES: u64 = 64 * 1024;
+
 /// Numeric type of a parameter (MAV_PARAM_TYPE_INT32 or _REAL32 on the wire).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ParamKind {
@@ -454,7 +459,7 @@ impl Store {
     /// Loads the stored parameters: `Ok(None)` if nothing is stored yet.
     pub fn load(&self) -> Result<Option<(Params, Vec<String>)>, StoreError> {
         let path = self.path();
-        match fs::read(&path) {
+        match read_bounded(&path, MAX_STORE_BYTES) {
             Ok(bytes) => {
                 let text = String::from_utf8(bytes)
                     .map_err(|_| StoreError::Corrupt("not UTF-8 text".into()))?;

@@ -13,7 +13,8 @@ use std::path::{Path, PathBuf};
 const LAYERS: &[&[&str]] = &[
     &["estimation"],
     &["drivers"],
-    &["platform", "params"],
+    &["platform"],
+    &["params"],
     &["sensors", "link", "dataset"],
     &["camera"],
     &["sim"],

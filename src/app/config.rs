@@ -24,6 +24,10 @@ use serde::Deserialize;
 use crate::app::inputs::{GyroSpec, SensorSpec};
 use crate::app::source::SourceSpec;
 use crate::link::transport::LinkUrl;
+use crate::platform::files::read_bounded_text;
+
+/// Largest config file read (a real one is a few hundred bytes).
+const MAX_CONFIG_BYTES: u64 = 64 * 1024;
 use crate::params::{Params, Store, StoreError};
 
 /// The TOML config file, as written.
@@ -64,8 +68,8 @@ impl ConfigFile {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_else(|| path.display().to_string());
-        let text =
-            std::fs::read_to_string(path).map_err(|e| ConfigError(format!("{name}: {e}")))?;
+        let text = read_bounded_text(path, MAX_CONFIG_BYTES)
+            .map_err(|e| ConfigError(format!("{name}: {e}")))?;
         Self::parse(&text).map_err(|e| ConfigError(format!("{name}: {e}")))
     }
 

@@ -3,6 +3,7 @@
 
 pub mod bridge;
 pub mod clock;
+pub mod files;
 pub mod hal;
 pub mod log;
 pub mod rt;

@@ -330,8 +330,11 @@ fn report_data_state(state: &DataState, config: &SystemConfig) {
     let (device, mount_point) = (part.device.display(), part.mount_point.display());
     match state {
         DataState::Mounted => log::info!("data partition {device} mounted read-write on {mount_point}"),
-        DataState::Recreated(reason) => log::warn!(
+        DataState::Recreated { reason, kept: false } => log::warn!(
             "data partition RECREATED: {reason}; {device} now holds an empty file system, parameters are back to defaults"
+        ),
+        DataState::Recreated { reason, kept: true } => log::warn!(
+            "data partition RECREATED: {reason}; {device} now holds a new file system with the parameters salvaged from the old one"
         ),
         DataState::InRam(reason) => log::error!(
             "data partition UNUSABLE: {reason}; {mount_point} is in RAM, nothing will persist until it is repaired"

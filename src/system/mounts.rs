@@ -7,8 +7,13 @@
 //! and replays the journal; a write probe then proves it is writable. A
 //! partition that fails either is overwritten with the empty ext4 image
 //! kept on the root (`data.template`), which squashfs stores compressed.
+//! Before that, the parameters are salvaged if they can be: a power cut can
+//! leave the journal torn (the kernel then refuses the mount), while the
+//! file system without the journal still holds the store as last
+//! checkpointed, CRC-checked like any other.
 
 use super::config::{DataPartition, Partition};
+use crate::params::{Params, Store};
 use nix::errno::Errno;
 use nix::mount::{mount, umount2, MntFlags, MsFlags};
 use std::fmt;
@@ -127,8 +132,14 @@ pub fn mount_boot(boot: &Partition) -> Result<(), MountError> {
 pub enum DataState {
     /// Mounted and writable as it was.
     Mounted,
-    /// It was blank or unreadable (the reason) and was recreated empty.
-    Recreated(String),
+    /// It was blank or unreadable (the reason) and was recreated, empty
+    /// but for the parameters salvaged from it (`kept`).
+    Recreated {
+        /// Why it was recreated.
+        reason: String,
+        /// Whether the parameters were salvaged.
+        kept: bool,
+    },
     /// It could not be used even after recreating it (the reason): data
     /// lives in RAM until the next boot.
     InRam(String),
@@ -182,6 +193,24 @@ fn try_data(data: &DataPartition) -> Result<(), Unusable> {
     Ok(())
 }
 
+/// The parameter store of a damaged data partition, read with the file
+/// system mounted read-only without its journal (`noload`); `None` when
+/// that does not mount or holds no valid store.
+fn salvage_params(part: &Partition) -> Option<Params> {
+    let flags = data_flags() | MsFlags::MS_RDONLY;
+    let device = part.device.to_string_lossy();
+    mount_one(&device, &part.mount_point, &part.fstype, flags, "noload").ok()?;
+    let loaded = Store::new(&part.mount_point).load();
+    if umount2(&part.mount_point, MntFlags::empty()).is_err() {
+        // Still mounted: rewriting the device under it is not safe.
+        return None;
+    }
+    match loaded {
+        Ok(Some((params, _))) => Some(params),
+        _ => None,
+    }
+}
+
 /// Writes, syncs and removes a small file: proves the file system takes writes.
 fn write_probe(dir: &Path) -> std::io::Result<()> {
     let path = dir.join(".write-probe");
@@ -224,18 +253,25 @@ pub fn mount_data(data: &DataPartition, wait: Duration) -> DataState {
     };
     let reason = match reason {
         Unusable::Absent(reason) => reason,
-        Unusable::Damaged(reason) => match write_template(&data.template, &part.device) {
-            Err(error) => format!(
-                "{reason}; recreating from {} failed: {error}",
-                data.template.display()
-            ),
-            Ok(_) => match try_data(data) {
-                Ok(()) => return DataState::Recreated(reason),
-                Err(Unusable::Absent(again) | Unusable::Damaged(again)) => {
-                    format!("{reason}; still unusable after recreating it: {again}")
-                }
-            },
-        },
+        Unusable::Damaged(reason) => {
+            let salvaged = salvage_params(part);
+            match write_template(&data.template, &part.device) {
+                Err(error) => format!(
+                    "{reason}; recreating from {} failed: {error}",
+                    data.template.display()
+                ),
+                Ok(_) => match try_data(data) {
+                    Ok(()) => {
+                        let store = Store::new(&part.mount_point);
+                        let kept = salvaged.is_some_and(|params| store.save(&params).is_ok());
+                        return DataState::Recreated { reason, kept };
+                    }
+                    Err(Unusable::Absent(again) | Unusable::Damaged(again)) => {
+                        format!("{reason}; still unusable after recreating it: {again}")
+                    }
+                },
+            }
+        }
     };
     let ram = mount_one(
         "tmpfs",

@@ -191,15 +191,19 @@ fn daemon_keeps_its_rate_and_flags_missing_sensors() {
     assert!(phase(3.7, 4.4).count() >= 8);
     assert!(phase(3.7, 4.4).all(|f| f.distance == -1.0));
     assert!(phase(5.0, 6.8).all(|f| f.distance == 1.5));
-    // DISTANCE_SENSOR follows the frames written into the pty.
+    // DISTANCE_SENSOR follows the frames written into the pty, one message
+    // per frame (every 100 ms: 19 in 1.9 s).
     let cm = |from: f64, to: f64| {
         distances
             .iter()
             .filter(move |d| d.0 > from && d.0 < to)
             .map(|d| d.1)
     };
-    assert!(cm(1.0, 2.9).count() >= 20 && cm(1.0, 2.9).all(|c| c == 150));
-    assert!(cm(5.0, 6.8).count() >= 20 && cm(5.0, 6.8).all(|c| c == 150));
+    for (from, to) in [(1.0, 2.9), (5.0, 6.8)] {
+        let n = cm(from, to).count();
+        assert!((15..=21).contains(&n), "{n} DISTANCE_SENSOR in {from}..{to} s");
+        assert!(cm(from, to).all(|c| c == 150));
+    }
     assert!(distances
         .iter()
         .filter(|d| d.0 > 3.7 && d.0 < 4.4)

@@ -147,7 +147,10 @@ pub fn run_with_source(
     .map_err(|e| DaemonError(e.to_string()))?;
     let mut outbox = hub.outbox();
     for n in notices {
-        report(&mut outbox, MavSeverity::MAV_SEVERITY_WARNING, n);
+        log::warn!(target: REPORTED, "{n}");
+    }
+    for n in start_notices(notices) {
+        notify(&mut outbox, MavSeverity::MAV_SEVERITY_WARNING, &n);
     }
     let persistence = config.data_dir.as_ref().map(|dir| {
         let mut reports = hub.outbox();
@@ -514,6 +517,26 @@ impl SensorWatch {
 
 /// Tells the operator: logs `text` (error for ERROR and worse, warning
 /// otherwise) as already reported and sends it as STATUSTEXT.
+/// Start-up problems sent as STATUSTEXT: a ground station shows a few
+/// lines, not thousands (a config file with a million bad keys); all of
+/// them are in the log.
+const MAX_START_NOTICES: usize = 8;
+
+/// The start-up notices to send: the first few, then how many more the
+/// log holds.
+fn start_notices(notices: &[String]) -> Vec<String> {
+    if notices.len() <= MAX_START_NOTICES {
+        return notices.to_vec();
+    }
+    let shown = MAX_START_NOTICES - 1;
+    let mut sent = notices[..shown].to_vec();
+    sent.push(format!(
+        "{} more start-up problems: see the log",
+        notices.len() - shown
+    ));
+    sent
+}
+
 fn report(outbox: &mut Outbox, severity: MavSeverity, text: &str) {
     use MavSeverity::*;
     let level = match severity {
@@ -544,5 +567,24 @@ fn sleep_until(t_us: Micros, stop: &AtomicBool) -> bool {
             return true;
         }
         thread::sleep(Duration::from_micros((t_us - now).min(100_000)));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn many_start_up_problems_are_summarised() {
+        let few: Vec<String> = (0..3).map(|i| format!("problem {i}")).collect();
+        assert_eq!(start_notices(&few), few);
+        let many: Vec<String> = (0..1_000_000).map(|i| format!("problem {i}")).collect();
+        let sent = start_notices(&many);
+        assert_eq!(sent.len(), MAX_START_NOTICES);
+        assert_eq!(sent[0], "problem 0");
+        assert_eq!(
+            sent[MAX_START_NOTICES - 1],
+            "999993 more start-up problems: see the log"
+        );
     }
 }

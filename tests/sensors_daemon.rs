@@ -201,7 +201,10 @@ fn daemon_keeps_its_rate_and_flags_missing_sensors() {
     };
     for (from, to) in [(1.0, 2.9), (5.0, 6.8)] {
         let n = cm(from, to).count();
-        assert!((15..=21).contains(&n), "{n} DISTANCE_SENSOR in {from}..{to} s");
+        assert!(
+            (15..=21).contains(&n),
+            "{n} DISTANCE_SENSOR in {from}..{to} s"
+        );
         assert!(cm(from, to).all(|c| c == 150));
     }
     assert!(distances

@@ -77,8 +77,6 @@ pub struct CameraSettings {
     pub fps: f32,
     /// CME vectors with a larger SAD are dropped (BFLOW_V_THLD).
     pub max_sad: u16,
-    /// Intrinsics and distortion (CAM_*), unless the source knows better.
-    pub model: CameraModel,
 }
 
 /// Real-time set-up of the daemon's own threads (the sensor threads' is
@@ -116,7 +114,7 @@ pub struct Settings {
 impl Settings {
     /// Reads every parameter once.
     pub fn from_params(p: &Params) -> Settings {
-        let model = camera_model(p);
+        let processor = processor(p);
         Settings {
             identity: IdentitySettings {
                 system: int_u8(p, ParamId::SysId),
@@ -128,10 +126,9 @@ impl Settings {
                 width: p.int(ParamId::ImageWidth) as u32,
                 height: p.int(ParamId::ImageHeight) as u32,
                 fps: p.f32(ParamId::CamFps),
-                max_sad: p.int(ParamId::BflowVThld).clamp(0, u16::MAX as i64) as u16,
-                model,
+                max_sad: processor.pipeline.max_sad,
             },
-            processor: processor(p, model),
+            processor,
             gyro: (p.int(ParamId::GyroEnable) != 0).then(|| gyro(p)),
             sonar: (p.int(ParamId::SonarEnable) != 0).then(|| sonar(p)),
             threads: ThreadSettings {
@@ -214,13 +211,17 @@ fn camera_model(p: &Params) -> CameraModel {
     }
 }
 
-fn processor(p: &Params, camera: CameraModel) -> ProcessorConfig {
+/// GYRO_BIAS_X/Y/Z, rad/s.
+fn calibrated_gyro_bias(p: &Params) -> [f32; 3] {
+    [ParamId::GyroBiasX, ParamId::GyroBiasY, ParamId::GyroBiasZ].map(|id| p.f32(id))
+}
+
+/// The per-frame estimation with the lens of the CAM_* parameters.
+fn processor(p: &Params) -> ProcessorConfig {
     let defaults = PipelineConfig::default();
-    let gyro_offset =
-        [ParamId::GyroBiasX, ParamId::GyroBiasY, ParamId::GyroBiasZ].map(|id| p.f32(id));
     ProcessorConfig {
         pipeline: PipelineConfig {
-            camera,
+            camera: camera_model(p),
             ransac: RansacConfig {
                 threshold: p.f32(ParamId::RansacThr),
                 confidence: p.f32(ParamId::RansacConf),
@@ -235,7 +236,7 @@ fn processor(p: &Params, camera: CameraModel) -> ProcessorConfig {
         use_gyro: p.int(ParamId::GyroEnable) != 0 && p.int(ParamId::BflowGyroCom) != 0,
         use_range: p.int(ParamId::SonarEnable) != 0,
         range_limits: range_limits(p),
-        gyro_offset,
+        gyro_offset: calibrated_gyro_bias(p),
     }
 }
 
@@ -244,8 +245,7 @@ fn processor(p: &Params, camera: CameraModel) -> ProcessorConfig {
 /// start-up.
 fn gyro(p: &Params) -> GyroSourceConfig {
     let defaults = GyroSourceConfig::default();
-    let stored = [ParamId::GyroBiasX, ParamId::GyroBiasY, ParamId::GyroBiasZ].map(|id| p.f32(id));
-    let bias = if stored.iter().any(|&b| b != 0.0) {
+    let bias = if calibrated_gyro_bias(p).iter().any(|&b| b != 0.0) {
         BiasSource::Stored([0.0; 3])
     } else {
         defaults.bias

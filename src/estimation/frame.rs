@@ -121,16 +121,6 @@ impl FrameProcessor {
         }
     }
 
-    /// The settings.
-    pub fn config(&self) -> &ProcessorConfig {
-        &self.config
-    }
-
-    /// The pipeline (its gyro bias estimate and heading state).
-    pub fn pipeline(&self) -> &Pipeline {
-        &self.pipeline
-    }
-
     /// Forgets the previous frame: the next frame starts a new interval
     /// (after a gap in the source's time, e.g. a replay starting over).
     pub fn restart_interval(&mut self) {

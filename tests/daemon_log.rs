@@ -3,13 +3,14 @@
 //! elsewhere in the process is forwarded as STATUSTEXT once. (Its own file:
 //! the log and its notices are process-wide.)
 
+#[path = "common/udp.rs"]
+mod udp;
 use mavlink::dialects::common::MavMessage;
 use mavlink::{MavlinkReader, Message};
 use piflow::app::inputs::SensorSpec;
 use piflow::app::{config, run_daemon, Overrides};
 use piflow::platform::clock::monotonic_us;
 use piflow::platform::log::{self as system_log, RotatingFile};
-use std::net::UdpSocket;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Duration;
@@ -24,11 +25,7 @@ fn missing_sonar_and_other_warnings_reach_the_log_and_statustext_once() {
     let log_path = dir.path().join("piflowd.log");
     system_log::attach_file(RotatingFile::open(&log_path, 1 << 20, 1).unwrap());
 
-    let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
-    socket
-        .set_read_timeout(Some(Duration::from_millis(50)))
-        .unwrap();
-    let port = socket.local_addr().unwrap().port();
+    let (socket, port) = udp::listener(Duration::from_millis(50));
     let overrides = Overrides {
         source: Some("sim:hover-yaw,size=160x160,fps=20".into()),
         links: vec![format!("udpout:127.0.0.1:{port}")],

@@ -1,6 +1,8 @@
 //! The daemon in-process with the simulated rig, driven over UDP by the
 //! library's own ground station and checked with the mavlink crate.
 
+#[path = "common/udp.rs"]
+mod udp;
 use std::net::UdpSocket;
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
@@ -33,11 +35,7 @@ impl std::io::Read for Datagrams {
 #[test]
 fn daemon_streams_flow_and_serves_parameters() {
     let listen = free_port();
-    let watch = UdpSocket::bind("127.0.0.1:0").unwrap();
-    watch
-        .set_read_timeout(Some(Duration::from_millis(200)))
-        .unwrap();
-    let watch_port = watch.local_addr().unwrap().port();
+    let (watch, watch_port) = udp::listener(Duration::from_millis(200));
     let overrides = Overrides {
         links: vec![
             format!("udpin:127.0.0.1:{listen}"),

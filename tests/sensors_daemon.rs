@@ -8,6 +8,8 @@
 
 #[path = "common/pty.rs"]
 mod pty;
+#[path = "common/udp.rs"]
+mod udp;
 use mavlink::dialects::common::MavMessage;
 use mavlink::{MavlinkReader, Message};
 use piflow::app::inputs::GyroDevice;
@@ -19,7 +21,6 @@ use piflow::platform::clock::monotonic_us;
 use piflow::sim::chips::l3gd20h::{L3gd20hModel, MonotonicClock};
 use pty::Pty;
 use std::io::Write;
-use std::net::UdpSocket;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
@@ -71,11 +72,7 @@ fn daemon_keeps_its_rate_and_flags_missing_sensors() {
         })
     };
 
-    let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
-    socket
-        .set_read_timeout(Some(Duration::from_millis(50)))
-        .unwrap();
-    let port = socket.local_addr().unwrap().port();
+    let (socket, port) = udp::listener(Duration::from_millis(50));
     let overrides = Overrides {
         source: Some("sim:hover-yaw,size=160x160,fps=20".into()),
         links: vec![format!("udpout:127.0.0.1:{port}")],

@@ -19,7 +19,8 @@ use piflow::sim::{NoiseLevel, Rig, Scenario, TextureSpec, Trajectory};
 use piflow::tool::eval::{evaluate, pair, rest_of, Evaluation};
 use piflow::tool::replay::{replay, PipelineArgs, Recording};
 
-/// Simulates `seconds` of a scenario into `dir`, replays and evaluates it.
+/// Simulates `seconds` of a scenario at nominal noise into `dir`, replays
+/// and evaluates it.
 fn run(
     trajectory: Trajectory,
     texture: TextureSpec,
@@ -35,7 +36,14 @@ fn run(
         seed,
         ..Scenario::default()
     };
-    let mut rig = Rig::new(&scenario).expect("rig");
+    run_scenario(&scenario, dir)
+}
+
+/// Simulates `scenario` into `dir`, replays and evaluates it.
+fn run_scenario(scenario: &Scenario, dir: &Path) -> Evaluation {
+    let trajectory = scenario.trajectory;
+    let seconds = scenario.duration_s;
+    let mut rig = Rig::new(scenario).expect("rig");
     let mut writer = DatasetWriter::create(dir, rig.dataset_meta(), false).expect("dataset");
     while let Some(step) = rig.step() {
         writer.write_step(&step).expect("write");
@@ -54,6 +62,25 @@ fn run(
     let e = evaluate(&paired, rest_of(&ds.meta));
     eprintln!("{trajectory:?} {seconds} s: {e:?}");
     e
+}
+
+/// A rig standing still over a noiseless image gives identical frames, so
+/// every CME buffer after the first is all zeros: a still scene, with the
+/// quality of any good frame (not the "no motion information" of the
+/// stream's first buffer).
+#[test]
+fn a_still_noiseless_scene_reads_still_with_full_quality() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let scenario = Scenario {
+        texture: TextureSpec::Name("grass".into()),
+        duration_s: 3.0,
+        rest_s: 3.0,
+        noise: NoiseLevel::None,
+        ..Scenario::default()
+    };
+    let e = run_scenario(&scenario, dir.path());
+    assert_eq!(e.valid_frames, e.frames, "still frames failed: {e:?}");
+    assert!(e.quality_mean >= 200.0, "quality of a still scene: {e:?}");
 }
 
 fn assert_table_bars(name: &str, e: &Evaluation) {

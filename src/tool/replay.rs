@@ -419,9 +419,11 @@ mod tests {
         )
         .unwrap();
         assert_eq!(rows.len(), 3);
-        assert!(rows
-            .iter()
-            .all(|r| r.selection == Selection::NoMotionInfo && r.estimate.quality == 0));
+        // All-zero buffers after the first: a still scene, every vector kept.
+        assert!(rows.iter().all(
+            |r| matches!(r.selection, Selection::Vectors { kept: 8, .. })
+                && r.estimate.flow_rad == [0.0; 2]
+        ));
         let mut out = Vec::new();
         write_csv(&rows, &mut out).unwrap();
         let text = String::from_utf8(out).unwrap();

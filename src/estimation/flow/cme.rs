@@ -154,9 +154,10 @@ impl<'a> CmeFrame<'a> {
         ]))
     }
 
-    /// Whether the frame carries motion information. The first frame and
-    /// intra frames come as all-zero buffers (zero vectors *and* zero SAD);
-    /// a hovering camera gives zero vectors with non-zero SAD, which is data.
+    /// Whether any macroblock has a non-zero vector or SAD. The first
+    /// buffer of a stream comes all-zero (no reference frame); later, an
+    /// all-zero buffer means two identical frames (a still, noiseless
+    /// scene), and a hovering camera gives zero vectors with non-zero SAD.
     pub fn has_vectors(&self) -> bool {
         self.blocks().any(|(_, v)| v != CmeVector::default())
     }
@@ -196,8 +197,8 @@ pub fn block_centre(col: usize, row: usize) -> [f32; 2] {
 /// Outcome of turning one CME buffer into a [`MotionField`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Selection {
-    /// The buffer carries no motion information (first or intra frame); the
-    /// field is left empty.
+    /// The buffer carries no motion information (the stream's first, with
+    /// no reference frame); the field is left empty.
     NoMotionInfo,
     /// Vectors were selected.
     Vectors {
@@ -212,13 +213,19 @@ pub enum Selection {
 
 /// Fills `field` with the usable vectors of `frame`: skips the padding
 /// column, the blocks whose centre falls outside the image, and every vector
-/// whose SAD exceeds `max_sad`. A frame without vectors leaves the field
-/// empty and reports [`Selection::NoMotionInfo`].
-pub fn select(frame: &CmeFrame<'_>, max_sad: u16, field: &mut MotionField) -> Selection {
+/// whose SAD exceeds `max_sad`. The `first` buffer of a stream, when it is
+/// all-zero, leaves the field empty and reports [`Selection::NoMotionInfo`];
+/// any later all-zero buffer is a still scene (every vector zero).
+pub fn select(
+    frame: &CmeFrame<'_>,
+    max_sad: u16,
+    first: bool,
+    field: &mut MotionField,
+) -> Selection {
     field.clear();
     field.width = frame.width;
     field.height = frame.height;
-    if !frame.has_vectors() {
+    if first && !frame.has_vectors() {
         return Selection::NoMotionInfo;
     }
     let (mut kept, mut over_sad, mut outside) = (0, 0, 0);
@@ -310,7 +317,7 @@ impl<'a> ImvFile<'a> {
 pub struct CmeFlow {
     /// Vectors with a larger SAD are dropped (BFLOW_V_THLD).
     pub max_sad: u16,
-    /// What the last selection did.
+    /// What the last selection did; `None` before the first buffer.
     pub last: Option<Selection>,
 }
 
@@ -339,7 +346,8 @@ impl FlowEstimator for CmeFlow {
             });
         };
         let frame = CmeFrame::parse(bytes, width, height).map_err(FlowError::Cme)?;
-        self.last = Some(select(&frame, self.max_sad, field));
+        let first = self.last.is_none();
+        self.last = Some(select(&frame, self.max_sad, first, field));
         Ok(())
     }
 }
@@ -436,7 +444,7 @@ mod tests {
         let bytes = buffer(64, 32, |_, _| [6, (-2i8) as u8, 50, 0]);
         let frame = CmeFrame::parse(&bytes, 64, 32).unwrap();
         let mut field = MotionField::default();
-        let sel = select(&frame, 1000, &mut field);
+        let sel = select(&frame, 1000, false, &mut field);
         assert_eq!(
             sel,
             Selection::Vectors {
@@ -465,26 +473,36 @@ mod tests {
         });
         let frame = CmeFrame::parse(&bytes, 64, 32).unwrap();
         let mut field = MotionField::default();
-        select(&frame, u16::MAX, &mut field);
+        select(&frame, u16::MAX, false, &mut field);
         assert_eq!(field.vectors.len(), 8);
         assert!(field.vectors.iter().all(|v| v.prev[0] - v.cur[0] == 2.0));
     }
 
     #[test]
-    fn all_zero_frame_has_no_motion_but_hover_does() {
+    fn only_the_first_all_zero_frame_has_no_motion() {
         let zero = buffer(64, 32, |_, _| [0; 4]);
         let frame = CmeFrame::parse(&zero, 64, 32).unwrap();
         let mut field = MotionField::default();
         field.vectors.push(FlowVector::default()).unwrap();
         assert_eq!(
-            select(&frame, u16::MAX, &mut field),
+            select(&frame, u16::MAX, true, &mut field),
             Selection::NoMotionInfo
         );
         assert!(field.vectors.is_empty());
+        // Two identical frames later in the stream: a still scene.
+        assert_eq!(
+            select(&frame, u16::MAX, false, &mut field),
+            Selection::Vectors {
+                kept: 8,
+                over_sad: 0,
+                outside: 0
+            }
+        );
+        assert!(field.vectors.iter().all(|v| v.cur == v.prev));
 
         let hover = buffer(64, 32, |_, _| [0, 0, 120, 0]);
         let frame = CmeFrame::parse(&hover, 64, 32).unwrap();
-        select(&frame, u16::MAX, &mut field);
+        select(&frame, u16::MAX, true, &mut field);
         assert_eq!(field.vectors.len(), 8);
         assert!(field.vectors.iter().all(|v| v.cur == v.prev));
     }
@@ -497,7 +515,7 @@ mod tests {
         let frame = CmeFrame::parse(&bytes, 40, 20).unwrap();
         let mut field = MotionField::default();
         assert_eq!(
-            select(&frame, 200, &mut field),
+            select(&frame, 200, false, &mut field),
             Selection::Vectors {
                 kept: 1,
                 over_sad: 1,

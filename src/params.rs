@@ -138,7 +138,8 @@ param_table! {
     ThrSonarPrio = "THR_SONAR_PRIO", Int, [0, 99], [], 40, "", RW, Restart, "SCHED_FIFO priority of the sonar thread";
     ThrLinkPrio = "THR_LINK_PRIO", Int, [0, 99], [], 30, "", RW, Restart, "SCHED_FIFO priority of the MAVLink threads";
     ThrLinkCore = "THR_LINK_CORE", Int, [-1, 63], [], 1, "", RW, Restart, "CPU core of the MAVLink threads";
-    LinkMsgMask = "LINK_MSG_MASK", Int, [0, 7], [], 7, "", RW, Live, "messages sent: 1 OPTICAL_FLOW_RAD, 2 OPTICAL_FLOW, 4 DISTANCE_SENSOR";
+    LinkMsgMask = "LINK_MSG_MASK", Int, [-1, 7], [], -1, "", RW, Live, "messages sent: 1 OPTICAL_FLOW_RAD, 2 OPTICAL_FLOW, 4 DISTANCE_SENSOR; -1 what the autopilot reads (PX4 1+4, ArduPilot 2+4, unknown all)";
+    LinkAutopilot = "LINK_AUTOPILOT", Int, [0, 3], [], 0, "", RW, Live, "the autopilot: 0 detect from its HEARTBEAT, 1 PX4, 2 ArduPilot, 3 other (OPTICAL_FLOW flow_x/y in deci-pixels as the spec says)";
     LinkStatPer = "LINK_STAT_PER", Int, [0, 3600], [], 5, "s", RW, Live, "period of the link statistics (NAMED_VALUE_INT), 0 off";
     LinkBaud = "LINK_BAUD", Int, [9600, 3_000_000], [], 115200, "Bd", RW, Restart, "speed of serial links given without a speed";
 }

@@ -490,7 +490,7 @@ fn cme_buffers_through_the_pipeline() {
     assert_eq!(rows, 30);
     let frame = CmeFrame::parse(&buf, 480, 480).unwrap();
     let mut f = MotionField::default();
-    cme::select(&frame, 1000, &mut f);
+    cme::select(&frame, 1000, false, &mut f);
     let mut pipeline = Pipeline::new(PipelineConfig::default());
     let e = pipeline.process(&f, 0, DT_US, &gyro(motion.rate, 100_000), Some(0.46));
     assert_eq!(e.status, FrameStatus::Ok);

@@ -1,19 +1,23 @@
 //! The daemon's per-frame and per-tick work must not touch the heap: frame
-//! sources, the flow accumulator, message building and the non-blocking
-//! queues. A counting global allocator (per thread) proves it.
+//! sources, the frame-synchronous flow output (accumulation, message
+//! building, latency statistics) and the non-blocking queues. A counting
+//! global allocator (per thread) proves it.
 
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use mavlink::dialects::common::MavSeverity;
+use piflow::app::output::{FlowOutput, Latencies, LiveOutput};
+use piflow::app::settings::OutputSettings;
 use piflow::app::source::{CameraSource, FrameSource, SensorFrame};
 use piflow::camera::ReplayBackend;
 use piflow::dataset::DatasetWriter;
 use piflow::estimation::flow::cme::CmeFlow;
 use piflow::estimation::odometry::Estimate;
-use piflow::estimation::{RangeLimits, RangeSample};
-use piflow::link::flow_window::FlowAccumulator;
+use piflow::estimation::RangeSample;
+use piflow::link::autopilot::AutopilotDetector;
 use piflow::link::hub::{Hub, Identity, Sink};
-use piflow::link::messages::{self, FlowContext};
+use piflow::link::messages;
+use piflow::params::Params;
 use piflow::platform::rt::ThreadRt;
 use piflow::sim::source::SimBackend;
 use piflow::sim::{NoiseLevel, Rig, Scenario, Trajectory};
@@ -81,7 +85,14 @@ fn accumulating_building_and_queueing_do_not_allocate() {
     )
     .unwrap();
     let mut outbox = hub.outbox();
-    let mut acc = FlowAccumulator::new(1);
+    let settings = OutputSettings::from_params(&Params::default());
+    let live = LiveOutput {
+        settings,
+        // Nothing heard: every message, OPTICAL_FLOW for ArduPilot.
+        plan: settings.plan(&AutopilotDetector::default()),
+    };
+    let latencies = Mutex::new(Latencies::default());
+    let mut output = FlowOutput::new(1);
     let estimate = Estimate {
         t_us: 1_000_000,
         dt_us: 33_333,
@@ -90,30 +101,24 @@ fn accumulating_building_and_queueing_do_not_allocate() {
         quality: 200,
         ..Estimate::default()
     };
-    let range = RangeSample {
-        t_us: 990_000,
-        distance_m: 0.46,
-    };
     let before = allocations();
     for i in 0..100u64 {
-        acc.add(&Estimate {
-            t_us: estimate.t_us + i * 33_333,
-            ..estimate
-        });
-        acc.add_range(range);
-        let window = acc.take();
-        let ctx = FlowContext {
-            now_us: 1_000_000 + i * 50_000,
-            sensor_id: 77,
-            focal_px: [532.0, 532.0],
-            range: acc.last_range(),
-            range_timeout_us: 500_000,
-            range_limits: RangeLimits::default(),
-            temperature_c: None,
+        let t_us = estimate.t_us + i * 33_333;
+        let range = RangeSample {
+            t_us: t_us - 10_000,
+            distance_m: 0.46,
         };
-        outbox.broadcast(&messages::optical_flow_rad(&window, &ctx));
-        outbox.broadcast(&messages::optical_flow(&window, &ctx));
-        outbox.broadcast(&messages::distance_sensor(&ctx));
+        let e = Estimate { t_us, ..estimate };
+        output.frame(
+            t_us,
+            Some(&e),
+            Some(range),
+            None,
+            &live,
+            t_us + 1_000,
+            &mut outbox,
+            &latencies,
+        );
         outbox.broadcast(&messages::heartbeat(true));
         for m in messages::statustext_chunks(MavSeverity::MAV_SEVERITY_WARNING, "gyro back") {
             outbox.broadcast(&m);

@@ -42,13 +42,13 @@ fn daemon_streams_flow_and_serves_parameters() {
             format!("udpout:127.0.0.1:{watch_port}"),
         ],
         duration: Some(Duration::from_secs(4)),
-        params: vec!["BFLOW_RATE=25".into()],
+        params: vec!["BFLOW_RATE=20".into()],
         ..Overrides::default()
     };
     let (daemon_config, warnings) = config::resolve(None, &overrides);
     assert!(warnings.is_empty(), "{warnings:?}");
     // rest=0: the 2 s watched below must already see the rig turning.
-    let spec: SourceSpec = "sim:hover-yaw,noise=none,size=240x240,fps=20,rest=0"
+    let spec: SourceSpec = "sim:hover-yaw,noise=none,size=240x240,fps=30,rest=0"
         .parse()
         .unwrap();
     let camera = Settings::from_params(&daemon_config.params).camera;
@@ -58,11 +58,12 @@ fn daemon_streams_flow_and_serves_parameters() {
         run_with_source(&daemon_config, Some(Box::new(source)), None, &[], &stop)
     });
 
-    // Flow messages on the second link, at the configured rate.
+    // Flow messages on the second link: at 30 fps and BFLOW_RATE 20, one
+    // per 2 frames (15 Hz), every one covering 2 frame intervals.
     let mut reader = MavlinkReader::new(Datagrams(watch));
     let start = Instant::now();
     let (mut rad, mut heartbeats) = (0, 0);
-    let mut with_gyro = 0;
+    let (mut with_gyro, mut two_frames) = (0, 0);
     while start.elapsed() < Duration::from_millis(2000) {
         let Ok((header, msg)) = reader.read_any_message::<MavMessage>() else {
             continue;
@@ -74,14 +75,21 @@ fn daemon_streams_flow_and_serves_parameters() {
                 if m.quality > 0 && m.integrated_zgyro.is_finite() {
                     with_gyro += 1;
                 }
+                if (66_666..=66_667).contains(&m.integration_time_us) {
+                    two_frames += 1;
+                }
             }
             MavMessage::HEARTBEAT(_) => heartbeats += 1,
             _ => {}
         }
     }
     assert!(
-        (45..=55).contains(&rad),
-        "{rad} OPTICAL_FLOW_RAD in 2 s at 25 Hz"
+        (27..=33).contains(&rad),
+        "{rad} OPTICAL_FLOW_RAD in 2 s at 15 Hz"
+    );
+    assert!(
+        two_frames + 1 >= rad,
+        "{two_frames} of {rad} messages cover 2 frames"
     );
     assert!(
         (1..=3).contains(&heartbeats),
@@ -99,7 +107,7 @@ fn daemon_streams_flow_and_serves_parameters() {
     assert_eq!(names, expected);
     assert_eq!(
         gcs.get("BFLOW_RATE").unwrap().value,
-        25.0,
+        20.0,
         "command-line override"
     );
     assert_eq!(gcs.set("SONAR_TIMEOUT", "800").unwrap().value, 800.0);

@@ -2,14 +2,19 @@
 //!
 //! Threads:
 //! - the frame thread paces the frame source in real time, runs the
-//!   estimation pipeline and adds each estimate to the [`FlowAccumulator`];
-//! - the service thread (the caller's) sends the flow messages at BFLOW_RATE
-//!   and HEARTBEAT at 1 Hz whatever the camera does, answers parameter
-//!   requests and commands, and reports link statistics;
+//!   estimation pipeline and sends the flow messages frame-synchronously
+//!   ([`FlowOutput`]): every message covers the same whole number of
+//!   frames and leaves as soon as its last frame is processed;
+//! - the service thread (the caller's) sends HEARTBEAT at 1 Hz whatever the
+//!   camera does (and quality-0 flow at BFLOW_RATE while there is no
+//!   camera), answers parameter requests and commands, tells the autopilot
+//!   from its HEARTBEAT, hands the live output settings to the frame
+//!   thread ([`LiveOutput`]) and reports link statistics;
 //! - each link has its own reader and writer thread ([`Hub`]).
 //!
-//! Nothing in the frame path allocates or waits for I/O: estimates go into
-//! the accumulator under a short lock, messages into fixed-capacity queues.
+//! Nothing in the frame path allocates or waits for I/O: settings and
+//! latencies cross under short locks, messages go into fixed-capacity
+//! queues.
 //! The one exception is a change of a sensor's or the camera's state, which
 //! is logged (and sent as STATUSTEXT) once.
 //!
@@ -30,12 +35,14 @@ use mavlink::dialects::common::MavSeverity;
 
 use super::config::DaemonConfig;
 use crate::app::inputs::{GyroDevice, SensorInputs};
+use crate::app::output::{FlowOutput, Latencies, LatencySummary, LiveOutput};
 use crate::app::settings::{OutputSettings, Settings};
 use crate::app::source::{self, FrameSource, SensorFrame};
 use crate::estimation::frame::{FrameProcessor, ProcessorConfig};
 use crate::estimation::time::Micros;
-use crate::link::flow_window::FlowAccumulator;
-use crate::link::hub::{Hub, Identity, Outbox, Sink};
+use crate::link::autopilot::AutopilotDetector;
+use crate::link::flow_window::FlowWindow;
+use crate::link::hub::{Hub, Identity, Inbound, Outbox, Sink};
 use crate::link::messages::{self, DistanceCadence, FlowContext};
 use crate::link::saver::{Persistence, Saver};
 use crate::link::service::{ExitRequest, Service};
@@ -98,30 +105,6 @@ pub fn run_daemon(
     run_with_source(config, source, None, &notices, stop)
 }
 
-/// Latency from a frame's timestamp to the message carrying it.
-#[derive(Clone, Copy, Debug, Default)]
-pub struct LatencyStats {
-    /// Messages measured.
-    pub count: u64,
-    /// Sum of the latencies (µs).
-    pub sum_us: u64,
-    /// Largest latency (µs).
-    pub max_us: u64,
-}
-
-impl LatencyStats {
-    fn add(&mut self, us: u64) {
-        self.count += 1;
-        self.sum_us += us;
-        self.max_us = self.max_us.max(us);
-    }
-
-    /// Mean latency (µs), 0 without measurements.
-    pub fn mean_us(&self) -> u64 {
-        self.sum_us.checked_div(self.count).unwrap_or(0)
-    }
-}
-
 /// Like [`run_daemon`] with an already opened frame source (or none) and,
 /// when given, a gyro in place of `config.sensors.gyro`: the entry point for
 /// camera and sensor back-ends that the configuration cannot name.
@@ -159,9 +142,13 @@ pub fn run_with_source(
         }))
     });
     let mut service = Service::new(params.clone(), persistence, identity);
-    let accumulator = Arc::new(Mutex::new(FlowAccumulator::new(
-        settings.output.min_quality,
-    )));
+    let heard = AutopilotDetector::default();
+    let live = LiveOutput {
+        settings: settings.output,
+        plan: settings.output.plan(&heard),
+    };
+    let shared_live = Arc::new(Mutex::new(live));
+    let latencies = Arc::new(Mutex::new(Latencies::default()));
     let frames_stop = Arc::new(AtomicBool::new(false));
     let camera_alive = Arc::new(AtomicBool::new(source.is_some()));
     // Real sensors report their own state changes; the data watch covers
@@ -182,7 +169,10 @@ pub fn run_with_source(
                 processor: settings.processor_for(source.camera()),
                 range_timeout_us: settings.output.range_timeout.as_micros() as Micros,
                 source,
-                accumulator: Arc::clone(&accumulator),
+                output: FlowOutput::new(settings.output.min_quality),
+                live: Arc::clone(&shared_live),
+                current: live,
+                latencies: Arc::clone(&latencies),
                 outbox: hub.outbox(),
                 stop: Arc::clone(&frames_stop),
                 alive: Arc::clone(&camera_alive),
@@ -205,10 +195,11 @@ pub fn run_with_source(
         deadline_us: config
             .duration
             .map(|d| monotonic_us() + d.as_micros() as Micros),
-        accumulator,
         camera_alive,
-        latency: LatencyStats::default(),
-        window_latency: LatencyStats::default(),
+        live,
+        shared_live,
+        heard,
+        latencies,
         distance: DistanceCadence::default(),
     };
     let exit = service_loop.run(&mut hub, &mut service, &mut outbox, stop);
@@ -223,13 +214,17 @@ pub fn run_with_source(
         thread::sleep(EXIT_FLUSH);
     }
     hub.shutdown();
-    let l = service_loop.latency;
-    log::info!(
-        "frame-to-message latency: mean {} us, max {} us over {} messages",
-        l.mean_us(),
-        l.max_us,
-        l.count
-    );
+    if let Ok(l) = service_loop.latencies.lock() {
+        let t = l.total.summary();
+        log::info!(
+            "frame-to-message latency: p50 {} us, p99 {} us, mean {} us, max {} us over {} messages",
+            t.p50_us,
+            t.p99_us,
+            t.mean_us,
+            t.max_us,
+            t.count
+        );
+    }
     Ok(exit)
 }
 
@@ -237,10 +232,13 @@ pub fn run_with_source(
 struct ServiceLoop {
     start_us: Micros,
     deadline_us: Option<Micros>,
-    accumulator: Arc<Mutex<FlowAccumulator>>,
     camera_alive: Arc<AtomicBool>,
-    latency: LatencyStats,
-    window_latency: LatencyStats,
+    /// The output settings last handed to the frame thread.
+    live: LiveOutput,
+    shared_live: Arc<Mutex<LiveOutput>>,
+    heard: AutopilotDetector,
+    latencies: Arc<Mutex<Latencies>>,
+    /// DISTANCE_SENSOR while there is no camera.
     distance: DistanceCadence,
 }
 
@@ -277,13 +275,16 @@ impl ServiceLoop {
                 notify(outbox, severity, &notice.text);
             }
             let output = OutputSettings::from_params(service.params());
+            self.publish(output);
             if now >= next_heartbeat {
                 let healthy = self.camera_alive.load(Ordering::Relaxed);
                 outbox.broadcast(&messages::heartbeat(healthy));
                 next_heartbeat += 1_000_000;
             }
             if now >= next_flow {
-                self.send_flow(&output, now, outbox);
+                if !self.camera_alive.load(Ordering::Relaxed) {
+                    self.send_no_flow(&output, now, outbox);
+                }
                 let period = output.flow_period.as_micros() as Micros;
                 next_flow += period;
                 if next_flow <= now {
@@ -306,42 +307,80 @@ impl ServiceLoop {
             }
             let wait = Duration::from_micros(wake.saturating_sub(monotonic_us()));
             if let Some(request) = hub.recv(wait) {
+                self.listen(&request, outbox);
                 service.handle(&request, outbox);
             }
             now = monotonic_us();
         }
     }
 
-    fn send_flow(&mut self, output: &OutputSettings, now: Micros, outbox: &mut Outbox) {
-        let (window, range, temperature) = match self.accumulator.lock() {
-            Ok(mut acc) => {
-                acc.set_min_quality(output.min_quality);
-                (acc.take(), acc.last_range(), acc.temperature_c())
-            }
-            Err(_) => return,
+    /// Hands changed output settings (or a changed plan) to the frame
+    /// thread.
+    fn publish(&mut self, settings: OutputSettings) {
+        let live = LiveOutput {
+            settings,
+            plan: settings.plan(&self.heard),
         };
+        if live == self.live {
+            return;
+        }
+        if live.plan != self.live.plan {
+            log::info!(
+                "serving {}: OPTICAL_FLOW_RAD {}, OPTICAL_FLOW {} (flow_x/y {}), DISTANCE_SENSOR {}",
+                live.plan.autopilot.name(),
+                on_off(live.plan.messages.optical_flow_rad),
+                on_off(live.plan.messages.optical_flow),
+                if live.plan.ardupilot_flow_xy {
+                    "for ArduPilot"
+                } else {
+                    "in deci-pixels"
+                },
+                on_off(live.plan.messages.distance_sensor),
+            );
+        }
+        if let Ok(mut shared) = self.shared_live.lock() {
+            *shared = live;
+            self.live = live;
+        }
+    }
+
+    /// Tells the autopilot from the HEARTBEATs it sends.
+    fn listen(&mut self, request: &Inbound, outbox: &mut Outbox) {
+        let mavlink::dialects::common::MavMessage::HEARTBEAT(h) = &request.message else {
+            return;
+        };
+        if let Some(verdict) = self.heard.heartbeat(h) {
+            let text = format!(
+                "autopilot: {} (system {})",
+                verdict.name(),
+                request.header.system_id
+            );
+            report(outbox, MavSeverity::MAV_SEVERITY_INFO, &text);
+        }
+    }
+
+    /// Flow of quality 0 while there is no camera, so the autopilot sees a
+    /// sensor without an image rather than none.
+    fn send_no_flow(&mut self, output: &OutputSettings, now: Micros, outbox: &mut Outbox) {
+        let window = FlowWindow::default();
         let ctx = FlowContext {
             now_us: now,
             sensor_id: output.sensor_id,
             focal_px: output.focal_px,
-            range,
+            range: None,
             range_timeout_us: output.range_timeout.as_micros() as Micros,
             range_limits: output.range_limits,
-            temperature_c: temperature,
+            temperature_c: None,
         };
-        if output.messages.optical_flow_rad {
+        let plan = self.live.plan;
+        if plan.messages.optical_flow_rad {
             outbox.broadcast(&messages::optical_flow_rad(&window, &ctx));
         }
-        if output.messages.optical_flow {
-            outbox.broadcast(&messages::optical_flow(&window, &ctx));
+        if plan.messages.optical_flow {
+            outbox.broadcast(&messages::optical_flow(&window, &ctx, [0; 2]));
         }
-        if output.messages.distance_sensor && self.distance.due(ctx.valid_range()) {
+        if plan.messages.distance_sensor && self.distance.due(None) {
             outbox.broadcast(&messages::distance_sensor(&ctx));
-        }
-        if let Some(t) = window.newest_frame_us {
-            let latency = monotonic_us().saturating_sub(t);
-            self.latency.add(latency);
-            self.window_latency.add(latency);
         }
     }
 
@@ -349,6 +388,10 @@ impl ServiceLoop {
     /// over all links.
     fn send_stats(&mut self, hub: &Hub, service: &Service, now: Micros, outbox: &mut Outbox) {
         let ms = ((now - self.start_us) / 1000) as u32;
+        let latency: LatencySummary = match self.latencies.lock() {
+            Ok(mut l) => l.take_period(),
+            Err(_) => LatencySummary::default(),
+        };
         let sum = |f: &dyn Fn(&crate::link::hub::LinkStats) -> u64| -> i64 {
             hub.stats().iter().map(|s| f(s)).sum::<u64>() as i64
         };
@@ -363,17 +406,18 @@ impl ServiceLoop {
             ("RX_IGNORE", service.ignored_requests() as i64),
             ("TX_FRAMES", sum(&|s| s.tx_frames.load(Ordering::Relaxed))),
             ("TX_DROP", sum(&|s| s.tx_dropped.load(Ordering::Relaxed))),
-            ("LAT_US", self.window_latency.mean_us() as i64),
-            ("LAT_MAX_US", self.window_latency.max_us as i64),
+            ("LAT_US", latency.mean_us as i64),
+            ("LAT_MAX_US", latency.max_us as i64),
+            ("LAT_P50_US", latency.p50_us as i64),
+            ("LAT_P99_US", latency.p99_us as i64),
         ];
         for (name, value) in counters {
             outbox.broadcast(&messages::named_int(ms, name, value));
         }
-        self.window_latency = LatencyStats::default();
     }
 }
 
-/// The frame thread: source → frame processor → accumulator, in real time.
+/// The frame thread: source → frame processor → flow output, in real time.
 struct FrameWorker {
     source: Box<dyn FrameSource>,
     sensors: SensorInputs,
@@ -381,7 +425,11 @@ struct FrameWorker {
     data_watch: (bool, bool),
     processor: ProcessorConfig,
     range_timeout_us: Micros,
-    accumulator: Arc<Mutex<FlowAccumulator>>,
+    output: FlowOutput,
+    live: Arc<Mutex<LiveOutput>>,
+    /// The output settings of the frame being sent.
+    current: LiveOutput,
+    latencies: Arc<Mutex<Latencies>>,
     outbox: Outbox,
     stop: Arc<AtomicBool>,
     alive: Arc<AtomicBool>,
@@ -421,6 +469,7 @@ impl FrameWorker {
                     let o = now - source_t;
                     log::info!("source time {source_t} us = monotonic {now} us");
                     processor.restart_interval();
+                    self.output.restart();
                     o
                 }
             };
@@ -437,14 +486,25 @@ impl FrameWorker {
             let estimate = processor.process(&frame);
             let range_fresh = processor.range_used().is_some();
             watch.update(&frame, range_fresh, &mut self.outbox);
-            if let Ok(mut acc) = self.accumulator.lock() {
-                if let Some(e) = &estimate {
-                    acc.add(e);
-                }
-                if let Some(r) = processor.range_used() {
-                    acc.add_range(r);
-                }
-                acc.set_temperature(frame.temperature_c);
+            if let Ok(live) = self.live.lock() {
+                self.current = *live;
+            }
+            let change = self.output.frame(
+                frame.t_us,
+                estimate.as_ref(),
+                processor.range_used(),
+                frame.temperature_c,
+                &self.current,
+                monotonic_us(),
+                &mut self.outbox,
+                &self.latencies,
+            );
+            if let Some(c) = change {
+                let text = format!(
+                    "flow: 1 message per {} frames, {:.1} Hz at {:.1} fps",
+                    c.frames_per_message, c.rate_hz, c.fps
+                );
+                report(&mut self.outbox, MavSeverity::MAV_SEVERITY_INFO, &text);
             }
         }
     }
@@ -544,7 +604,8 @@ fn report(outbox: &mut Outbox, severity: MavSeverity, text: &str) {
         | MAV_SEVERITY_ALERT
         | MAV_SEVERITY_CRITICAL
         | MAV_SEVERITY_ERROR => log::Level::Error,
-        _ => log::Level::Warn,
+        MAV_SEVERITY_WARNING => log::Level::Warn,
+        _ => log::Level::Info,
     };
     log::log!(target: REPORTED, level, "{text}");
     notify(outbox, severity, text);
@@ -553,6 +614,14 @@ fn report(outbox: &mut Outbox, severity: MavSeverity, text: &str) {
 fn notify(outbox: &mut Outbox, severity: MavSeverity, text: &str) {
     for m in messages::statustext_chunks(severity, text) {
         outbox.broadcast(&m);
+    }
+}
+
+fn on_off(on: bool) -> &'static str {
+    if on {
+        "on"
+    } else {
+        "off"
     }
 }
 

@@ -1,10 +1,12 @@
 //! The daemon: configuration resolution ([`config`]), the frame sources
 //! ([`source`]), the real sensors seen by the frame loop ([`inputs`]) and
-//! the main loop that ties them to the MAVLink link ([`daemon`]).
+//! the main loop that ties them to the MAVLink link ([`daemon`]), and the
+//! frame-synchronous flow output ([`output`]).
 
 pub mod config;
 pub mod daemon;
 pub mod inputs;
+pub mod output;
 pub mod settings;
 pub mod source;
 

@@ -12,6 +12,7 @@ use crate::estimation::motion::ransac::RansacConfig;
 use crate::estimation::odometry::PipelineConfig;
 use crate::estimation::time::Micros;
 use crate::estimation::RangeLimits;
+use crate::link::autopilot::{Autopilot, AutopilotDetector, AutopilotMode};
 use crate::params::{ParamId, Params};
 use crate::platform::rt::ThreadRt;
 use crate::sensors::gyro_source::{BiasSource, GyroSourceConfig};
@@ -42,6 +43,38 @@ pub struct Messages {
     pub distance_sensor: bool,
 }
 
+impl Messages {
+    /// The messages of LINK_MSG_MASK's bits.
+    pub fn from_mask(mask: i64) -> Self {
+        Self {
+            optical_flow_rad: mask & 1 != 0,
+            optical_flow: mask & 2 != 0,
+            distance_sensor: mask & 4 != 0,
+        }
+    }
+
+    /// What `autopilot` reads: PX4 OPTICAL_FLOW_RAD, ArduPilot
+    /// OPTICAL_FLOW, both DISTANCE_SENSOR; everything when not known.
+    pub fn read_by(autopilot: Autopilot) -> Self {
+        match autopilot {
+            Autopilot::Px4 => Self::from_mask(1 | 4),
+            Autopilot::ArduPilot => Self::from_mask(2 | 4),
+            Autopilot::Unknown | Autopilot::Other => Self::from_mask(7),
+        }
+    }
+}
+
+/// What goes out for the autopilot being served.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct OutputPlan {
+    /// The autopilot served (configured or detected).
+    pub autopilot: Autopilot,
+    /// The messages sent.
+    pub messages: Messages,
+    /// OPTICAL_FLOW's `flow_x/y` for ArduPilot's driver (else deci-pixels).
+    pub ardupilot_flow_xy: bool,
+}
+
 /// What goes out on the link and how often (all live: re-read while
 /// running).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -50,8 +83,10 @@ pub struct OutputSettings {
     pub sensor_id: u8,
     /// Period of the flow and distance messages (BFLOW_RATE).
     pub flow_period: Duration,
-    /// The messages sent.
-    pub messages: Messages,
+    /// The messages LINK_MSG_MASK asks for; `None`: what the autopilot reads.
+    pub messages: Option<Messages>,
+    /// LINK_AUTOPILOT.
+    pub autopilot: AutopilotMode,
     /// Frames below this quality stay out of the integrated flow.
     pub min_quality: u8,
     /// Period of the link statistics; `None`: off.
@@ -171,16 +206,25 @@ impl OutputSettings {
         OutputSettings {
             sensor_id: int_u8(p, ParamId::SysSensorId),
             flow_period: Duration::from_secs_f64(1.0 / p.get(ParamId::BflowRate)),
-            messages: Messages {
-                optical_flow_rad: mask & 1 != 0,
-                optical_flow: mask & 2 != 0,
-                distance_sensor: mask & 4 != 0,
-            },
+            messages: (mask >= 0).then(|| Messages::from_mask(mask)),
+            autopilot: AutopilotMode::from_param(p.int(ParamId::LinkAutopilot)),
             min_quality: int_u8(p, ParamId::FlowMinQual),
             stats_period: (stats > 0).then(|| Duration::from_secs(stats)),
             range_timeout: millis(p, ParamId::SonarTimeout),
             focal_px: [p.f32(ParamId::CamFx), p.f32(ParamId::CamFy)],
             range_limits: range_limits(p),
+        }
+    }
+
+    /// What to send, given the autopilots heard.
+    pub fn plan(&self, heard: &AutopilotDetector) -> OutputPlan {
+        let autopilot = heard.resolve(self.autopilot);
+        OutputPlan {
+            autopilot,
+            messages: self
+                .messages
+                .unwrap_or_else(|| Messages::read_by(autopilot)),
+            ardupilot_flow_xy: autopilot.may_be_ardupilot(),
         }
     }
 }

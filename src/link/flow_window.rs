@@ -1,4 +1,4 @@
-//! Integration of per-frame estimates over one output period.
+//! Integration of per-frame estimates over one output message.
 //!
 //! Frames arrive at the camera rate, messages leave at the output rate; the
 //! accumulator sums the frames in between the way OPTICAL_FLOW_RAD defines
@@ -105,6 +105,11 @@ impl FlowAccumulator {
     /// Records the sensor temperature (kept across windows).
     pub fn set_temperature(&mut self, celsius: Option<f32>) {
         self.temperature_c = celsius;
+    }
+
+    /// Frames added to the current window.
+    pub fn frames(&self) -> u32 {
+        self.window.frames
     }
 
     /// The newest range reading, if any.

@@ -78,24 +78,78 @@ pub fn optical_flow_rad(w: &FlowWindow, ctx: &FlowContext) -> MavMessage {
     })
 }
 
-/// OPTICAL_FLOW (ArduPilot): flow rates in the MAVLink 2 extension fields
-/// (rad/s, same axes and signs as OPTICAL_FLOW_RAD), metric velocity in
-/// `flow_comp_m_x/y`, the same angles in deci-pixels in `flow_x/y`.
-pub fn optical_flow(w: &FlowWindow, ctx: &FlowContext) -> MavMessage {
+/// The window's mean flow rate about x and y (rad/s); 0 without an
+/// integrated frame.
+pub fn flow_rate(w: &FlowWindow) -> [f32; 2] {
     let dt = w.integration_time_us as f32 * 1e-6;
-    let rate = if dt > 0.0 {
+    if dt > 0.0 {
         [w.flow_rad[0] / dt, w.flow_rad[1] / dt]
     } else {
         [0.0; 2]
-    };
+    }
+}
+
+/// `flow_x/y` as the MAVLink spec defines them: the window's flow in
+/// deci-pixels (angle × focal length × 10).
+pub fn deci_pixels(w: &FlowWindow, ctx: &FlowContext) -> [i16; 2] {
     let dpix = |angle: f32, f: f32| (angle * f * 10.0).round().clamp(-32768.0, 32767.0) as i16;
+    [
+        dpix(w.flow_rad[0], ctx.focal_px[1]),
+        dpix(w.flow_rad[1], ctx.focal_px[0]),
+    ]
+}
+
+/// `flow_x/y` for ArduPilot's MAVLink flow driver as every 4.6 release has
+/// it: it reads only these two fields and takes `flow_x × dt` as the flow
+/// rate in rad/s, with `dt` the time between the arrivals of the messages.
+/// So each message carries `rate / interval` counts, `interval` being the
+/// time since the previous OPTICAL_FLOW. One count is `interval` rad/s
+/// (0.05 rad/s at 20 Hz); the rounding residual is carried into the next
+/// message, so the rate ArduPilot sees has no bias and its mean over `n`
+/// messages is within `interval / n` of the truth. Saturation (beyond
+/// ±32767 × interval rad/s) drops the residual.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ArduPilotFlow {
+    /// Rate not yet delivered by the rounding (rad/s).
+    carry: [f32; 2],
+}
+
+impl ArduPilotFlow {
+    /// The counts that make ArduPilot see `rate` (rad/s) for a message
+    /// sent `interval_s` after the previous one.
+    pub fn counts(&mut self, rate: [f32; 2], interval_s: f32) -> [i16; 2] {
+        let mut out = [0i16; 2];
+        if interval_s.is_nan() || interval_s <= 0.0 {
+            return out;
+        }
+        for ((o, carry), r) in out.iter_mut().zip(&mut self.carry).zip(rate) {
+            let wanted = r + *carry;
+            let n = (wanted / interval_s).round();
+            if n.abs() > f32::from(i16::MAX) || !n.is_finite() {
+                *o = n.clamp(-f32::from(i16::MAX), f32::from(i16::MAX)) as i16;
+                *carry = 0.0;
+            } else {
+                *o = n as i16;
+                *carry = wanted - n * interval_s;
+            }
+        }
+        out
+    }
+}
+
+/// OPTICAL_FLOW (ArduPilot): flow rates in the MAVLink 2 extension fields
+/// (rad/s, same axes and signs as OPTICAL_FLOW_RAD), metric velocity in
+/// `flow_comp_m_x/y` (0 without a range), and `flow_xy` in `flow_x/y`
+/// ([`deci_pixels`] or [`ArduPilotFlow`]).
+pub fn optical_flow(w: &FlowWindow, ctx: &FlowContext, flow_xy: [i16; 2]) -> MavMessage {
+    let rate = flow_rate(w);
     MavMessage::OPTICAL_FLOW(OPTICAL_FLOW_DATA {
         time_usec: ctx.time_usec(w),
         flow_comp_m_x: w.velocity[0],
         flow_comp_m_y: w.velocity[1],
         ground_distance: ctx.valid_range().map(|r| r.distance_m).unwrap_or(-1.0),
-        flow_x: dpix(w.flow_rad[0], ctx.focal_px[1]),
-        flow_y: dpix(w.flow_rad[1], ctx.focal_px[0]),
+        flow_x: flow_xy[0],
+        flow_y: flow_xy[1],
         sensor_id: ctx.sensor_id,
         quality: w.quality,
         flow_rate_x: rate[0],
@@ -376,7 +430,7 @@ mod tests {
             panic!("wrong message");
         };
         assert_eq!(d.signal_quality, 1);
-        let MavMessage::OPTICAL_FLOW(f) = optical_flow(&window(), &ctx(None)) else {
+        let MavMessage::OPTICAL_FLOW(f) = optical_flow(&window(), &ctx(None), [0; 2]) else {
             panic!("wrong message");
         };
         assert_eq!(f.ground_distance, -1.0);
@@ -384,7 +438,9 @@ mod tests {
 
     #[test]
     fn optical_flow_rates() {
-        let MavMessage::OPTICAL_FLOW(f) = optical_flow(&window(), &ctx(None)) else {
+        let w = window();
+        let dpix = deci_pixels(&w, &ctx(None));
+        let MavMessage::OPTICAL_FLOW(f) = optical_flow(&w, &ctx(None), dpix) else {
             panic!("wrong message");
         };
         assert!((f.flow_rate_x - 0.2).abs() < 1e-6);
@@ -392,6 +448,49 @@ mod tests {
         assert_eq!(f.flow_x, 50);
         assert_eq!(f.flow_y, -100);
         assert_eq!(f.flow_comp_m_x, 0.4);
+    }
+
+    /// What ArduPilot's 4.6 driver computes from one message: `flow_x × dt`.
+    fn ardupilot_rate(counts: [i16; 2], dt: f32) -> [f32; 2] {
+        counts.map(|c| f32::from(c) * dt)
+    }
+
+    #[test]
+    fn ardupilot_counts_deliver_the_rate_without_bias() {
+        let mut enc = ArduPilotFlow::default();
+        let rate = [0.123, -0.0071];
+        let dt = 0.05;
+        let mut seen = [0.0f32; 2];
+        let n = 400;
+        for _ in 0..n {
+            let r = ardupilot_rate(enc.counts(rate, dt), dt);
+            for (s, v) in seen.iter_mut().zip(r) {
+                *s += v;
+            }
+            assert!((r[0] - rate[0]).abs() <= dt, "within one count: {r:?}");
+        }
+        for (s, want) in seen.iter().zip(rate) {
+            let mean = s / n as f32;
+            assert!(
+                (mean - want).abs() < dt / n as f32 * 2.0,
+                "{mean} vs {want}"
+            );
+        }
+    }
+
+    #[test]
+    fn ardupilot_counts_follow_the_message_interval() {
+        let mut enc = ArduPilotFlow::default();
+        // One and two frames at 30 fps: the same rate, twice the interval.
+        assert_eq!(enc.counts([1.0, -2.0], 1.0 / 30.0), [30, -60]);
+        assert_eq!(enc.counts([1.0, -2.0], 2.0 / 30.0), [15, -30]);
+        assert_eq!(enc.counts([1.0, 1.0], 0.0), [0, 0], "no interval");
+        assert_eq!(enc.counts([1e9, f32::NAN], 0.05), [i16::MAX, 0]);
+        assert_eq!(
+            enc.counts([0.0, 0.0], 0.05),
+            [0, 0],
+            "saturation leaves no carry"
+        );
     }
 
     #[test]

@@ -2,10 +2,12 @@
 //!
 //! Data flow: estimates → [`flow_window`] (integration over one output
 //! period) → [`messages`] → [`hub`] (per-link queues and threads) →
-//! [`transport`] (UDP, serial). Requests come back through the hub to the
+//! [`transport`] (UDP, serial). What goes out depends on the [`autopilot`]
+//! heard. Requests come back through the hub to the
 //! [`service`] (parameter protocol, commands), which persists through
 //! [`saver`]. [`client`] is the small ground station of `piflow param`.
 
+pub mod autopilot;
 pub mod client;
 pub mod flow_window;
 pub mod hub;

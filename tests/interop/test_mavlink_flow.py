@@ -7,7 +7,8 @@ import math
 
 from conftest import collect, free_udp_port, gcs, read_truth
 
-FLOW_RATE_HZ = 20.0
+# BFLOW_RATE 20 at 30 fps: one message per 2 frames.
+FLOW_RATE_HZ = 15.0
 
 
 def run_replay(daemon_factory, dataset, seconds=4.0, extra=()):
@@ -57,7 +58,8 @@ def test_every_message_decodes_with_wire_conventions(daemon_factory, datasets):
     assert len(good) > 0.8 * len(rad), "squares on grass at nominal noise tracks"
     for m in rad:
         assert m.sensor_id == 77
-        # 30 fps into 20 Hz: one or two frames per window.
+        # 30 fps at BFLOW_RATE 20: two frames per message (the first may
+        # carry one; a frame under FLOW_MIN_QUAL is not integrated).
         if m.quality > 0:
             assert 30_000 <= m.integration_time_us <= 70_000, m.integration_time_us
             assert all(math.isfinite(v) for v in (m.integrated_xgyro, m.integrated_ygyro, m.integrated_zgyro))
@@ -201,17 +203,24 @@ def test_no_camera_keeps_heartbeat_and_unknown_distance(daemon_factory):
 
 def test_latency_frame_to_message(daemon_factory, datasets):
     """Time from a frame's timestamp (time_usec, CLOCK_MONOTONIC) to the
-    arrival of the message carrying it, measured on the receiving side."""
+    arrival of the message carrying it, measured on the receiving side.
+    Messages are frame-synchronous: each covers the same whole number of
+    frames (30 fps at BFLOW_RATE 20: 2 frames, 15 Hz, reported) and leaves
+    when its last frame is processed."""
     _, msgs = run_replay(daemon_factory, datasets["squares"], 4.0)
-    lat = sorted(m._rx_us - m.time_usec for m in of_type(msgs, "OPTICAL_FLOW_RAD") if m.integration_time_us > 0)
-    mean = sum(lat) / len(lat)
-    p95 = lat[int(0.95 * (len(lat) - 1))]
-    print(f"LATENCY frame->OPTICAL_FLOW_RAD over UDP: mean {mean / 1000:.1f} ms, "
-          f"median {lat[len(lat) // 2] / 1000:.1f} ms, p95 {p95 / 1000:.1f} ms, max {lat[-1] / 1000:.1f} ms (n={len(lat)})")
+    rad = [m for m in of_type(msgs, "OPTICAL_FLOW_RAD") if m.integration_time_us > 0]
+    lat = sorted(m._rx_us - m.time_usec for m in rad)
+    pct = lambda q: lat[min(len(lat) - 1, int(q * len(lat)))]
+    print(f"LATENCY frame->OPTICAL_FLOW_RAD over UDP: p50 {pct(0.5) / 1000:.2f} ms, "
+          f"p99 {pct(0.99) / 1000:.2f} ms, max {lat[-1] / 1000:.2f} ms (n={len(lat)})")
     assert all(v >= 0 for v in lat), "message older than its frame timestamp"
-    # Each message carries the newest frame: at most one frame interval
-    # (33 ms at 30 fps) plus processing, with margin for a loaded machine.
-    assert p95 < 60_000, p95
+    # Processing time only (no waiting for an output tick, which gave a
+    # median of 17 ms at 30 fps), with margin for a loaded machine.
+    assert pct(0.5) < 8_000, pct(0.5)
+    frames = [round(m.integration_time_us / 33_333) for m in rad if m.quality > 0]
+    assert frames.count(2) >= len(frames) - 1, frames
+    assert any(m.get_type() == "STATUSTEXT" and "1 message per 2 frames, 15.0 Hz at 30.0 fps" in m.text
+               for m in msgs), "the output rate is reported"
 
 
 def test_simulated_rig_in_real_time(daemon_factory):

@@ -12,8 +12,10 @@ use piflow::estimation::flow::cme::CmeFlow;
 use piflow::estimation::odometry::Estimate;
 use piflow::estimation::{RangeLimits, RangeSample};
 use piflow::link::flow_window::FlowAccumulator;
+use piflow::link::frame::{scan_datagram, StreamParser};
 use piflow::link::hub::{Hub, Identity, Sink};
 use piflow::link::messages::{self, FlowContext};
+use piflow::link::peers::PeerTable;
 use piflow::platform::rt::ThreadRt;
 use piflow::sim::source::SimBackend;
 use piflow::sim::{NoiseLevel, Rig, Scenario, Trajectory};
@@ -120,4 +122,42 @@ fn accumulating_building_and_queueing_do_not_allocate() {
         }
     }
     assert_eq!(allocations() - before, 0, "per-tick work allocated");
+}
+
+#[test]
+fn parsing_received_bytes_does_not_allocate() {
+    use mavlink::dialects::common::{MavMessage, PARAM_REQUEST_READ_DATA};
+    use mavlink::Message;
+    let mut frame = Vec::new();
+    let request = MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
+        param_index: -1,
+        target_system: 81,
+        target_component: 50,
+        param_id: "SYS_ID".into(),
+    });
+    let header = mavlink::MavHeader {
+        system_id: 255,
+        component_id: 190,
+        sequence: 0,
+    };
+    mavlink::write_v2_msg(&mut frame, header, &request).unwrap();
+    let mut datagram = vec![0xFE, 0xFF, 0x00];
+    datagram.extend(&frame);
+    let mut stream = StreamParser::new();
+    let mut peers = PeerTable::default();
+    let now = std::time::Instant::now();
+    let from: std::net::SocketAddr = "127.0.0.1:14550".parse().unwrap();
+    let before = allocations();
+    let mut frames = 0;
+    for _ in 0..100 {
+        scan_datagram(&datagram, |f| {
+            frames += 1;
+            assert!(peers.admit(from, now));
+            assert!(MavMessage::parse(f.version(), f.message_id(), f.payload()).is_ok());
+        });
+        stream.push(&frame, |_| frames += 1);
+        assert!(peers.live(now).iter().flatten().count() == 1);
+    }
+    assert_eq!(allocations() - before, 0, "parsing allocated");
+    assert_eq!(frames, 200);
 }

@@ -8,8 +8,10 @@
 
 pub mod client;
 pub mod flow_window;
+pub mod frame;
 pub mod hub;
 pub mod messages;
+pub mod peers;
 pub mod saver;
 pub mod service;
 pub mod transport;

@@ -14,4 +14,5 @@ pub mod messages;
 pub mod peers;
 pub mod saver;
 pub mod service;
+pub mod signing;
 pub mod transport;

@@ -12,6 +12,7 @@ pub mod frame;
 pub mod hub;
 pub mod messages;
 pub mod peers;
+pub mod raw;
 pub mod saver;
 pub mod service;
 pub mod signing;

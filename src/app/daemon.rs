@@ -39,6 +39,7 @@ use crate::link::hub::{Hub, Identity, Outbox, Sink};
 use crate::link::messages::{self, DistanceCadence, FlowContext};
 use crate::link::saver::{Persistence, Saver};
 use crate::link::service::{ExitRequest, Service};
+use crate::link::signing;
 use crate::params::Store;
 use crate::platform::rt;
 
@@ -138,14 +139,22 @@ pub fn run_with_source(
         settings.identity.system,
         settings.identity.component,
     ));
-    let mut hub = Hub::open(
+    let (key, key_notice) = signing::startup_key(config.data_dir.as_deref());
+    let mut hub = Hub::open_signed(
         &config.links,
         settings.link_baud,
         Arc::clone(&identity),
         settings.threads.link,
+        key.as_ref(),
     )
     .map_err(|e| DaemonError(e.to_string()))?;
     let mut outbox = hub.outbox();
+    if key.is_some() {
+        log::info!("MAVLink signing on: unsigned frames are refused");
+    }
+    if let Some(n) = key_notice {
+        report(&mut outbox, MavSeverity::MAV_SEVERITY_ERROR, &n);
+    }
     for n in notices {
         log::warn!(target: REPORTED, "{n}");
     }
@@ -360,6 +369,15 @@ impl ServiceLoop {
                 sum(&|s| s.rx_undecodable.load(Ordering::Relaxed)),
             ),
             ("RX_DROP", sum(&|s| s.rx_dropped.load(Ordering::Relaxed))),
+            ("RX_NOSIG", sum(&|s| s.rx_unsigned.load(Ordering::Relaxed))),
+            (
+                "RX_BADSIG",
+                sum(&|s| s.rx_bad_signature.load(Ordering::Relaxed)),
+            ),
+            (
+                "RX_PEERREF",
+                sum(&|s| s.rx_peer_refused.load(Ordering::Relaxed)),
+            ),
             ("RX_IGNORE", service.ignored_requests() as i64),
             ("TX_FRAMES", sum(&|s| s.tx_frames.load(Ordering::Relaxed))),
             ("TX_DROP", sum(&|s| s.tx_dropped.load(Ordering::Relaxed))),

@@ -106,7 +106,7 @@ impl Client {
             }
             if let Some(r) = client.hub.recv(Duration::from_millis(100)) {
                 let (sys, comp) = (r.header.system_id as u8, r.header.component_id);
-                if matches!(r.message, MavMessage::HEARTBEAT(_))
+                if matches!(r.decoded(), Some(MavMessage::HEARTBEAT(_)))
                     && sys != GCS_SYSTEM
                     && (component == 0 || comp == component)
                 {
@@ -143,10 +143,13 @@ impl Client {
             if (r.header.system_id as u8, r.header.component_id) != self.target {
                 continue;
             }
-            if let MavMessage::STATUSTEXT(t) = &r.message {
+            let Some(message) = r.decoded() else {
+                continue;
+            };
+            if let MavMessage::STATUSTEXT(t) = message {
                 self.last_text = t.text.to_str().ok().map(str::to_string);
             }
-            if let Some(v) = pick(&r.message) {
+            if let Some(v) = pick(message) {
                 return Some(v);
             }
         }

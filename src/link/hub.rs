@@ -3,8 +3,13 @@
 //! counters of what came in and what was dropped.
 //!
 //! Senders never block: a full queue drops the message and counts it.
+//!
+//! Incoming bytes go through [`super::frame`]: per datagram on UDP, as a
+//! stream on serial links. Each CRC-valid frame is then checked against the
+//! signing key (when there is one), admitted as a `udpin` peer, decoded and
+//! queued for the service.
 
-use std::io;
+use std::io::{self, Read, Write};
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicU8, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender};
 use std::sync::{Arc, Condvar, Mutex};
@@ -12,10 +17,14 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 use mavlink::dialects::common::MavMessage;
-use mavlink::error::MessageReadError;
-use mavlink::{MAVLinkMessageRaw, MavHeader, MavlinkReader, Message};
+use mavlink::{MAVLinkV2MessageRaw, MavHeader, Message};
 
-use super::transport::{self, ByteSink, ByteSource, LinkUrl, OpenError};
+use super::frame::{scan_datagram, Frame, StreamParser, IFLAG_SIGNED};
+use super::raw::{RawCommand, RawCommandAck};
+use super::signing::{LinkSigning, Refusal, SigningKey};
+use super::transport::{
+    self, ByteSink, ByteSource, DatagramSource, LinkUrl, OpenError, MAX_DATAGRAM,
+};
 use crate::platform::rt::{self, ThreadRt};
 
 /// Capacity of each link's reply queue (messages).
@@ -34,6 +43,12 @@ pub struct LinkStats {
     pub rx_frames: AtomicU64,
     /// Valid frames whose payload did not decode (unknown id, bad enum, size).
     pub rx_undecodable: AtomicU64,
+    /// Frames refused because signing is on and they carry no signature.
+    pub rx_unsigned: AtomicU64,
+    /// Frames refused for a wrong signature or a replayed timestamp.
+    pub rx_bad_signature: AtomicU64,
+    /// Valid frames from a new `udpin` address while the peer table was full.
+    pub rx_peer_refused: AtomicU64,
     /// Decoded messages dropped because the request queue was full.
     pub rx_dropped: AtomicU64,
     /// Frames sent.
@@ -82,7 +97,18 @@ impl Identity {
     }
 }
 
-/// A decoded message and the link it arrived on.
+/// What a frame held.
+// Not boxed: that would allocate per message.
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug)]
+pub enum Received {
+    /// A message of the dialect.
+    Message(MavMessage),
+    /// COMMAND_LONG / COMMAND_INT with a command id the dialect lacks.
+    UnknownCommand(RawCommand),
+}
+
+/// A received message and the link it arrived on.
 #[derive(Debug)]
 pub struct Inbound {
     /// Index of the link (order of `--link` options).
@@ -90,7 +116,17 @@ pub struct Inbound {
     /// Header of the frame.
     pub header: MavHeader,
     /// The message.
-    pub message: MavMessage,
+    pub message: Received,
+}
+
+impl Inbound {
+    /// The decoded message, unless it is an unknown command.
+    pub fn decoded(&self) -> Option<&MavMessage> {
+        match &self.message {
+            Received::Message(m) => Some(m),
+            Received::UnknownCommand(_) => None,
+        }
+    }
 }
 
 /// Where outgoing messages go; implemented by [`Outbox`] and by test doubles.
@@ -99,6 +135,18 @@ pub trait Sink {
     fn broadcast(&mut self, message: &MavMessage);
     /// Sends to one link (replies go back where the request came from).
     fn send(&mut self, link: usize, message: &MavMessage);
+    /// Sends a COMMAND_ACK for a command id the dialect lacks to one link.
+    fn send_command_ack(&mut self, link: usize, ack: &RawCommandAck);
+}
+
+/// One queued outgoing message.
+// Not boxed: that would allocate per message; queue slots are
+// `MavMessage`-sized either way.
+#[allow(clippy::large_enum_variant)]
+#[derive(Clone, Debug)]
+enum Outgoing {
+    Message(MavMessage),
+    CommandAck(RawCommandAck),
 }
 
 /// Capacity of each link's telemetry queue (messages).
@@ -106,8 +154,8 @@ pub const TX_PRIORITY_QUEUE: usize = 32;
 
 #[derive(Default)]
 struct Queues {
-    priority: heapless::Deque<MavMessage, TX_PRIORITY_QUEUE>,
-    replies: heapless::Deque<MavMessage, TX_QUEUE>,
+    priority: heapless::Deque<Outgoing, TX_PRIORITY_QUEUE>,
+    replies: heapless::Deque<Outgoing, TX_QUEUE>,
     closed: bool,
 }
 
@@ -121,14 +169,14 @@ struct TxQueue {
 
 impl TxQueue {
     /// Queues without blocking; false if the queue is full.
-    fn push(&self, message: &MavMessage, priority: bool) -> bool {
+    fn push(&self, message: Outgoing, priority: bool) -> bool {
         let Ok(mut q) = self.queues.lock() else {
             return false;
         };
         let pushed = if priority {
-            q.priority.push_back(message.clone()).is_ok()
+            q.priority.push_back(message).is_ok()
         } else {
-            q.replies.push_back(message.clone()).is_ok()
+            q.replies.push_back(message).is_ok()
         };
         drop(q);
         self.ready.notify_one();
@@ -136,7 +184,7 @@ impl TxQueue {
     }
 
     /// The next message, waiting up to `timeout`; `Err` once closed and empty.
-    fn pop(&self, timeout: Duration) -> Result<Option<MavMessage>, ()> {
+    fn pop(&self, timeout: Duration) -> Result<Option<Outgoing>, ()> {
         let Ok(mut q) = self.queues.lock() else {
             return Err(());
         };
@@ -168,7 +216,7 @@ pub struct Outbox {
 }
 
 impl Outbox {
-    fn push(&self, link: usize, message: &MavMessage, priority: bool) {
+    fn push(&self, link: usize, message: Outgoing, priority: bool) {
         if let (Some(queue), Some(stats)) = (self.queues.get(link), self.stats.get(link)) {
             if !queue.push(message, priority) {
                 stats.tx_dropped.fetch_add(1, Ordering::Relaxed);
@@ -180,12 +228,16 @@ impl Outbox {
 impl Sink for Outbox {
     fn broadcast(&mut self, message: &MavMessage) {
         for link in 0..self.queues.len() {
-            self.push(link, message, true);
+            self.push(link, Outgoing::Message(message.clone()), true);
         }
     }
 
     fn send(&mut self, link: usize, message: &MavMessage) {
-        self.push(link, message, false);
+        self.push(link, Outgoing::Message(message.clone()), false);
+    }
+
+    fn send_command_ack(&mut self, link: usize, ack: &RawCommandAck) {
+        self.push(link, Outgoing::CommandAck(*ack), false);
     }
 }
 
@@ -200,12 +252,24 @@ pub struct Hub {
 }
 
 impl Hub {
-    /// Opens every link and starts its threads.
+    /// Opens every link and starts its threads, without signing.
     pub fn open(
         urls: &[LinkUrl],
         default_baud: u32,
         identity: Arc<Identity>,
         rt: ThreadRt,
+    ) -> Result<Self, OpenError> {
+        Self::open_signed(urls, default_baud, identity, rt, None)
+    }
+
+    /// Opens every link and starts its threads; with a `key`, every link
+    /// signs what it sends and refuses what is not signed with it.
+    pub fn open_signed(
+        urls: &[LinkUrl],
+        default_baud: u32,
+        identity: Arc<Identity>,
+        rt: ThreadRt,
+        key: Option<&SigningKey>,
     ) -> Result<Self, OpenError> {
         let stop = Arc::new(AtomicBool::new(false));
         let (in_tx, in_rx) = mpsc::sync_channel(RX_QUEUE);
@@ -233,12 +297,25 @@ impl Hub {
             hub.stats.push(Arc::clone(&stats));
             hub.outbox.queues.push(Arc::clone(&queue));
             hub.outbox.stats.push(Arc::clone(&stats));
-            let threads = spawn_reader(index, source, in_tx.clone(), Arc::clone(&stats), rt)
-                .and_then(|reader| {
-                    let writer = spawn_writer(index, sink, queue, Arc::clone(&identity), stats, rt);
-                    hub.threads.push(reader);
-                    writer
-                });
+            let link_id = u8::try_from(index).unwrap_or(u8::MAX);
+            let signing = key.map(|k| Arc::new(LinkSigning::new(k, link_id)));
+            let intake = Intake {
+                link: index,
+                stats: Arc::clone(&stats),
+                inbound: in_tx.clone(),
+                signing: signing.clone(),
+            };
+            let writer = Writer {
+                sink,
+                queue,
+                identity: Arc::clone(&identity),
+                stats,
+                signing,
+            };
+            let threads = spawn_reader(index, source, intake, rt).and_then(|reader| {
+                hub.threads.push(reader);
+                spawn_writer(index, writer, rt)
+            });
             match threads {
                 Ok(writer) => hub.threads.push(writer),
                 Err(source) => {
@@ -295,122 +372,193 @@ impl Drop for Hub {
     }
 }
 
-/// Counts the bytes a transport delivers.
-struct Counting {
-    inner: ByteSource,
+/// What a reader thread does with each CRC-valid frame.
+struct Intake {
+    link: usize,
     stats: Arc<LinkStats>,
+    inbound: SyncSender<Inbound>,
+    signing: Option<Arc<LinkSigning>>,
 }
 
-impl std::io::Read for Counting {
-    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
-        let n = self.inner.read(buf)?;
-        self.stats.rx_bytes.fetch_add(n as u64, Ordering::Relaxed);
-        Ok(n)
+impl Intake {
+    /// Counts `frame`, checks its signature, lets `admit` decide whether
+    /// its sender is served, then decodes and queues it.
+    fn take(&self, frame: Frame<'_>, admit: impl FnOnce() -> bool) {
+        let stats = &self.stats;
+        stats.rx_frames.fetch_add(1, Ordering::Relaxed);
+        stats
+            .rx_frame_bytes
+            .fetch_add(frame.bytes().len() as u64, Ordering::Relaxed);
+        if let Some(signing) = &self.signing {
+            match signing.verify(&frame) {
+                Ok(()) => {}
+                Err(Refusal::Unsigned) => {
+                    stats.rx_unsigned.fetch_add(1, Ordering::Relaxed);
+                    return;
+                }
+                Err(Refusal::BadSignature) => {
+                    stats.rx_bad_signature.fetch_add(1, Ordering::Relaxed);
+                    return;
+                }
+            }
+        }
+        if !admit() {
+            stats.rx_peer_refused.fetch_add(1, Ordering::Relaxed);
+            return;
+        }
+        let Some(message) = decode(&frame) else {
+            stats.rx_undecodable.fetch_add(1, Ordering::Relaxed);
+            return;
+        };
+        let item = Inbound {
+            link: self.link,
+            header: MavHeader {
+                system_id: u32::from(frame.system_id()),
+                component_id: frame.component_id(),
+                sequence: frame.sequence(),
+            },
+            message,
+        };
+        if self.inbound.try_send(item).is_err() {
+            stats.rx_dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
+/// The message of a frame: a dialect message, or an unknown command.
+fn decode(frame: &Frame<'_>) -> Option<Received> {
+    let (id, payload) = (frame.message_id(), frame.payload());
+    match MavMessage::parse(frame.version(), id, payload) {
+        Ok(message) => Some(Received::Message(message)),
+        Err(e) => RawCommand::unknown(id, payload, &e).map(Received::UnknownCommand),
     }
 }
 
 fn spawn_reader(
     link: usize,
-    source: ByteSource,
-    inbound: SyncSender<Inbound>,
-    stats: Arc<LinkStats>,
+    source: transport::Receiver,
+    intake: Intake,
     rt: ThreadRt,
 ) -> io::Result<JoinHandle<()>> {
-    rt::spawn(&format!("link{link}-rx"), rt, move || {
-        let counting = Counting {
-            inner: source,
-            stats: Arc::clone(&stats),
-        };
-        let mut reader = MavlinkReader::new(counting);
-        let mut failing = false;
-        loop {
-            let raw = match reader.read_any_raw_message::<MavMessage>() {
-                Ok(raw) => raw,
-                Err(MessageReadError::Io(e)) if e.kind() == std::io::ErrorKind::UnexpectedEof => {
-                    return;
-                }
-                Err(MessageReadError::Io(e)) => {
-                    // Reported once per failure streak; retried until stopped.
-                    if !failing {
-                        log::warn!("link {link}: read error: {e}");
-                        failing = true;
-                    }
-                    std::thread::sleep(Duration::from_millis(100));
-                    continue;
-                }
-                Err(MessageReadError::Parse(_)) => {
-                    stats.rx_undecodable.fetch_add(1, Ordering::Relaxed);
-                    continue;
-                }
-            };
-            failing = false;
-            stats.rx_frames.fetch_add(1, Ordering::Relaxed);
-            stats
-                .rx_frame_bytes
-                .fetch_add(frame_len(&raw) as u64, Ordering::Relaxed);
-            let header = MavHeader {
-                system_id: raw.system_id(),
-                component_id: raw.component_id(),
-                sequence: raw.sequence(),
-            };
-            match MavMessage::parse(raw.version(), raw.message_id(), raw.payload()) {
-                Ok(message) => {
-                    let item = Inbound {
-                        link,
-                        header,
-                        message,
-                    };
-                    if inbound.try_send(item).is_err() {
-                        stats.rx_dropped.fetch_add(1, Ordering::Relaxed);
-                    }
-                }
-                Err(_) => {
-                    stats.rx_undecodable.fetch_add(1, Ordering::Relaxed);
-                }
-            }
-        }
+    rt::spawn(&format!("link{link}-rx"), rt, move || match source {
+        transport::Receiver::Stream(stream) => read_stream(link, stream, &intake),
+        transport::Receiver::Datagrams(datagrams) => read_datagrams(link, datagrams, &intake),
     })
 }
 
-/// Bytes of a received frame on the wire.
-fn frame_len(raw: &MAVLinkMessageRaw) -> usize {
-    match raw {
-        MAVLinkMessageRaw::V1(m) => m.raw_bytes().len(),
-        MAVLinkMessageRaw::V2(m) => m.raw_bytes().len(),
+/// Reports a read error once per failure streak and backs off.
+fn read_failed(link: usize, failing: &mut bool, e: &io::Error) {
+    if !*failing {
+        log::warn!("link {link}: read error: {e}");
+        *failing = true;
+    }
+    std::thread::sleep(Duration::from_millis(100));
+}
+
+/// A serial link: one byte stream, frames may span reads.
+fn read_stream(link: usize, mut stream: ByteSource, intake: &Intake) {
+    let mut parser = StreamParser::new();
+    let mut buf = [0u8; 1024];
+    let mut failing = false;
+    loop {
+        let n = match stream.read(&mut buf) {
+            Ok(0) => return,
+            Ok(n) => n,
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+            Err(e) => {
+                read_failed(link, &mut failing, &e);
+                continue;
+            }
+        };
+        failing = false;
+        intake.stats.rx_bytes.fetch_add(n as u64, Ordering::Relaxed);
+        parser.push(&buf[..n], |frame| intake.take(frame, || true));
     }
 }
 
-fn spawn_writer(
-    link: usize,
-    mut sink: ByteSink,
+/// A UDP link: each datagram parsed on its own; valid frames make their
+/// sender a peer.
+fn read_datagrams(link: usize, datagrams: DatagramSource, intake: &Intake) {
+    let mut buf = vec![0u8; MAX_DATAGRAM];
+    let mut failing = false;
+    loop {
+        let (bytes, from) = match datagrams.recv(&mut buf) {
+            Ok(Some((n, from))) => (&buf[..n], from),
+            Ok(None) => return,
+            Err(e) => {
+                read_failed(link, &mut failing, &e);
+                continue;
+            }
+        };
+        failing = false;
+        intake
+            .stats
+            .rx_bytes
+            .fetch_add(bytes.len() as u64, Ordering::Relaxed);
+        let mut admitted = None;
+        scan_datagram(bytes, |frame| {
+            intake.take(frame, || {
+                *admitted.get_or_insert_with(|| datagrams.admit(from))
+            })
+        });
+    }
+}
+
+/// A writer thread's state.
+struct Writer {
+    sink: ByteSink,
     queue: Arc<TxQueue>,
     identity: Arc<Identity>,
     stats: Arc<LinkStats>,
-    rt: ThreadRt,
-) -> io::Result<JoinHandle<()>> {
-    rt::spawn(&format!("link{link}-tx"), rt, move || {
+    signing: Option<Arc<LinkSigning>>,
+}
+
+impl Writer {
+    /// Serialises one message as a MAVLink 2 frame, signed when signing is on.
+    fn frame(&self, message: &Outgoing, sequence: u8) -> MAVLinkV2MessageRaw {
+        let (system_id, component_id) = self.identity.get();
+        let header = MavHeader {
+            system_id: u32::from(system_id),
+            component_id,
+            sequence,
+        };
+        let mut raw = MAVLinkV2MessageRaw::new();
+        if self.signing.is_some() {
+            // Part of the header, so set before the CRC is computed.
+            *raw.incompatibility_flags_mut() = IFLAG_SIGNED;
+        }
+        match message {
+            Outgoing::Message(m) => raw.serialize_message(header, m),
+            Outgoing::CommandAck(a) => raw.serialize_message_data(header, a),
+        }
+        if let Some(signing) = &self.signing {
+            signing.sign(&mut raw);
+        }
+        raw
+    }
+
+    fn run(mut self) {
         let mut sequence: u8 = 0;
         loop {
-            let message = match queue.pop(Duration::from_millis(100)) {
+            let message = match self.queue.pop(Duration::from_millis(100)) {
                 Ok(Some(m)) => m,
                 Ok(None) => continue,
                 Err(()) => return,
             };
-            let (system_id, component_id) = identity.get();
-            let header = MavHeader {
-                system_id: system_id as u32,
-                component_id,
-                sequence,
-            };
+            let raw = self.frame(&message, sequence);
             sequence = sequence.wrapping_add(1);
-            match mavlink::write_v2_msg(&mut sink, header, &message) {
-                Ok(_) => {
-                    stats.tx_frames.fetch_add(1, Ordering::Relaxed);
+            match self.sink.write_all(raw.raw_bytes()) {
+                Ok(()) => {
+                    self.stats.tx_frames.fetch_add(1, Ordering::Relaxed);
                 }
                 Err(_) => {
-                    stats.tx_errors.fetch_add(1, Ordering::Relaxed);
+                    self.stats.tx_errors.fetch_add(1, Ordering::Relaxed);
                 }
             }
         }
-    })
+    }
+}
+
+fn spawn_writer(link: usize, writer: Writer, rt: ThreadRt) -> io::Result<JoinHandle<()>> {
+    rt::spawn(&format!("link{link}-tx"), rt, move || writer.run())
 }

@@ -2,9 +2,11 @@
 //!
 //! Data flow: estimates → [`flow_window`] (integration over one output
 //! period) → [`messages`] → [`hub`] (per-link queues and threads) →
-//! [`transport`] (UDP, serial). Requests come back through the hub to the
-//! [`service`] (parameter protocol, commands), which persists through
-//! [`saver`]. [`client`] is the small ground station of `piflow param`.
+//! [`transport`] (UDP, serial). Requests come back through [`frame`] (frame
+//! boundaries and CRC), [`signing`] and [`peers`] (who is served on
+//! `udpin`) to the [`service`] (parameter protocol, commands; [`raw`] for
+//! command ids the dialect lacks), which persists through [`saver`].
+//! [`client`] is the small ground station of `piflow param`.
 
 pub mod client;
 pub mod flow_window;

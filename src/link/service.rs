@@ -11,7 +11,8 @@
 //!   component or MAV_COMP_ID_ALL (0); all others are ignored and counted.
 //! - COMMAND_LONG / COMMAND_INT: PREFLIGHT_STORAGE, PREFLIGHT_REBOOT_SHUTDOWN,
 //!   REQUEST_MESSAGE (AUTOPILOT_VERSION, PROTOCOL_VERSION, HEARTBEAT,
-//!   PARAM_VALUE), REQUEST_AUTOPILOT_CAPABILITIES; others → UNSUPPORTED.
+//!   PARAM_VALUE), REQUEST_AUTOPILOT_CAPABILITIES; others → UNSUPPORTED,
+//!   also command ids the dialect lacks (acknowledged with the raw id).
 
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -21,8 +22,9 @@ use mavlink::dialects::common::{
 };
 use mavlink::{MavHeader, Message};
 
-use super::hub::{Identity, Inbound, Sink};
+use super::hub::{Identity, Inbound, Received, Sink};
 use super::messages;
+use super::raw::{RawCommand, RawCommandAck};
 use super::saver::Persistence;
 use crate::params::{self, ParamError, ParamId, Params, COUNT, TABLE};
 use crate::platform::log::REPORTED;
@@ -105,7 +107,12 @@ impl Service {
     /// Handles one incoming message; replies go to `sink`.
     pub fn handle(&mut self, inbound: &Inbound, sink: &mut dyn Sink) {
         let link = inbound.link;
-        let message = &inbound.message;
+        let message = match &inbound.message {
+            Received::Message(m) => m,
+            Received::UnknownCommand(c) => {
+                return self.unknown_command(link, &inbound.header, c, sink)
+            }
+        };
         let ours = matches!(
             message,
             MavMessage::PARAM_REQUEST_LIST(_)
@@ -267,6 +274,26 @@ impl Service {
         ack(sink, link, from, command, result);
     }
 
+    /// A command id outside the dialect: UNSUPPORTED, when addressed to us.
+    fn unknown_command(
+        &mut self,
+        link: usize,
+        from: &MavHeader,
+        command: &RawCommand,
+        sink: &mut dyn Sink,
+    ) {
+        if !self.accept(command.target_system, command.target_component) {
+            return;
+        }
+        let ack = RawCommandAck {
+            command: command.command,
+            result: MavResult::MAV_RESULT_UNSUPPORTED,
+            target_system: from.system_id as u8,
+            target_component: from.component_id,
+        };
+        sink.send_command_ack(link, &ack);
+    }
+
     fn storage(&mut self, link: usize, action: f32, sink: &mut dyn Sink) -> MavResult {
         let Some(action @ (0 | 1 | 2 | 4)) = whole(action) else {
             return MavResult::MAV_RESULT_DENIED;
@@ -403,6 +430,7 @@ mod tests {
     #[derive(Default)]
     struct Recorder {
         sent: Vec<(Option<usize>, MavMessage)>,
+        raw_acks: Vec<(usize, RawCommandAck)>,
     }
 
     impl Sink for Recorder {
@@ -411,6 +439,9 @@ mod tests {
         }
         fn send(&mut self, link: usize, m: &MavMessage) {
             self.sent.push((Some(link), m.clone()));
+        }
+        fn send_command_ack(&mut self, link: usize, ack: &RawCommandAck) {
+            self.raw_acks.push((link, *ack));
         }
     }
 
@@ -424,6 +455,10 @@ mod tests {
     }
 
     fn inbound(link: usize, message: MavMessage) -> Inbound {
+        received(link, Received::Message(message))
+    }
+
+    fn received(link: usize, message: Received) -> Inbound {
         Inbound {
             link,
             header: MavHeader {
@@ -708,6 +743,31 @@ mod tests {
                 .all(|(_, m)| matches!(m, MavMessage::COMMAND_ACK(_))),
             "nothing but the refusals was sent"
         );
+    }
+
+    #[test]
+    fn unknown_command_ids_are_unsupported_when_addressed_to_us() {
+        let mut s = service(None);
+        let mut r = Recorder::default();
+        let unknown = |target_component| {
+            Received::UnknownCommand(RawCommand {
+                command: 65000,
+                target_system: 81,
+                target_component,
+            })
+        };
+        s.handle(&received(2, unknown(50)), &mut r);
+        s.handle(&received(2, unknown(0)), &mut r);
+        s.handle(&received(2, unknown(51)), &mut r);
+        let expected = RawCommandAck {
+            command: 65000,
+            result: MavResult::MAV_RESULT_UNSUPPORTED,
+            target_system: 255,
+            target_component: 190,
+        };
+        assert_eq!(r.raw_acks, vec![(2, expected), (2, expected)]);
+        assert_eq!(s.ignored_requests(), 1, "another component's command");
+        assert!(r.sent.is_empty());
     }
 
     #[test]

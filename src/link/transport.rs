@@ -1,7 +1,7 @@
 //! Byte transports under MAVLink links: UDP (client and server) and serial
-//! ports (raw termios). Framing and CRC are the `mavlink` crate's; this
-//! module only moves bytes, with a stop flag so that reader threads end
-//! promptly.
+//! ports (raw termios). Framing and CRC are [`super::frame`]'s; this module
+//! only moves bytes (datagrams for UDP, a byte stream otherwise), with a
+//! stop flag so that reader threads end promptly.
 
 use std::fmt;
 use std::fs::File;
@@ -11,10 +11,11 @@ use std::os::fd::AsFd;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use nix::poll::{poll, PollFd, PollFlags, PollTimeout};
 
+use super::peers::PeerTable;
 use crate::platform::bridge::{open_link, BridgeSpec};
 use crate::platform::tty;
 
@@ -26,7 +27,8 @@ const STOP_POLL: Duration = Duration::from_millis(100);
 pub enum LinkUrl {
     /// `udpout:HOST:PORT` — send to a fixed peer, accept its replies.
     UdpOut(String),
-    /// `udpin:HOST:PORT` — listen; reply to whoever spoke last.
+    /// `udpin:HOST:PORT` — listen; serve every peer that sent a valid
+    /// frame lately (see [`super::peers`]).
     UdpIn(String),
     /// `serial:/dev/ttyX[:BAUD]` — a tty in raw 8N1 mode.
     Serial(PathBuf, Option<u32>),
@@ -116,9 +118,17 @@ impl fmt::Display for OpenError {
 
 impl std::error::Error for OpenError {}
 
-/// Receiving half of a transport: a byte stream that reports end of stream
-/// (`Ok(0)`) once `stop` is set.
+/// Receiving half of a stream transport: a byte stream that reports end of
+/// stream (`Ok(0)`) once `stop` is set.
 pub type ByteSource = Box<dyn Read + Send>;
+
+/// Receiving half of a transport.
+pub enum Receiver {
+    /// Serial ports and bridges: bytes without boundaries.
+    Stream(ByteSource),
+    /// UDP: each datagram is one unit.
+    Datagrams(DatagramSource),
+}
 
 /// Sending half of a transport: each `write` call sends one whole frame.
 pub type ByteSink = Box<dyn Write + Send>;
@@ -128,7 +138,7 @@ pub fn open(
     url: &LinkUrl,
     default_baud: u32,
     stop: Arc<AtomicBool>,
-) -> Result<(ByteSource, ByteSink), OpenError> {
+) -> Result<(Receiver, ByteSink), OpenError> {
     let fail = |source| OpenError {
         url: url.to_string(),
         source,
@@ -142,11 +152,12 @@ pub fn open(
                 "[::]:0".parse().map_err(|_| fail(invalid("bind")))?
             };
             let socket = UdpSocket::bind(bind).map_err(fail)?;
-            udp_pair(socket, Some(peer), true, stop).map_err(fail)
+            udp_pair(socket, Peers::Fixed(peer), stop).map_err(fail)
         }
         LinkUrl::UdpIn(addr) => {
             let socket = UdpSocket::bind(resolve(addr).map_err(fail)?).map_err(fail)?;
-            udp_pair(socket, None, false, stop).map_err(fail)
+            let table = Arc::new(Mutex::new(PeerTable::default()));
+            udp_pair(socket, Peers::Table(table), stop).map_err(fail)
         }
         LinkUrl::Serial(path, baud) => {
             let file = tty::open_raw(path, baud.unwrap_or(default_baud), false).map_err(fail)?;
@@ -155,9 +166,11 @@ pub fn open(
                 file: Arc::clone(&file),
                 stop,
             };
-            Ok((Box::new(source), Box::new(TtySink(file))))
+            Ok((Receiver::Stream(Box::new(source)), Box::new(TtySink(file))))
         }
-        LinkUrl::Sc16is752(spec) => open_link(spec, stop).map_err(fail),
+        LinkUrl::Sc16is752(spec) => open_link(spec, stop)
+            .map(|(source, sink)| (Receiver::Stream(source), sink))
+            .map_err(fail),
     }
 }
 
@@ -171,54 +184,53 @@ fn resolve(addr: &str) -> io::Result<SocketAddr> {
         .ok_or_else(|| invalid("address does not resolve"))
 }
 
+/// Whom a UDP link sends to.
+#[derive(Clone)]
+enum Peers {
+    /// `udpout`: the configured address, always.
+    Fixed(SocketAddr),
+    /// `udpin`: the live peers of the table.
+    Table(Arc<Mutex<PeerTable>>),
+}
+
+/// Largest UDP payload.
+pub const MAX_DATAGRAM: usize = 65536;
+
 fn udp_pair(
     socket: UdpSocket,
-    peer: Option<SocketAddr>,
-    fixed_peer: bool,
+    peers: Peers,
     stop: Arc<AtomicBool>,
-) -> io::Result<(ByteSource, ByteSink)> {
+) -> io::Result<(Receiver, ByteSink)> {
     socket.set_read_timeout(Some(STOP_POLL))?;
     let socket = Arc::new(socket);
-    let peer = Arc::new(Mutex::new(peer));
-    let source = UdpSource {
+    let source = DatagramSource {
         socket: Arc::clone(&socket),
-        peer: Arc::clone(&peer),
-        fixed_peer,
+        peers: peers.clone(),
         stop,
-        datagram: vec![0; 65536],
-        start: 0,
-        end: 0,
     };
-    Ok((Box::new(source), Box::new(UdpSink { socket, peer })))
+    Ok((
+        Receiver::Datagrams(source),
+        Box::new(UdpSink { socket, peers }),
+    ))
 }
 
-/// Datagrams as a byte stream; remembers the last sender for replies.
-struct UdpSource {
+/// The receiving half of a UDP link: whole datagrams and their senders.
+pub struct DatagramSource {
     socket: Arc<UdpSocket>,
-    peer: Arc<Mutex<Option<SocketAddr>>>,
-    fixed_peer: bool,
+    peers: Peers,
     stop: Arc<AtomicBool>,
-    datagram: Vec<u8>,
-    start: usize,
-    end: usize,
 }
 
-impl Read for UdpSource {
-    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
-        while self.start == self.end {
+impl DatagramSource {
+    /// Waits for the next datagram into `buf` (room for [`MAX_DATAGRAM`]
+    /// bytes): its length and sender, or `None` once the link is stopped.
+    pub fn recv(&self, buf: &mut [u8]) -> io::Result<Option<(usize, SocketAddr)>> {
+        loop {
             if self.stop.load(Ordering::Relaxed) {
-                return Ok(0);
+                return Ok(None);
             }
-            match self.socket.recv_from(&mut self.datagram) {
-                Ok((n, from)) => {
-                    if !self.fixed_peer {
-                        if let Ok(mut peer) = self.peer.lock() {
-                            *peer = Some(from);
-                        }
-                    }
-                    self.start = 0;
-                    self.end = n;
-                }
+            match self.socket.recv_from(buf) {
+                Ok((n, from)) => return Ok(Some((n, from))),
                 Err(e)
                     if matches!(
                         e.kind(),
@@ -231,31 +243,58 @@ impl Read for UdpSource {
                 Err(e) => return Err(e),
             }
         }
-        let n = buf.len().min(self.end - self.start);
-        buf[..n].copy_from_slice(&self.datagram[self.start..self.start + n]);
-        self.start += n;
-        Ok(n)
+    }
+
+    /// Records that `from` sent a valid frame. On `udpin` it becomes (or
+    /// stays) a peer; false when the peer table is full (the frame is then
+    /// not served). A `udpout` link accepts every sender.
+    pub fn admit(&self, from: SocketAddr) -> bool {
+        match &self.peers {
+            Peers::Fixed(_) => true,
+            Peers::Table(table) => table
+                .lock()
+                .map(|mut t| t.admit(from, Instant::now()))
+                .unwrap_or(false),
+        }
     }
 }
 
-/// Sends each write as one datagram to the current peer (dropped silently
-/// while no peer is known).
+/// Sends each write as one datagram to every peer (dropped silently while
+/// a `udpin` link has none).
 struct UdpSink {
     socket: Arc<UdpSocket>,
-    peer: Arc<Mutex<Option<SocketAddr>>>,
+    peers: Peers,
+}
+
+impl UdpSink {
+    fn send(&self, buf: &[u8], addr: SocketAddr) -> io::Result<()> {
+        match self.socket.send_to(buf, addr) {
+            Ok(_) => Ok(()),
+            Err(e) if e.kind() == io::ErrorKind::ConnectionRefused => Ok(()),
+            Err(e) => Err(e),
+        }
+    }
 }
 
 impl Write for UdpSink {
     fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
-        let peer = self.peer.lock().ok().and_then(|p| *p);
-        match peer {
-            Some(addr) => match self.socket.send_to(buf, addr) {
-                Ok(n) => Ok(n),
-                Err(e) if e.kind() == io::ErrorKind::ConnectionRefused => Ok(buf.len()),
-                Err(e) => Err(e),
-            },
-            None => Ok(buf.len()),
+        match &self.peers {
+            Peers::Fixed(addr) => self.send(buf, *addr)?,
+            Peers::Table(table) => {
+                // Copied out, so that the reader is not held up by sends.
+                let live = table.lock().map(|t| t.live(Instant::now()));
+                let mut first_error = None;
+                for addr in live.into_iter().flatten().flatten() {
+                    if let Err(e) = self.send(buf, addr) {
+                        first_error.get_or_insert(e);
+                    }
+                }
+                if let Some(e) = first_error {
+                    return Err(e);
+                }
+            }
         }
+        Ok(buf.len())
     }
 
     fn flush(&mut self) -> io::Result<()> {

@@ -195,3 +195,115 @@ def test_serial_link_on_a_pty(daemon_factory, datasets):
     assert any(m.quality > 0 for m in rad)
     values = [m for m in got if m.get_type() == "PARAM_VALUE"]
     assert [(m.param_id, m.param_value) for m in values] == [("SYS_SENSOR_ID", 77)]
+
+
+def heartbeat():
+    return mavlink2.MAVLink_heartbeat_message(
+        mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+
+
+def peer_socket():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    return s
+
+
+def kinds(msgs):
+    return {m.get_type() for m in msgs}
+
+
+def udpin_daemon(daemon_factory, datasets, duration, extra=()):
+    port = free_udp_port()
+    d = daemon_factory([f"--source=replay:{datasets['squares']}",
+                        f"--link=udpin:127.0.0.1:{port}", *extra], duration=duration)
+    time.sleep(0.5)
+    return d, ("127.0.0.1", port)
+
+
+def test_a_garbage_datagram_does_not_delay_the_next(daemon_factory, datasets):
+    """Each datagram is parsed on its own: `FE FF` (a MAVLink 1 marker
+    promising 255 bytes) is junk at once, not the start of a frame that
+    swallows the next datagrams."""
+    d, target = udpin_daemon(daemon_factory, datasets, 5)
+    s = peer_socket()
+    s.sendto(bytes([0xFE, 0xFF]), target)
+    s.sendto(frame(param_read("SYS_SENSOR_ID")), target)
+    got = [m for m in replies(s, 0.5) if m.get_type() == "PARAM_VALUE"]
+    assert [(m.param_id, m.param_value) for m in got] == [("SYS_SENSOR_ID", 77)]
+    d.stop()
+
+
+def test_junk_from_another_port_does_not_steal_the_stream(daemon_factory, datasets):
+    d, target = udpin_daemon(daemon_factory, datasets, 5)
+    gcs_sock, junk_sock = peer_socket(), peer_socket()
+    gcs_sock.sendto(frame(heartbeat()), target)
+    assert {"HEARTBEAT", "OPTICAL_FLOW_RAD"} <= kinds(replies(gcs_sock, 1.2))
+    junk_sock.sendto(b"\x00", target)
+    junk_sock.sendto(bytes([0xFD, 0x09, 0x00]), target)
+    after = replies(gcs_sock, 1.5)
+    assert {"HEARTBEAT", "OPTICAL_FLOW_RAD"} <= kinds(after), kinds(after)
+    assert not replies(junk_sock, 0.3), "junk made its sender a peer"
+    d.stop()
+
+
+def test_every_valid_peer_is_served_until_it_falls_silent(daemon_factory, datasets):
+    """Two ground stations both receive the stream; one that stops sending
+    is dropped after the 10 s expiry while the other keeps receiving."""
+    d, target = udpin_daemon(daemon_factory, datasets, 15)
+    silent, beating = peer_socket(), peer_socket()
+    silent.sendto(frame(heartbeat()), target)
+    t0 = time.time()
+    beating.sendto(frame(heartbeat()), target)
+    for sock in (silent, beating):
+        assert "OPTICAL_FLOW_RAD" in kinds(replies(sock, 0.5))
+
+    def beat_until(t_end):
+        while time.time() < t_end:
+            beating.sendto(frame(heartbeat()), target)
+            time.sleep(min(1.0, max(0.0, t_end - time.time())))
+
+    beat_until(t0 + 8.0)
+    # Silent for 8 s, still inside the expiry: still served.
+    assert "OPTICAL_FLOW_RAD" in kinds(replies(silent, 0.5))
+    beat_until(t0 + 10.5)
+    replies(silent, 0.3)  # drain what was sent before the expiry
+    beating.sendto(frame(heartbeat()), target)
+    assert not replies(silent, 1.0), "a peer silent for over 10 s still served"
+    assert "OPTICAL_FLOW_RAD" in kinds(replies(beating, 1.0))
+    d.stop()
+
+
+def test_signing_serves_signed_peers_and_refuses_others(daemon_factory, datasets, tmp_path):
+    """With `signing.key` in the data directory piflowd signs what it
+    sends and answers only frames signed with that key. pymavlink is the
+    referee: it verifies every signature it receives (an unsigned or badly
+    signed frame would reach it as BAD_DATA)."""
+    from pymavlink import mavutil
+
+    key = bytes(range(1, 33))
+    (tmp_path / "signing.key").write_text(key.hex() + "\n")
+    d, (host, port) = udpin_daemon(daemon_factory, datasets, 6,
+                                   [f"--data-dir={tmp_path}", "--set=LINK_STAT_PER=1"])
+
+    def peer(signing_key):
+        conn = mavutil.mavlink_connection(f"udpout:{host}:{port}", source_system=255,
+                                          source_component=190, dialect="common")
+        if signing_key is not None:
+            conn.setup_signing(signing_key, sign_outgoing=True)
+        return conn
+
+    signed, unsigned, wrong = peer(key), peer(None), peer(bytes(32))
+    for conn in (signed, unsigned, wrong):
+        conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        conn.mav.param_request_read_send(SYS, COMP, b"SYS_SENSOR_ID", -1)
+    answer = wait_for(signed, "PARAM_VALUE", 1.0, lambda m: m.param_id == "SYS_SENSOR_ID")
+    assert answer is not None and answer.param_value == 77, "signed request not answered"
+    msgs = collect(signed, 1.5)
+    assert "OPTICAL_FLOW_RAD" in kinds(msgs)
+    assert signed.mav.signing.goodsig_count > 10 and signed.mav.signing.badsig_count == 0
+    assert all(m.get_signed() for m in msgs), "an unsigned frame reached a signed peer"
+    c = counters(msgs)
+    assert c["RX_NOSIG"] >= 2 and c["RX_BADSIG"] >= 2, c
+    for conn in (unsigned, wrong):
+        assert wait_for(conn, None, 0.5) is None, "a refused peer was served"
+    d.stop()

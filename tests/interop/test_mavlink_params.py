@@ -241,3 +241,28 @@ def test_sigint_stops_cleanly(daemon_factory, tmp_path):
     assert "latency" in d.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["params.txt"], "nothing half-written"
     assert "CAM_FPS 45" in (tmp_path / "params.txt").read_text()
+
+
+def test_unknown_command_ids_are_unsupported(daemon_factory):
+    """COMMAND_LONG / COMMAND_INT with an id the dialect lacks (65000) gets
+    COMMAND_ACK UNSUPPORTED carrying that id; so does a known id that
+    piflow does not implement (31000, MAV_CMD_WAYPOINT_USER_1). Commands
+    for another component get nothing."""
+    d, conn = start(daemon_factory)
+    L = mavutil.mavlink
+
+    def ack(command, comp=COMP, kind="long"):
+        if kind == "long":
+            conn.mav.command_long_send(SYS, comp, command, 0, 0, 0, 0, 0, 0, 0, 0)
+        else:
+            conn.mav.command_int_send(SYS, comp, 0, command, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+        return wait_for(conn, "COMMAND_ACK", 1.0, lambda m: m.command == command)
+
+    for command, kind in [(65000, "long"), (65000, "int"), (31000, "long"), (40000, "long")]:
+        m = ack(command, kind=kind)
+        assert m is not None, f"no COMMAND_ACK for {command} ({kind})"
+        assert m.result == L.MAV_RESULT_UNSUPPORTED, (command, m.result)
+        assert (m.target_system, m.target_component) == (255, 190)
+    assert ack(65000, comp=51) is None, "a command for another component was answered"
+    assert ack(65000, comp=0) is not None, "MAV_COMP_ID_ALL"
+    d.stop()

@@ -4,7 +4,8 @@
 #[path = "common/udp.rs"]
 mod udp;
 use std::net::UdpSocket;
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use mavlink::dialects::common::MavMessage;
@@ -13,6 +14,7 @@ use piflow::app::settings::Settings;
 use piflow::app::source::{self, SourceSpec};
 use piflow::app::{config, run_with_source, Exit, Overrides};
 use piflow::link::client::{Client, ClientError};
+use piflow::link::signing::SigningKey;
 use piflow::params::TABLE;
 
 fn free_port() -> u16 {
@@ -115,4 +117,44 @@ fn daemon_streams_flow_and_serves_parameters() {
 
     let exit = daemon.join().unwrap().unwrap();
     assert_eq!(exit, Exit::Elapsed);
+}
+
+/// With `signing.key` in the data directory only a ground station holding
+/// the key is served: the library's client with the key reads parameters,
+/// one without it (or with another key) never hears a HEARTBEAT, because
+/// its frames are refused and it never becomes a `udpin` peer.
+#[test]
+fn signing_key_in_the_data_dir_serves_only_signed_ground_stations() {
+    let dir = tempfile::tempdir().unwrap();
+    let key_hex = "5a".repeat(32);
+    std::fs::write(dir.path().join("signing.key"), format!("{key_hex}\n")).unwrap();
+    let listen = free_port();
+    let overrides = Overrides {
+        links: vec![format!("udpin:127.0.0.1:{listen}")],
+        data_dir: Some(dir.path().to_path_buf()),
+        duration: Some(Duration::from_secs(6)),
+        ..Overrides::default()
+    };
+    let (daemon_config, warnings) = config::resolve(None, &overrides);
+    assert!(warnings.is_empty(), "{warnings:?}");
+    let stop = Arc::new(AtomicBool::new(false));
+    let daemon_stop = Arc::clone(&stop);
+    let daemon =
+        std::thread::spawn(move || run_with_source(&daemon_config, None, None, &[], &daemon_stop));
+    let url = format!("udpout:127.0.0.1:{listen}").parse().unwrap();
+    let wait = Duration::from_millis(1200);
+    let key = SigningKey::parse(key_hex.as_bytes()).unwrap();
+    let other = SigningKey::new([0x5b; 32]);
+    for (name, wrong) in [("unsigned", None), ("wrong key", Some(&other))] {
+        match Client::connect_signed(&url, 0, wait, wrong) {
+            Err(ClientError::Timeout(_)) => {}
+            Err(e) => panic!("{name}: {e}"),
+            Ok(_) => panic!("{name} client was served"),
+        }
+    }
+    let mut gcs = Client::connect_signed(&url, 0, wait, Some(&key)).unwrap();
+    assert_eq!(gcs.get("SYS_SENSOR_ID").unwrap().value, 77.0);
+    drop(gcs);
+    stop.store(true, Ordering::Relaxed);
+    assert!(daemon.join().unwrap().is_ok());
 }

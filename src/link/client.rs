@@ -12,6 +12,7 @@ use mavlink::dialects::common::{
 };
 
 use super::hub::{Hub, Identity, Sink};
+use super::signing::SigningKey;
 use super::transport::LinkUrl;
 use crate::platform::rt::ThreadRt;
 
@@ -83,12 +84,24 @@ impl Client {
     /// Opens `url` and waits up to `timeout` for the sensor's HEARTBEAT
     /// (answers from `component`, or the first component that beats if 0).
     pub fn connect(url: &LinkUrl, component: u8, timeout: Duration) -> Result<Self, ClientError> {
+        Self::connect_signed(url, component, timeout, None)
+    }
+
+    /// Like [`Client::connect`], signing with `key` when given (for a
+    /// sensor that has signing on).
+    pub fn connect_signed(
+        url: &LinkUrl,
+        component: u8,
+        timeout: Duration,
+        key: Option<&SigningKey>,
+    ) -> Result<Self, ClientError> {
         let identity = Arc::new(Identity::new(GCS_SYSTEM, GCS_COMPONENT));
-        let hub = Hub::open(
+        let hub = Hub::open_signed(
             std::slice::from_ref(url),
             115_200,
             identity,
             ThreadRt::default(),
+            key,
         )
         .map_err(|e| ClientError::Link(e.to_string()))?;
         let mut client = Self {

@@ -78,6 +78,8 @@ pub struct KeyError {
     pub path: PathBuf,
     /// Why.
     pub reason: String,
+    /// The file does not exist.
+    pub not_found: bool,
 }
 
 impl fmt::Display for KeyError {
@@ -90,15 +92,22 @@ impl std::error::Error for KeyError {}
 
 /// The key in `data_dir`, `None` when there is no key file.
 pub fn load_key(data_dir: &Path) -> Result<Option<SigningKey>, KeyError> {
-    let path = data_dir.join(KEY_FILE);
-    let fail = |reason: String| KeyError {
-        path: path.clone(),
+    match read_key_file(&data_dir.join(KEY_FILE)) {
+        Err(e) if e.not_found => Ok(None),
+        other => other.map(Some),
+    }
+}
+
+/// The key in the file `path` (a regular file of at most 256 bytes).
+pub fn read_key_file(path: &Path) -> Result<SigningKey, KeyError> {
+    let fail = |reason: String, not_found| KeyError {
+        path: path.to_path_buf(),
         reason,
+        not_found,
     };
-    match read_bounded(&path, KEY_FILE_MAX) {
-        Ok(bytes) => SigningKey::parse(&bytes).map(Some).map_err(fail),
-        Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(None),
-        Err(e) => Err(fail(e.to_string())),
+    match read_bounded(path, KEY_FILE_MAX) {
+        Ok(bytes) => SigningKey::parse(&bytes).map_err(|r| fail(r, false)),
+        Err(e) => Err(fail(e.to_string(), e.kind() == io::ErrorKind::NotFound)),
     }
 }
 

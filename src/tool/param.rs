@@ -1,11 +1,13 @@
 //! `piflow param`: describe the parameter table, or list / get / set the
 //! parameters of a running sensor over MAVLink.
 
+use std::path::PathBuf;
 use std::time::Duration;
 
 use clap::{Args, Subcommand};
 
 use crate::link::client::{Client, ClientError};
+use crate::link::signing::read_key_file;
 use crate::link::transport::LinkUrl;
 use crate::params::{self, Apply, ParamKind, TABLE};
 
@@ -21,6 +23,10 @@ pub struct ParamArgs {
     /// Seconds to wait for the sensor and for each answer.
     #[arg(long, default_value_t = 5.0, global = true)]
     timeout: f64,
+    /// MAVLink 2 signing key file (32 raw bytes or 64 hex digits), for a
+    /// sensor with `signing.key` in its data directory.
+    #[arg(long, value_name = "FILE", global = true)]
+    signing_key: Option<PathBuf>,
     /// What to do.
     #[command(subcommand)]
     action: Action,
@@ -78,7 +84,11 @@ pub fn run(args: &ParamArgs) -> Result<(), ClientError> {
         )));
     }
     let timeout = Duration::from_secs_f64(args.timeout);
-    let mut client = Client::connect(&url, args.component, timeout)?;
+    let key = match &args.signing_key {
+        Some(path) => Some(read_key_file(path).map_err(|e| ClientError::Input(e.to_string()))?),
+        None => None,
+    };
+    let mut client = Client::connect_signed(&url, args.component, timeout, key.as_ref())?;
     match &args.action {
         Action::List => {
             for e in client.list()? {

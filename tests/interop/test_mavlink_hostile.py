@@ -104,7 +104,8 @@ def test_hostile_input_is_counted_and_output_rate_holds(daemon_factory, datasets
     flood = frame(param_read("SYS_ID"))
     for _ in range(5000):
         attacker.sendto(flood, target)
-    flood_replies = replies(attacker, 1.0)
+    # Telemetry reaches the attacker too (it is a peer): count the answers.
+    flood_replies = [m for m in replies(attacker, 1.0) if m.get_type() == "PARAM_VALUE"]
     assert 0 < len(flood_replies) <= 5000
 
     backlog = collect(watch, 0.3)  # what queued up in our socket meanwhile

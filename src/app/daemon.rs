@@ -31,7 +31,7 @@ use std::time::Duration;
 
 use crate::platform::clock::monotonic_us;
 use crate::platform::log::{take_notices, REPORTED};
-use mavlink::dialects::common::MavSeverity;
+use mavlink::dialects::common::{MavMessage, MavSeverity};
 
 use super::config::DaemonConfig;
 use crate::app::inputs::{GyroDevice, SensorInputs};
@@ -42,10 +42,11 @@ use crate::estimation::frame::{FrameProcessor, ProcessorConfig};
 use crate::estimation::time::Micros;
 use crate::link::autopilot::AutopilotDetector;
 use crate::link::flow_window::FlowWindow;
-use crate::link::hub::{Hub, Identity, Inbound, Outbox, Sink};
+use crate::link::hub::{Hub, Identity, Inbound, Outbox, Received, Sink};
 use crate::link::messages::{self, DistanceCadence, FlowContext};
 use crate::link::saver::{Persistence, Saver};
 use crate::link::service::{ExitRequest, Service};
+use crate::link::signing;
 use crate::params::Store;
 use crate::platform::rt;
 
@@ -121,14 +122,22 @@ pub fn run_with_source(
         settings.identity.system,
         settings.identity.component,
     ));
-    let mut hub = Hub::open(
+    let (key, key_notice) = signing::startup_key(config.data_dir.as_deref());
+    let mut hub = Hub::open_signed(
         &config.links,
         settings.link_baud,
         Arc::clone(&identity),
         settings.threads.link,
+        key.as_ref(),
     )
     .map_err(|e| DaemonError(e.to_string()))?;
     let mut outbox = hub.outbox();
+    if key.is_some() {
+        log::info!("MAVLink signing on: unsigned frames are refused");
+    }
+    if let Some(n) = key_notice {
+        report(&mut outbox, MavSeverity::MAV_SEVERITY_ERROR, &n);
+    }
     for n in notices {
         log::warn!(target: REPORTED, "{n}");
     }
@@ -346,7 +355,7 @@ impl ServiceLoop {
 
     /// Tells the autopilot from the HEARTBEATs it sends.
     fn listen(&mut self, request: &Inbound, outbox: &mut Outbox) {
-        let mavlink::dialects::common::MavMessage::HEARTBEAT(h) = &request.message else {
+        let Received::Message(MavMessage::HEARTBEAT(h)) = &request.message else {
             return;
         };
         if let Some(verdict) = self.heard.heartbeat(h) {
@@ -403,6 +412,15 @@ impl ServiceLoop {
                 sum(&|s| s.rx_undecodable.load(Ordering::Relaxed)),
             ),
             ("RX_DROP", sum(&|s| s.rx_dropped.load(Ordering::Relaxed))),
+            ("RX_NOSIG", sum(&|s| s.rx_unsigned.load(Ordering::Relaxed))),
+            (
+                "RX_BADSIG",
+                sum(&|s| s.rx_bad_signature.load(Ordering::Relaxed)),
+            ),
+            (
+                "RX_PEERREF",
+                sum(&|s| s.rx_peer_refused.load(Ordering::Relaxed)),
+            ),
             ("RX_IGNORE", service.ignored_requests() as i64),
             ("TX_FRAMES", sum(&|s| s.tx_frames.load(Ordering::Relaxed))),
             ("TX_DROP", sum(&|s| s.tx_dropped.load(Ordering::Relaxed))),

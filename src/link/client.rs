@@ -12,6 +12,7 @@ use mavlink::dialects::common::{
 };
 
 use super::hub::{Hub, Identity, Sink};
+use super::signing::SigningKey;
 use super::transport::LinkUrl;
 use crate::platform::rt::ThreadRt;
 
@@ -83,12 +84,24 @@ impl Client {
     /// Opens `url` and waits up to `timeout` for the sensor's HEARTBEAT
     /// (answers from `component`, or the first component that beats if 0).
     pub fn connect(url: &LinkUrl, component: u8, timeout: Duration) -> Result<Self, ClientError> {
+        Self::connect_signed(url, component, timeout, None)
+    }
+
+    /// Like [`Client::connect`], signing with `key` when given (for a
+    /// sensor that has signing on).
+    pub fn connect_signed(
+        url: &LinkUrl,
+        component: u8,
+        timeout: Duration,
+        key: Option<&SigningKey>,
+    ) -> Result<Self, ClientError> {
         let identity = Arc::new(Identity::new(GCS_SYSTEM, GCS_COMPONENT));
-        let hub = Hub::open(
+        let hub = Hub::open_signed(
             std::slice::from_ref(url),
             115_200,
             identity,
             ThreadRt::default(),
+            key,
         )
         .map_err(|e| ClientError::Link(e.to_string()))?;
         let mut client = Self {
@@ -106,7 +119,7 @@ impl Client {
             }
             if let Some(r) = client.hub.recv(Duration::from_millis(100)) {
                 let (sys, comp) = (r.header.system_id as u8, r.header.component_id);
-                if matches!(r.message, MavMessage::HEARTBEAT(_))
+                if matches!(r.decoded(), Some(MavMessage::HEARTBEAT(_)))
                     && sys != GCS_SYSTEM
                     && (component == 0 || comp == component)
                 {
@@ -143,10 +156,13 @@ impl Client {
             if (r.header.system_id as u8, r.header.component_id) != self.target {
                 continue;
             }
-            if let MavMessage::STATUSTEXT(t) = &r.message {
+            let Some(message) = r.decoded() else {
+                continue;
+            };
+            if let MavMessage::STATUSTEXT(t) = message {
                 self.last_text = t.text.to_str().ok().map(str::to_string);
             }
-            if let Some(v) = pick(&r.message) {
+            if let Some(v) = pick(message) {
                 return Some(v);
             }
         }

@@ -16,6 +16,9 @@ from conftest import collect, free_udp_port, gcs, wait_for
 SYS, COMP = 81, 50
 
 
+# BFLOW_RATE 20 at the datasets' 30 fps: one message per 2 frames.
+FLOW_RATE_HZ = 15.0
+
 def frame(msg, seq=0):
     """A MAVLink 2 frame from us (255/190), packed by pymavlink."""
     mav = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
@@ -115,7 +118,7 @@ def test_hostile_input_is_counted_and_output_rate_holds(daemon_factory, datasets
     all_msgs = backlog + msgs
     r = rate(msgs, t_start, t_end)
     print(f"OPTICAL_FLOW_RAD rate after the attack: {r:.1f} Hz")
-    assert abs(r - 20.0) < 2.0, r
+    assert abs(r - FLOW_RATE_HZ) < 2.0, r
     assert not [m for m in all_msgs if m.get_type() == "PARAM_VALUE"], "replies leaked to the other link"
     c = counters(all_msgs)
     print("counters:", c)
@@ -155,7 +158,7 @@ def test_flow_rate_holds_during_attack(daemon_factory, datasets):
     t1 = time.clock_gettime_ns(time.CLOCK_MONOTONIC) // 1000
     r = rate(seen, t0 + 200_000, t1 - 200_000)
     print(f"OPTICAL_FLOW_RAD rate during the attack: {r:.1f} Hz")
-    assert abs(r - 20.0) < 2.0, r
+    assert abs(r - FLOW_RATE_HZ) < 2.0, r
     d.stop()
     attacker.close()
 

@@ -6,8 +6,14 @@
 //! `docs/parameters.md` is generated from it. PX4Flow's names are kept where
 //! the meaning is the same.
 //!
-//! Values are persisted in a small versioned text file (magic line, one
-//! `NAME VALUE` line per parameter, CRC-32 trailer) written atomically:
+//! A value comes from one of four sources, each above the one before: the
+//! built-in default, the config file, the store (values set over MAVLink)
+//! and the command line ([`ParamSources`]). The store keeps only what was
+//! set over MAVLink ([`ParamLayer`]), so a value the config file gives
+//! applies unless that parameter was set over MAVLink.
+//!
+//! The store is a small versioned text file (magic line, one `NAME VALUE`
+//! line per stored parameter, CRC-32 trailer) written atomically:
 //! temporary file, fsync, rename, fsync of the directory.
 
 use std::fmt;
@@ -319,15 +325,71 @@ impl Params {
 
     /// Sets a parameter by name from text (`"81"`, `"0.5"`).
     pub fn set_text(&mut self, name: &str, text: &str) -> Result<(), ParamError> {
-        let idx = lookup(name).ok_or_else(|| ParamError::Unknown(name.to_string()))?;
-        let value: f64 = text
-            .trim()
-            .parse()
-            .map_err(|_| ParamError::Parse(format!("{name}: cannot parse {text:?} as a number")))?;
+        let (idx, value) = parse_named(name, text)?;
+        self.set(idx, value)
+    }
+}
+
+/// The index and value `NAME` and its text (`"81"`, `"0.5"`) stand for.
+fn parse_named(name: &str, text: &str) -> Result<(usize, f64), ParamError> {
+    let idx = lookup(name).ok_or_else(|| ParamError::Unknown(name.to_string()))?;
+    let value: f64 = text
+        .trim()
+        .parse()
+        .map_err(|_| ParamError::Parse(format!("{name}: cannot parse {text:?} as a number")))?;
+    Ok((idx, value))
+}
+
+/// Values for some of the writable parameters, each valid: what one source
+/// (the config file, the store, the command line) says.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ParamLayer {
+    values: [Option<f64>; COUNT],
+}
+
+impl Default for ParamLayer {
+    fn default() -> Self {
+        Self {
+            values: [None; COUNT],
+        }
+    }
+}
+
+impl ParamLayer {
+    /// Every writable value of `params`.
+    pub fn every_value_of(params: &Params) -> Self {
+        let mut layer = Self::default();
+        for (i, def) in TABLE.iter().enumerate() {
+            if !def.read_only {
+                layer.values[i] = params.value(i);
+            }
+        }
+        layer
+    }
+
+    /// The value this layer gives the parameter at `idx`, if any.
+    pub fn get(&self, idx: usize) -> Option<f64> {
+        self.values.get(idx).copied().flatten()
+    }
+
+    /// Gives the parameter at `idx` the value `value`: refuses read-only
+    /// parameters and invalid values, like [`Params::set`].
+    pub fn set(&mut self, idx: usize, value: f64) -> Result<(), ParamError> {
+        let def = TABLE.get(idx).ok_or(ParamError::BadIndex(idx as i64))?;
+        if def.read_only {
+            return Err(ParamError::ReadOnly(def.name));
+        }
+        self.values[idx] = Some(validate(def, value)?);
+        Ok(())
+    }
+
+    /// Sets a parameter by name from text (`"81"`, `"0.5"`).
+    pub fn set_text(&mut self, name: &str, text: &str) -> Result<(), ParamError> {
+        let (idx, value) = parse_named(name, text)?;
         self.set(idx, value)
     }
 
-    /// Applies `NAME=VALUE` overrides (command line) in order.
+    /// Applies `NAME=VALUE` pairs (command line) in order.
     pub fn apply_overrides(&mut self, pairs: &[String]) -> Result<(), ParamError> {
         for pair in pairs {
             let (name, value) = pair
@@ -338,14 +400,33 @@ impl Params {
         Ok(())
     }
 
+    /// The (index, value) pairs of the layer, in index order.
+    pub fn entries(&self) -> impl Iterator<Item = (usize, f64)> + '_ {
+        self.values
+            .iter()
+            .enumerate()
+            .filter_map(|(i, v)| v.map(|v| (i, v)))
+    }
+
+    /// True when the layer gives no value.
+    pub fn is_empty(&self) -> bool {
+        self.values.iter().all(Option::is_none)
+    }
+
+    /// Writes the layer's values into `params`.
+    pub fn apply_to(&self, params: &mut Params) {
+        for (i, v) in self.entries() {
+            // Valid and writable by construction.
+            params.values[i] = v;
+        }
+    }
+
     /// The persisted text form (see the module documentation).
     pub fn to_store_text(&self) -> String {
         let mut body = format!("{STORE_MAGIC} {STORE_VERSION}\n");
-        for (d, v) in TABLE.iter().zip(&self.values) {
-            if d.read_only {
-                continue;
-            }
-            body.push_str(&format!("{} {}\n", d.name, format_value(d, *v)));
+        for (i, v) in self.entries() {
+            let d = &TABLE[i];
+            body.push_str(&format!("{} {}\n", d.name, format_value(d, v)));
         }
         let crc = crc32(body.as_bytes());
         body.push_str(&format!("crc32 {crc:08x}\n"));
@@ -354,52 +435,110 @@ impl Params {
 
     /// Parses the persisted text form. Unknown names and invalid values are
     /// skipped and listed in the returned warnings; a bad magic, version or
-    /// checksum rejects the whole store.
+    /// checksum rejects the whole store. A store of version 1 held every
+    /// writable value, whoever had set it: its values equal to the
+    /// built-in default are taken as never set.
     pub fn from_store_text(text: &str) -> Result<(Self, Vec<String>), StoreError> {
-        let body_end = text
-            .trim_end_matches('\n')
-            .rfind('\n')
-            .map(|i| i + 1)
-            .ok_or(StoreError::Corrupt("no checksum line".into()))?;
-        let (body, trailer) = text.split_at(body_end);
-        let mut lines = body.lines();
-        let header = lines.next().unwrap_or("");
-        let (magic, version) = header
-            .split_once(' ')
-            .ok_or_else(|| StoreError::Corrupt(format!("bad header {header:?}")))?;
-        if magic != STORE_MAGIC {
-            return Err(StoreError::Corrupt(format!("bad magic {magic:?}")));
-        }
-        let version: u32 = version
-            .trim()
-            .parse()
-            .map_err(|_| StoreError::Corrupt(format!("bad version {version:?}")))?;
-        if version != STORE_VERSION {
-            return Err(StoreError::UnknownVersion(version));
-        }
-        let stored_crc = trailer
-            .trim()
-            .strip_prefix("crc32 ")
-            .and_then(|h| u32::from_str_radix(h.trim(), 16).ok())
-            .ok_or_else(|| StoreError::Corrupt("bad checksum line".into()))?;
-        let crc = crc32(body.as_bytes());
-        if crc != stored_crc {
-            return Err(StoreError::Corrupt(format!(
-                "checksum {crc:08x} does not match stored {stored_crc:08x}"
-            )));
-        }
-        let mut params = Self::default();
+        let (version, lines) = checked_body(text)?;
+        let mut layer = Self::default();
         let mut warnings = Vec::new();
         for line in lines {
             let Some((name, value)) = line.split_once(' ') else {
                 warnings.push(format!("skipped malformed line {line:?}"));
                 continue;
             };
-            if let Err(e) = params.set_text(name, value) {
-                warnings.push(format!("skipped stored value: {e}"));
+            match parse_named(name, value).and_then(|(i, v)| layer.set(i, v).map(|()| i)) {
+                Ok(i) if version == LEGACY_STORE_VERSION && layer.get(i) == default_of(i) => {
+                    layer.values[i] = None;
+                }
+                Ok(_) => {}
+                Err(e) => warnings.push(format!("skipped stored value: {e}")),
             }
         }
-        Ok((params, warnings))
+        Ok((layer, warnings))
+    }
+}
+
+/// The built-in default of the parameter at `idx`.
+fn default_of(idx: usize) -> Option<f64> {
+    Params::default().value(idx)
+}
+
+/// The version and the value lines of a store whose header and checksum
+/// are right.
+fn checked_body(text: &str) -> Result<(u32, std::str::Lines<'_>), StoreError> {
+    let body_end = text
+        .trim_end_matches('\n')
+        .rfind('\n')
+        .map(|i| i + 1)
+        .ok_or(StoreError::Corrupt("no checksum line".into()))?;
+    let (body, trailer) = text.split_at(body_end);
+    let mut lines = body.lines();
+    let header = lines.next().unwrap_or("");
+    let (magic, version) = header
+        .split_once(' ')
+        .ok_or_else(|| StoreError::Corrupt(format!("bad header {header:?}")))?;
+    if magic != STORE_MAGIC {
+        return Err(StoreError::Corrupt(format!("bad magic {magic:?}")));
+    }
+    let version: u32 = version
+        .trim()
+        .parse()
+        .map_err(|_| StoreError::Corrupt(format!("bad version {version:?}")))?;
+    if version != STORE_VERSION && version != LEGACY_STORE_VERSION {
+        return Err(StoreError::UnknownVersion(version));
+    }
+    let stored_crc = trailer
+        .trim()
+        .strip_prefix("crc32 ")
+        .and_then(|h| u32::from_str_radix(h.trim(), 16).ok())
+        .ok_or_else(|| StoreError::Corrupt("bad checksum line".into()))?;
+    let crc = crc32(body.as_bytes());
+    if crc != stored_crc {
+        return Err(StoreError::Corrupt(format!(
+            "checksum {crc:08x} does not match stored {stored_crc:08x}"
+        )));
+    }
+    Ok((version, lines))
+}
+
+/// Where the values come from, lowest precedence first: the built-in
+/// defaults, then each layer.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct ParamSources {
+    /// The config file's `[params]`.
+    pub file: ParamLayer,
+    /// The values set over MAVLink (the store).
+    pub stored: ParamLayer,
+    /// The command line's `--set` (never stored).
+    pub cli: ParamLayer,
+}
+
+impl ParamSources {
+    /// Sources in which `params` are the configured values (nothing stored).
+    pub fn configured(params: &Params) -> Self {
+        Self {
+            file: ParamLayer::every_value_of(params),
+            ..Self::default()
+        }
+    }
+
+    /// The value of every parameter.
+    pub fn resolve(&self) -> Params {
+        let mut params = Params::default();
+        for layer in [&self.file, &self.stored, &self.cli] {
+            layer.apply_to(&mut params);
+        }
+        params
+    }
+
+    /// The config file's values that a different stored value overrides:
+    /// (parameter, file value, stored value).
+    pub fn shadowed(&self) -> impl Iterator<Item = (&'static ParamDef, f64, f64)> + '_ {
+        self.file.entries().filter_map(|(i, file)| {
+            let stored = self.stored.get(i)?;
+            (stored != file).then_some((&TABLE[i], file, stored))
+        })
     }
 }
 
@@ -412,7 +551,10 @@ pub fn format_value(def: &ParamDef, value: f64) -> String {
 }
 
 const STORE_MAGIC: &str = "piflow-params";
-const STORE_VERSION: u32 = 1;
+/// Version 2: only the values set over MAVLink.
+const STORE_VERSION: u32 = 2;
+/// Version 1: every writable value.
+const LEGACY_STORE_VERSION: u32 = 1;
 /// File name of the parameter store inside the data directory.
 pub const STORE_FILE: &str = "params.txt";
 
@@ -456,14 +598,14 @@ impl Store {
         self.dir.join(STORE_FILE)
     }
 
-    /// Loads the stored parameters: `Ok(None)` if nothing is stored yet.
-    pub fn load(&self) -> Result<Option<(Params, Vec<String>)>, StoreError> {
+    /// Loads the stored values: `Ok(None)` if nothing is stored yet.
+    pub fn load(&self) -> Result<Option<(ParamLayer, Vec<String>)>, StoreError> {
         let path = self.path();
         match read_bounded(&path, MAX_STORE_BYTES) {
             Ok(bytes) => {
                 let text = String::from_utf8(bytes)
                     .map_err(|_| StoreError::Corrupt("not UTF-8 text".into()))?;
-                Params::from_store_text(&text).map(Some)
+                ParamLayer::from_store_text(&text).map(Some)
             }
             Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(None),
             Err(e) => Err(StoreError::Io(path, e)),
@@ -472,7 +614,7 @@ impl Store {
 
     /// Saves atomically: after a power cut at any instant the file holds
     /// either the previous or the new set.
-    pub fn save(&self, params: &Params) -> Result<(), StoreError> {
+    pub fn save(&self, stored: &ParamLayer) -> Result<(), StoreError> {
         let io_err = |p: &Path| {
             let p = p.to_path_buf();
             move |e| StoreError::Io(p, e)
@@ -480,7 +622,7 @@ impl Store {
         fs::create_dir_all(&self.dir).map_err(io_err(&self.dir))?;
         let tmp = self.dir.join(format!("{STORE_FILE}.tmp"));
         let mut file = fs::File::create(&tmp).map_err(io_err(&tmp))?;
-        file.write_all(params.to_store_text().as_bytes())
+        file.write_all(stored.to_store_text().as_bytes())
             .map_err(io_err(&tmp))?;
         file.sync_all().map_err(io_err(&tmp))?;
         drop(file);
@@ -525,9 +667,11 @@ pub fn describe_markdown() -> String {
          do not edit by hand.\n\n\
          Index is the MAVLink parameter index. Values travel C-cast encoded \
          (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST): INT32 parameters are \
-         sent as the float of the same numeric value. Accepted PARAM_SETs are \
-         saved immediately. \"restart\" parameters take effect at the next \
-         start of the daemon.\n\n\
+         sent as the float of the same numeric value. An accepted PARAM_SET is \
+         stored on the data partition and echoed once written and fsync'd; \
+         the store keeps only values set over MAVLink, the config file's \
+         values apply to the others. \"restart\" parameters take effect at \
+         the next start of the daemon.\n\n\
          | # | Name | Type | Range | Default | Unit | Access | Applies | Description |\n\
          |---|---|---|---|---|---|---|---|---|\n",
     );
@@ -637,31 +781,79 @@ mod tests {
 
     #[test]
     fn store_text_round_trip() {
-        let mut p = Params::default();
-        p.set_text("SYS_ID", "12").unwrap();
-        p.set_text("CAM_FX", "600.25").unwrap();
-        let text = p.to_store_text();
-        let (q, warnings) = Params::from_store_text(&text).unwrap();
-        assert_eq!(p, q);
+        let mut stored = ParamLayer::default();
+        stored.set_text("SYS_ID", "12").unwrap();
+        stored.set_text("CAM_FX", "600.25").unwrap();
+        let text = stored.to_store_text();
+        assert_eq!(text.lines().count(), 4, "only the stored values: {text}");
+        let (again, warnings) = ParamLayer::from_store_text(&text).unwrap();
+        assert_eq!(again, stored);
         assert!(warnings.is_empty());
+        let (empty, _) =
+            ParamLayer::from_store_text(&ParamLayer::default().to_store_text()).unwrap();
+        assert!(empty.is_empty());
     }
 
     #[test]
     fn store_text_rejects_damage() {
-        let text = Params::default().to_store_text();
+        let mut stored = ParamLayer::default();
+        stored.set_text("SYS_ID", "81").unwrap();
+        let text = stored.to_store_text();
         let flipped = text.replacen("SYS_ID 81", "SYS_ID 82", 1);
         assert!(matches!(
-            Params::from_store_text(&flipped),
+            ParamLayer::from_store_text(&flipped),
             Err(StoreError::Corrupt(_))
         ));
         let truncated = &text[..text.len() / 2];
-        assert!(Params::from_store_text(truncated).is_err());
-        let other_version = text.replacen("piflow-params 1", "piflow-params 9", 1);
+        assert!(ParamLayer::from_store_text(truncated).is_err());
+        let other_version = text.replacen("piflow-params 2", "piflow-params 9", 1);
         assert!(matches!(
-            Params::from_store_text(&other_version),
+            ParamLayer::from_store_text(&other_version),
             Err(StoreError::UnknownVersion(9))
         ));
-        assert!(Params::from_store_text("").is_err());
+        assert!(ParamLayer::from_store_text("").is_err());
+    }
+
+    /// A store written before only values set over MAVLink were kept.
+    fn legacy_store(lines: &str) -> String {
+        let body = format!("piflow-params 1\n{lines}");
+        format!("{body}crc32 {:08x}\n", crc32(body.as_bytes()))
+    }
+
+    #[test]
+    fn legacy_store_keeps_only_values_other_than_the_defaults() {
+        let text = legacy_store("SYS_ID 81\nBFLOW_RATE 15\nCAM_FPS 30\nCAM_K1 0.25\n");
+        let (stored, warnings) = ParamLayer::from_store_text(&text).unwrap();
+        assert!(warnings.is_empty(), "{warnings:?}");
+        let kept: Vec<(&str, f64)> = stored.entries().map(|(i, v)| (TABLE[i].name, v)).collect();
+        assert_eq!(kept, vec![("BFLOW_RATE", 15.0), ("CAM_K1", 0.25)]);
+    }
+
+    #[test]
+    fn sources_stack_and_report_what_the_store_shadows() {
+        let mut sources = ParamSources::default();
+        sources.file.set_text("BFLOW_RATE", "10").unwrap();
+        sources.file.set_text("SYS_ID", "5").unwrap();
+        sources.file.set_text("CAM_FPS", "40").unwrap();
+        sources.stored.set_text("SYS_ID", "6").unwrap();
+        sources.stored.set_text("CAM_FPS", "40").unwrap();
+        sources.stored.set_text("CAM_FX", "600").unwrap();
+        sources.cli.set_text("CAM_FX", "610").unwrap();
+        let p = sources.resolve();
+        assert_eq!(p.f32(ParamId::BflowRate), 10.0, "file");
+        assert_eq!(p.int(ParamId::SysId), 6, "store over file");
+        assert_eq!(p.f32(ParamId::CamFx), 610.0, "command line over store");
+        assert_eq!(p.int(ParamId::SysSensorId), 77, "default");
+        let shadowed: Vec<(&str, f64, f64)> =
+            sources.shadowed().map(|(d, f, s)| (d.name, f, s)).collect();
+        assert_eq!(
+            shadowed,
+            vec![("SYS_ID", 5.0, 6.0)],
+            "equal values shadow nothing"
+        );
+        let configured = ParamSources::configured(&p);
+        assert_eq!(configured.resolve(), p);
+        assert!(configured.stored.is_empty());
     }
 
     #[test]

@@ -51,7 +51,7 @@ fn daemon_streams_flow_and_serves_parameters() {
     let spec: SourceSpec = "sim:hover-yaw,noise=none,size=240x240,fps=20,rest=0"
         .parse()
         .unwrap();
-    let camera = Settings::from_params(&daemon_config.params).camera;
+    let camera = Settings::from_params(&daemon_config.params()).camera;
     let source = source::open(&spec, &camera).unwrap();
     let daemon = std::thread::spawn(move || {
         let stop = AtomicBool::new(false);

@@ -1,11 +1,12 @@
 //! Persistence of the parameter table: atomic saves, damaged stores
 //! detected, never a panic on any file content.
 
-use piflow::params::{ParamId, Params, Store, StoreError, STORE_FILE};
+use piflow::params::{ParamId, ParamLayer, Store, StoreError, STORE_FILE};
 use proptest::prelude::*;
 
-fn changed() -> Params {
-    let mut p = Params::default();
+/// Values as set over MAVLink.
+fn changed() -> ParamLayer {
+    let mut p = ParamLayer::default();
     p.set_text("SYS_ID", "42").unwrap();
     p.set_text("BFLOW_RATE", "12.5").unwrap();
     p.set_text("CAM_K1", "-0.125").unwrap();
@@ -21,7 +22,7 @@ fn save_load_round_trip() {
     let (loaded, notes) = store.load().unwrap().unwrap();
     assert_eq!(loaded, changed());
     assert!(notes.is_empty());
-    assert_eq!(loaded.int(ParamId::SysId), 42);
+    assert_eq!(loaded.get(ParamId::SysId as usize), Some(42.0));
     store.clear().unwrap();
     assert!(store.load().unwrap().is_none());
 }
@@ -32,11 +33,11 @@ fn interrupted_save_leaves_the_previous_set() {
     // beside the complete old one; the rename is the commit point.
     let dir = tempfile::tempdir().unwrap();
     let store = Store::new(dir.path());
-    store.save(&Params::default()).unwrap();
+    store.save(&ParamLayer::default()).unwrap();
     let partial = &changed().to_store_text()[..40];
     std::fs::write(dir.path().join(format!("{STORE_FILE}.tmp")), partial).unwrap();
     let (loaded, _) = store.load().unwrap().unwrap();
-    assert_eq!(loaded, Params::default());
+    assert_eq!(loaded, ParamLayer::default());
     // The next save replaces the leftover.
     store.save(&changed()).unwrap();
     assert_eq!(store.load().unwrap().unwrap().0, changed());
@@ -49,7 +50,7 @@ fn interrupted_save_leaves_the_previous_set() {
 
 #[test]
 fn unknown_names_in_a_valid_store_are_skipped_with_a_note() {
-    let text = Params::default().to_store_text();
+    let text = changed().to_store_text();
     // Rebuild a valid file (correct CRC) with an extra line from the future.
     let body: String = text
         .lines()
@@ -61,8 +62,8 @@ fn unknown_names_in_a_valid_store_are_skipped_with_a_note() {
         "{body}crc32 {:08x}\n",
         piflow::params::crc32(body.as_bytes())
     );
-    let (p, notes) = Params::from_store_text(&file).unwrap();
-    assert_eq!(p, Params::default());
+    let (p, notes) = ParamLayer::from_store_text(&file).unwrap();
+    assert_eq!(p, changed());
     assert_eq!(notes.len(), 1);
     assert!(notes[0].contains("FUTURE_PARAM"));
 }
@@ -73,7 +74,7 @@ proptest! {
         let mut bytes = changed().to_store_text().into_bytes();
         let pos = pos % bytes.len();
         bytes[pos] ^= flip;
-        let result = String::from_utf8(bytes).map(|t| Params::from_store_text(&t));
+        let result = String::from_utf8(bytes).map(|t| ParamLayer::from_store_text(&t));
         match result {
             Err(_) => {} // not UTF-8: Store::load reports it as corrupt
             Ok(r) => prop_assert!(matches!(r, Err(StoreError::Corrupt(_)) | Err(StoreError::UnknownVersion(_))), "change at {} accepted", pos),
@@ -82,8 +83,8 @@ proptest! {
 
     #[test]
     fn arbitrary_text_is_rejected_or_round_trips(text in ".{0,400}") {
-        if let Ok((p, _)) = Params::from_store_text(&text) {
-            let again = Params::from_store_text(&p.to_store_text()).map(|(q, _)| q).ok();
+        if let Ok((p, _)) = ParamLayer::from_store_text(&text) {
+            let again = ParamLayer::from_store_text(&p.to_store_text()).map(|(q, _)| q).ok();
             prop_assert_eq!(again, Some(p));
         }
     }

@@ -1,5 +1,8 @@
-//! Daemon configuration: built-in defaults < TOML config file < persisted
-//! parameters < command-line overrides.
+//! Daemon configuration: built-in defaults < TOML config file < values set
+//! over MAVLink (the store) < command-line overrides. The store holds only
+//! what was set over MAVLink, so an edit of the file takes effect unless
+//! the parameter was set over MAVLink since; a file value the store
+//! overrides is reported at every start.
 //!
 //! The config file (e.g. `piflow.toml` on the boot partition):
 //!
@@ -28,7 +31,7 @@ use crate::platform::files::read_bounded_text;
 
 /// Largest config file read (a real one is a few hundred bytes).
 const MAX_CONFIG_BYTES: u64 = 64 * 1024;
-use crate::params::{Params, Store, StoreError};
+use crate::params::{format_value, ParamLayer, ParamSources, Params, Store, StoreError};
 
 /// The TOML config file, as written.
 #[derive(Clone, Debug, Default, Deserialize)]
@@ -118,10 +121,17 @@ pub struct DaemonConfig {
     pub data_dir: Option<PathBuf>,
     /// Stop after this long (tests).
     pub duration: Option<Duration>,
-    /// The resolved parameters.
-    pub params: Params,
+    /// Where the parameter values come from.
+    pub sources: ParamSources,
     /// Real sensors replacing the frame source's gyro and range.
     pub sensors: SensorSpec,
+}
+
+impl DaemonConfig {
+    /// The value of every parameter.
+    pub fn params(&self) -> Params {
+        self.sources.resolve()
+    }
 }
 
 /// The text of a `[params]` value: a number, or `true`/`false` for a 0/1
@@ -148,22 +158,24 @@ pub fn resolve(file: Option<&ConfigFile>, cli: &Overrides) -> (DaemonConfig, Vec
     let mut warnings = Vec::new();
     let empty = ConfigFile::default();
     let file = file.unwrap_or(&empty);
-    let mut params = Params::default();
-    if let Some(table) = &file.params {
-        for (name, value) in table {
-            let set = toml_number(name, value)
-                .and_then(|text| params.set_text(name, &text).map_err(|e| e.to_string()));
-            if let Err(e) = set {
-                warnings.push(format!("config file: {e}"));
-            }
-        }
-    }
+    let mut sources = ParamSources {
+        file: file_params(file, &mut warnings),
+        ..ParamSources::default()
+    };
     let data_dir = cli.data_dir.clone().or_else(|| file.data_dir.clone());
     if let Some(dir) = &data_dir {
-        load_persisted(&Store::new(dir), &mut params, &mut warnings);
+        sources.stored = load_persisted(&Store::new(dir), &mut warnings);
     }
-    if let Err(e) = params.apply_overrides(&cli.params) {
+    if let Err(e) = sources.cli.apply_overrides(&cli.params) {
         warnings.push(format!("command line: {e}"));
+    }
+    for (def, file_value, stored) in sources.shadowed() {
+        warnings.push(format!(
+            "config file: {} = {} not used: {} was set over MAVLink",
+            def.name,
+            format_value(def, file_value),
+            format_value(def, stored)
+        ));
     }
     let source = match cli.source.as_ref().or(file.source.as_ref()) {
         Some(s) => match s.parse::<SourceSpec>() {
@@ -206,19 +218,32 @@ pub fn resolve(file: Option<&ConfigFile>, cli: &Overrides) -> (DaemonConfig, Vec
         links,
         data_dir,
         duration: cli.duration,
-        params,
+        sources,
         sensors,
     };
     (config, warnings)
 }
 
-/// Loads the store into `params`; a damaged store is moved aside and the
-/// values so far are kept.
-fn load_persisted(store: &Store, params: &mut Params, warnings: &mut Vec<String>) {
+/// The config file's `[params]`; each bad entry is a warning.
+fn file_params(file: &ConfigFile, warnings: &mut Vec<String>) -> ParamLayer {
+    let mut layer = ParamLayer::default();
+    for (name, value) in file.params.iter().flatten() {
+        let set = toml_number(name, value)
+            .and_then(|text| layer.set_text(name, &text).map_err(|e| e.to_string()));
+        if let Err(e) = set {
+            warnings.push(format!("config file: {e}"));
+        }
+    }
+    layer
+}
+
+/// The values set over MAVLink, from the store; a damaged store is moved
+/// aside and none are used.
+fn load_persisted(store: &Store, warnings: &mut Vec<String>) -> ParamLayer {
     match store.load() {
         Ok(Some((stored, notes))) => {
             warnings.extend(notes);
-            *params = stored;
+            return stored;
         }
         Ok(None) => {}
         Err(e @ (StoreError::Corrupt(_) | StoreError::UnknownVersion(_))) => {
@@ -236,6 +261,7 @@ fn load_persisted(store: &Store, params: &mut Params, warnings: &mut Vec<String>
         }
         Err(e) => warnings.push(format!("{e}; using defaults")),
     }
+    ParamLayer::default()
 }
 
 #[cfg(test)]
@@ -250,7 +276,8 @@ mod tests {
             "links = [\"udpout:127.0.0.1:14550\"]\n[params]\nBFLOW_RATE = 10\nSYS_ID = 5\nCAM_FPS = 40\n",
         )
         .unwrap();
-        let mut stored = Params::default();
+        // Set over MAVLink: SYS_ID and CAM_FPS; BFLOW_RATE never was.
+        let mut stored = ParamLayer::default();
         stored.set_text("SYS_ID", "6").unwrap();
         stored.set_text("CAM_FPS", "50").unwrap();
         Store::new(dir.path()).save(&stored).unwrap();
@@ -260,16 +287,29 @@ mod tests {
             ..Overrides::default()
         };
         let (config, warnings) = resolve(Some(&file), &cli);
-        assert!(warnings.is_empty(), "{warnings:?}");
-        // The store holds every writable value, so it wins over the file.
-        assert_eq!(config.params.f32(ParamId::BflowRate), 20.0);
-        assert_eq!(config.params.int(ParamId::SysId), 6);
-        assert_eq!(config.params.int(ParamId::CamFps), 60);
+        let params = config.params();
+        assert_eq!(params.f32(ParamId::BflowRate), 10.0, "the file's value");
+        assert_eq!(params.int(ParamId::SysId), 6, "set over MAVLink");
+        assert_eq!(params.int(ParamId::CamFps), 60, "command line");
         assert_eq!(config.links.len(), 1);
+        // Each file value the store overrides is reported.
+        assert_eq!(
+            warnings,
+            [
+                "config file: SYS_ID = 5 not used: 6 was set over MAVLink",
+                "config file: CAM_FPS = 40 not used: 50 was set over MAVLink"
+            ]
+        );
 
-        let (config, _) = resolve(Some(&file), &Overrides::default());
-        assert_eq!(config.params.f32(ParamId::BflowRate), 10.0);
-        assert_eq!(config.params.int(ParamId::SysId), 5);
+        // An edit of the file takes effect for what was not set over MAVLink.
+        let edited = ConfigFile::parse("[params]\nBFLOW_RATE = 15\n").unwrap();
+        let (config, _) = resolve(Some(&edited), &cli);
+        assert_eq!(config.params().f32(ParamId::BflowRate), 15.0);
+
+        let (config, warnings) = resolve(Some(&file), &Overrides::default());
+        assert!(warnings.is_empty(), "{warnings:?}");
+        assert_eq!(config.params().f32(ParamId::BflowRate), 10.0);
+        assert_eq!(config.params().int(ParamId::SysId), 5);
     }
 
     #[test]
@@ -279,14 +319,18 @@ mod tests {
         )
         .unwrap();
         let (config, warnings) = resolve(Some(&file), &Overrides::default());
-        assert_eq!(config.params.f32(ParamId::BflowRate), 20.0, "default kept");
-        assert_eq!(config.params.int(ParamId::SysId), 81, "default kept");
         assert_eq!(
-            config.params.int(ParamId::GyroEnable),
+            config.params().f32(ParamId::BflowRate),
+            20.0,
+            "default kept"
+        );
+        assert_eq!(config.params().int(ParamId::SysId), 81, "default kept");
+        assert_eq!(
+            config.params().int(ParamId::GyroEnable),
             0,
             "a switch takes false"
         );
-        assert_eq!(config.params.int(ParamId::SonarEnable), 1);
+        assert_eq!(config.params().int(ParamId::SonarEnable), 1);
         assert_eq!(warnings.len(), 2, "{warnings:?}");
         assert!(
             warnings[0].contains("BFLOW_RATE: expected a number, got a boolean"),
@@ -310,7 +354,7 @@ mod tests {
         let (config, warnings) = resolve(Some(&file), &Overrides::default());
         assert_eq!(warnings.len(), 4, "{warnings:?}");
         assert!(config.source.is_none() && config.links.is_empty());
-        assert_eq!(config.params, Params::default());
+        assert_eq!(config.params(), Params::default());
     }
 
     #[test]
@@ -326,7 +370,7 @@ mod tests {
             ..Overrides::default()
         };
         let (config, warnings) = resolve(None, &cli);
-        assert_eq!(config.params, Params::default());
+        assert_eq!(config.params(), Params::default());
         assert_eq!(warnings.len(), 1);
         assert!(dir.path().join("params.txt.bad").exists());
     }

@@ -84,7 +84,7 @@ pub fn run_daemon(
     stop: &AtomicBool,
 ) -> Result<Exit, DaemonError> {
     let mut notices = notices.to_vec();
-    let settings = Settings::from_params(&config.params);
+    let settings = Settings::from_params(&config.params());
     let source = match &config.source {
         Some(spec) => match source::open(spec, &settings.camera) {
             Ok(s) => Some(Box::new(s) as Box<dyn FrameSource>),
@@ -132,7 +132,7 @@ pub fn run_with_source(
     notices: &[String],
     stop: &AtomicBool,
 ) -> Result<Exit, DaemonError> {
-    let params = &config.params;
+    let params = &config.params();
     let settings = Settings::from_params(params);
     let identity = Arc::new(Identity::new(
         settings.identity.system,
@@ -154,11 +154,12 @@ pub fn run_with_source(
     }
     let persistence = config.data_dir.as_ref().map(|dir| {
         let mut reports = hub.outbox();
-        Persistence::Async(Saver::start(Store::new(dir), move |text| {
+        let report_failure = move |text: &str| {
             report(&mut reports, MavSeverity::MAV_SEVERITY_WARNING, text);
-        }))
+        };
+        Persistence::Async(Saver::start(Store::new(dir), report_failure, hub.outbox()))
     });
-    let mut service = Service::new(params.clone(), persistence, identity);
+    let mut service = Service::from_sources(config.sources.clone(), persistence, identity);
     let accumulator = Arc::new(Mutex::new(FlowAccumulator::new(
         settings.output.min_quality,
     )));

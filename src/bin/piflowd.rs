@@ -15,8 +15,8 @@ use piflow::system::{self, Pid1};
 /// piflow sensor daemon: optical flow, gyro and distance over MAVLink.
 ///
 /// Settings are taken, lowest to highest precedence, from the built-in
-/// defaults, the TOML config file (--config), the parameters persisted in
-/// --data-dir (written on every accepted PARAM_SET) and the command line
+/// defaults, the TOML config file (--config), the values set over MAVLink
+/// (stored in --data-dir, which holds only those) and the command line
 /// (--set). `piflow param describe` lists every parameter.
 ///
 /// As PID 1 (on the SD image) it first brings the system up and takes its

@@ -4,9 +4,11 @@
 //!   [`Service::poll_stream`] call per link), on the link that asked.
 //! - PARAM_REQUEST_READ: by index, or by name when the index is −1.
 //! - PARAM_SET: answered with PARAM_VALUE carrying the current value, also
-//!   when the set is refused (a STATUSTEXT then says why); accepted values
-//!   are saved at once. Unknown names get no PARAM_VALUE (there is no value
-//!   to report), only a STATUSTEXT.
+//!   when the set is refused (a STATUSTEXT then says why). An accepted value
+//!   joins the values set over MAVLink, which are stored; its PARAM_VALUE
+//!   leaves once the store holding it is fsync'd (see [`super::saver`]), and
+//!   any answer to a later set waits behind it. Unknown names get no
+//!   PARAM_VALUE (there is no value to report), only a STATUSTEXT.
 //! - Requests are honoured when addressed to our system (or 0) and to our
 //!   component or MAV_COMP_ID_ALL (0); all others are ignored and counted.
 //! - COMMAND_LONG / COMMAND_INT: PREFLIGHT_STORAGE, PREFLIGHT_REBOOT_SHUTDOWN,
@@ -23,8 +25,8 @@ use mavlink::{MavHeader, Message};
 
 use super::hub::{Identity, Inbound, Sink};
 use super::messages;
-use super::saver::Persistence;
-use crate::params::{self, ParamError, ParamId, Params, COUNT, TABLE};
+use super::saver::{Echo, Persistence};
+use crate::params::{self, ParamError, ParamId, ParamLayer, ParamSources, Params, COUNT, TABLE};
 use crate::platform::log::REPORTED;
 
 /// Why the daemon should leave its main loop.
@@ -46,6 +48,8 @@ struct ListStream {
 /// Parameter and command service state.
 pub struct Service {
     params: Params,
+    /// Where the values come from; `stored` holds the values set over MAVLink.
+    sources: ParamSources,
     persistence: Option<Persistence>,
     identity: Arc<Identity>,
     streams: Vec<ListStream>,
@@ -56,8 +60,19 @@ pub struct Service {
 impl Service {
     /// A service over `params`, persisting through `persistence` if given.
     pub fn new(params: Params, persistence: Option<Persistence>, identity: Arc<Identity>) -> Self {
+        Self::from_sources(ParamSources::configured(&params), persistence, identity)
+    }
+
+    /// A service over the values `sources` give, storing the values set over
+    /// MAVLink through `persistence` if given.
+    pub fn from_sources(
+        sources: ParamSources,
+        persistence: Option<Persistence>,
+        identity: Arc<Identity>,
+    ) -> Self {
         let service = Self {
-            params,
+            params: sources.resolve(),
+            sources,
             persistence,
             identity,
             streams: Vec::new(),
@@ -212,31 +227,40 @@ impl Service {
         } else {
             self.params.set(index, value as f64)
         };
-        match result {
-            Ok(()) => {
-                if index == ParamId::SysId as usize || index == ParamId::SysCompId as usize {
-                    self.publish_identity();
-                }
-                if let Some(m) = messages::param_value(&self.params, index) {
-                    sink.broadcast(&m);
-                }
-                self.autosave(link, sink);
+        if result.is_ok() {
+            // Valid: `Params::set` just took it.
+            let _ = self.sources.stored.set(index, value as f64);
+            if index == ParamId::SysId as usize || index == ParamId::SysCompId as usize {
+                self.publish_identity();
             }
-            Err(e) => {
-                if let Some(m) = messages::param_value(&self.params, index) {
-                    sink.send(link, &m);
-                }
-                warn(sink, link, &format!("rejected: {e}"));
-            }
+        }
+        self.echo(link, index, result.is_ok(), sink);
+        if let Err(e) = result {
+            warn(sink, link, &format!("rejected: {e}"));
         }
     }
 
-    fn autosave(&mut self, link: usize, sink: &mut dyn Sink) {
-        if let Some(persistence) = &self.persistence {
-            if let Err(e) = persistence.autosave(&self.params) {
-                let text = format!("save failed: {e}");
-                log::warn!(target: REPORTED, "{text}");
-                warn(sink, link, &text);
+    /// Answers a set of the parameter at `index` with its current value:
+    /// an accepted value on every link once stored, a refusal on `link`
+    /// once every earlier value is stored.
+    fn echo(&mut self, link: usize, index: usize, accepted: bool, sink: &mut dyn Sink) {
+        let Some(message) = messages::param_value(&self.params, index) else {
+            return;
+        };
+        let echo = Echo {
+            index,
+            link: (!accepted).then_some(link),
+            message,
+        };
+        match (&self.persistence, accepted) {
+            (None, _) => echo.send(sink),
+            (Some(persistence), false) => persistence.after_saves(echo, sink),
+            (Some(persistence), true) => {
+                if let Err(e) = persistence.autosave(&self.sources.stored, echo, sink) {
+                    let text = format!("save failed: {e}");
+                    log::warn!(target: REPORTED, "{text}");
+                    warn(sink, link, &text);
+                }
             }
         }
     }
@@ -267,6 +291,10 @@ impl Service {
         ack(sink, link, from, command, result);
     }
 
+    /// MAV_CMD_PREFLIGHT_STORAGE on the values set over MAVLink: 0 takes
+    /// them from the store again (nothing stored: none), 1 writes them, 2
+    /// and 4 forget them and empty the store; every other parameter has its
+    /// config-file value (or default).
     fn storage(&mut self, link: usize, action: f32, sink: &mut dyn Sink) -> MavResult {
         let Some(action @ (0 | 1 | 2 | 4)) = whole(action) else {
             return MavResult::MAV_RESULT_DENIED;
@@ -277,21 +305,17 @@ impl Service {
             return MavResult::MAV_RESULT_FAILED;
         };
         let outcome = match action {
-            0 => match persistence.load() {
-                Ok(Some((loaded, notes))) => {
-                    for n in notes {
-                        warn(sink, link, &n);
-                    }
-                    self.replace_writable(&loaded);
-                    Ok(())
+            0 => persistence.load().map(|loaded| {
+                let (stored, notes) = loaded.unwrap_or_default();
+                for n in notes {
+                    warn(sink, link, &n);
                 }
-                Ok(None) => Err("nothing stored".to_string()),
-                Err(e) => Err(e),
-            },
-            1 => persistence.save(&self.params),
+                self.use_stored(stored);
+            }),
+            1 => persistence.save(&self.sources.stored),
             _ => {
-                self.replace_writable(&Params::default());
-                persistence.save(&self.params)
+                self.use_stored(ParamLayer::default());
+                persistence.save(&self.sources.stored)
             }
         };
         self.persistence = Some(persistence);
@@ -304,14 +328,11 @@ impl Service {
         }
     }
 
-    /// Takes every writable value of `other`, keeping read-only facts.
-    fn replace_writable(&mut self, other: &Params) {
-        for (i, def) in TABLE.iter().enumerate() {
-            if let (false, Some(v)) = (def.read_only, other.value(i)) {
-                // Values of another Params are valid by construction.
-                let _ = self.params.set(i, v);
-            }
-        }
+    /// Makes `stored` the values set over MAVLink: the config file's values
+    /// (or the defaults) apply to every other parameter.
+    fn use_stored(&mut self, stored: ParamLayer) {
+        self.sources.stored = stored;
+        self.params = self.sources.resolve();
         self.publish_identity();
     }
 
@@ -539,10 +560,63 @@ mod tests {
         assert_eq!(statustexts(&r), 4);
         let (stored, _) = store.load().unwrap().unwrap();
         assert_eq!(
-            stored.f32(ParamId::BflowRate),
-            40.0,
+            stored.get(ParamId::BflowRate as usize),
+            Some(40.0),
             "accepted set autosaved"
         );
+    }
+
+    fn configured_bflow_rate_10(store: &Store) -> Service {
+        let mut sources = ParamSources::default();
+        sources.file.set_text("BFLOW_RATE", "10").unwrap();
+        let persistence = Some(Persistence::Sync(store.clone()));
+        Service::from_sources(sources, persistence, Arc::new(Identity::new(0, 0)))
+    }
+
+    #[test]
+    fn the_store_keeps_only_the_values_set_over_mavlink() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::new(dir.path());
+        let mut s = configured_bflow_rate_10(&store);
+        let mut r = Recorder::default();
+        let int = MavParamType::MAV_PARAM_TYPE_INT32;
+        s.handle(&inbound(0, set_msg("SYS_SENSOR_ID", 12.0, int, 50)), &mut r);
+        assert_eq!(s.params().f32(ParamId::BflowRate), 10.0);
+        let (stored, _) = store.load().unwrap().unwrap();
+        let names: Vec<&str> = stored.entries().map(|(i, _)| TABLE[i].name).collect();
+        assert_eq!(names, ["SYS_SENSOR_ID"]);
+    }
+
+    #[test]
+    fn storage_commands_act_on_the_values_set_over_mavlink() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::new(dir.path());
+        let mut s = configured_bflow_rate_10(&store);
+        let mut r = Recorder::default();
+        let storage = |action: f32| {
+            inbound(
+                0,
+                command(MavCmd::MAV_CMD_PREFLIGHT_STORAGE, action, 0.0, 50),
+            )
+        };
+        // Nothing stored yet: loading applies no value.
+        s.handle(&storage(0.0), &mut r);
+        let real = MavParamType::MAV_PARAM_TYPE_REAL32;
+        s.handle(&inbound(0, set_msg("BFLOW_RATE", 40.0, real, 50)), &mut r);
+        s.handle(&inbound(0, set_msg("CAM_FX", 600.0, real, 50)), &mut r);
+        s.handle(&storage(1.0), &mut r);
+        // Reset: the config file's value again, nothing stored.
+        s.handle(&storage(2.0), &mut r);
+        assert_eq!(s.params().f32(ParamId::BflowRate), 10.0);
+        assert_eq!(s.params().f32(ParamId::CamFx), 531.97);
+        assert!(store.load().unwrap().unwrap().0.is_empty());
+        // Load brings back what the store holds.
+        s.handle(&inbound(0, set_msg("CAM_FX", 610.0, real, 50)), &mut r);
+        s.handle(&storage(0.0), &mut r);
+        assert_eq!(s.params().f32(ParamId::CamFx), 610.0);
+        assert_eq!(s.params().f32(ParamId::BflowRate), 10.0);
+        let results: Vec<MavResult> = acks(&r).into_iter().map(|(_, result)| result).collect();
+        assert_eq!(results, vec![MavResult::MAV_RESULT_ACCEPTED; 4]);
     }
 
     #[test]

@@ -13,7 +13,7 @@
 //! checkpointed, CRC-checked like any other.
 
 use super::config::{DataPartition, Partition};
-use crate::params::{Params, Store};
+use crate::params::{ParamLayer, Store};
 use nix::errno::Errno;
 use nix::mount::{mount, umount2, MntFlags, MsFlags};
 use std::fmt;
@@ -196,7 +196,7 @@ fn try_data(data: &DataPartition) -> Result<(), Unusable> {
 /// The parameter store of a damaged data partition, read with the file
 /// system mounted read-only without its journal (`noload`); `None` when
 /// that does not mount or holds no valid store.
-fn salvage_params(part: &Partition) -> Option<Params> {
+fn salvage_params(part: &Partition) -> Option<ParamLayer> {
     let flags = data_flags() | MsFlags::MS_RDONLY;
     let device = part.device.to_string_lossy();
     mount_one(&device, &part.mount_point, &part.fstype, flags, "noload").ok()?;
@@ -206,7 +206,7 @@ fn salvage_params(part: &Partition) -> Option<Params> {
         return None;
     }
     match loaded {
-        Ok(Some((params, _))) => Some(params),
+        Ok(Some((stored, _))) => Some(stored),
         _ => None,
     }
 }
@@ -263,7 +263,7 @@ pub fn mount_data(data: &DataPartition, wait: Duration) -> DataState {
                 Ok(_) => match try_data(data) {
                     Ok(()) => {
                         let store = Store::new(&part.mount_point);
-                        let kept = salvaged.is_some_and(|params| store.save(&params).is_ok());
+                        let kept = salvaged.is_some_and(|stored| store.save(&stored).is_ok());
                         return DataState::Recreated { reason, kept };
                     }
                     Err(Unusable::Absent(again) | Unusable::Damaged(again)) => {

@@ -229,6 +229,47 @@ def test_config_file_and_its_errors(daemon_factory, tmp_path):
     d.stop()
 
 
+def test_file_edits_apply_unless_set_over_mavlink(daemon_factory, tmp_path):
+    L = mavutil.mavlink
+    port = free_udp_port()
+    data = tmp_path / "data"
+    config = tmp_path / "piflow.toml"
+
+    def run(rate):
+        config.write_text(f'links = ["udpout:127.0.0.1:{port}"]\ndata_dir = "{data}"\n[params]\nBFLOW_RATE = {rate}\n')
+        conn = gcs(port)
+        d = daemon_factory([f"--config={config}"], duration=4)
+        assert wait_for(conn, "HEARTBEAT", 3) is not None
+        return d, conn
+
+    d, conn = run(10)
+    assert read(conn, "BFLOW_RATE").param_value == 10
+    assert set_param(conn, "SYS_SENSOR_ID", 12, INT32).param_value == 12
+    d.stop()
+    conn.close()
+
+    # The file was edited: its new value applies, the MAVLink-set one stays.
+    d, conn = run(15)
+    assert read(conn, "BFLOW_RATE").param_value == 15, "the edit of piflow.toml is used"
+    assert read(conn, "SYS_SENSOR_ID").param_value == 12
+    assert set_param(conn, "BFLOW_RATE", 30.0, REAL32).param_value == 30
+    d.stop()
+    conn.close()
+
+    # Set over MAVLink since: the stored value wins, and the start says so once.
+    conn = gcs(port)
+    d = daemon_factory([f"--config={config}"], duration=6)
+    texts = [m.text for m in collect(conn, 2.0, "STATUSTEXT")]
+    assert read(conn, "BFLOW_RATE").param_value == 30
+    shadowed = [t for t in texts if "BFLOW_RATE = 15 not used: 30 was set" in t]
+    assert len(shadowed) == 1, texts
+    # Reset: every MAVLink-set value is forgotten, the file's apply.
+    assert command(conn, L.MAV_CMD_PREFLIGHT_STORAGE, 2).result == L.MAV_RESULT_ACCEPTED
+    assert read(conn, "BFLOW_RATE").param_value == 15
+    assert read(conn, "SYS_SENSOR_ID").param_value == 77
+    d.stop()
+
+
 def test_sigint_stops_cleanly(daemon_factory, tmp_path):
     import signal
 

@@ -115,9 +115,8 @@ fn accumulating_building_and_queueing_do_not_allocate() {
         outbox.broadcast(&messages::optical_flow(&window, &ctx));
         outbox.broadcast(&messages::distance_sensor(&ctx));
         outbox.broadcast(&messages::heartbeat(true));
-        for m in messages::statustext_chunks(MavSeverity::MAV_SEVERITY_WARNING, "gyro back") {
-            outbox.broadcast(&m);
-        }
+        outbox.statustext(None, MavSeverity::MAV_SEVERITY_WARNING, "gyro back");
+        outbox.poll_statustext();
     }
     assert_eq!(allocations() - before, 0, "per-tick work allocated");
 }

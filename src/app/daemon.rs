@@ -277,6 +277,7 @@ impl ServiceLoop {
                 };
                 notify(outbox, severity, &notice.text);
             }
+            outbox.poll_statustext();
             let output = OutputSettings::from_params(service.params());
             if now >= next_heartbeat {
                 let healthy = self.camera_alive.load(Ordering::Relaxed);
@@ -364,6 +365,7 @@ impl ServiceLoop {
             ("RX_IGNORE", service.ignored_requests() as i64),
             ("TX_FRAMES", sum(&|s| s.tx_frames.load(Ordering::Relaxed))),
             ("TX_DROP", sum(&|s| s.tx_dropped.load(Ordering::Relaxed))),
+            ("TX_ST_DROP", outbox.statustext_dropped() as i64),
             ("LAT_US", self.window_latency.mean_us() as i64),
             ("LAT_MAX_US", self.window_latency.max_us as i64),
         ];
@@ -516,8 +518,6 @@ impl SensorWatch {
     }
 }
 
-/// Tells the operator: logs `text` (error for ERROR and worse, warning
-/// otherwise) as already reported and sends it as STATUSTEXT.
 /// Start-up problems sent as STATUSTEXT: a ground station shows a few
 /// lines, not thousands (a config file with a million bad keys); all of
 /// them are in the log.
@@ -538,6 +538,8 @@ fn start_notices(notices: &[String]) -> Vec<String> {
     sent
 }
 
+/// Tells the operator: logs `text` (error for ERROR and worse, warning
+/// otherwise) as already reported and sends it as STATUSTEXT.
 fn report(outbox: &mut Outbox, severity: MavSeverity, text: &str) {
     use MavSeverity::*;
     let level = match severity {
@@ -551,10 +553,9 @@ fn report(outbox: &mut Outbox, severity: MavSeverity, text: &str) {
     notify(outbox, severity, text);
 }
 
+/// Sends `text` as STATUSTEXT on every link, through the links' rate limit.
 fn notify(outbox: &mut Outbox, severity: MavSeverity, text: &str) {
-    for m in messages::statustext_chunks(severity, text) {
-        outbox.broadcast(&m);
-    }
+    outbox.statustext(None, severity, text);
 }
 
 /// Sleeps until CLOCK_MONOTONIC reaches `t_us`; false if stopped meanwhile.

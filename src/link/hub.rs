@@ -11,11 +11,14 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use mavlink::dialects::common::MavMessage;
+use mavlink::dialects::common::{MavMessage, MavSeverity};
 use mavlink::error::MessageReadError;
 use mavlink::{MAVLinkMessageRaw, MavHeader, MavlinkReader, Message};
 
+use super::messages;
+use super::statustext::StatusLimiter;
 use super::transport::{self, ByteSink, ByteSource, LinkUrl, OpenError};
+use crate::platform::clock::monotonic_us;
 use crate::platform::rt::{self, ThreadRt};
 
 /// Capacity of each link's reply queue (messages).
@@ -99,6 +102,27 @@ pub trait Sink {
     fn broadcast(&mut self, message: &MavMessage);
     /// Sends to one link (replies go back where the request came from).
     fn send(&mut self, link: usize, message: &MavMessage);
+    /// Sends `text` as STATUSTEXT to `link`, or to every link when `None`.
+    /// An [`Outbox`] passes it through the links' one rate limit
+    /// ([`super::statustext`]); this default sends it as is.
+    fn statustext(&mut self, link: Option<usize>, severity: MavSeverity, text: &str) {
+        send_statustext(self, link, severity, text);
+    }
+}
+
+/// `text` as STATUSTEXT chunks to `link` (every link when `None`).
+fn send_statustext<S: Sink + ?Sized>(
+    sink: &mut S,
+    link: Option<usize>,
+    severity: MavSeverity,
+    text: &str,
+) {
+    for m in messages::statustext_chunks(severity, text) {
+        match link {
+            Some(link) => sink.send(link, &m),
+            None => sink.broadcast(&m),
+        }
+    }
 }
 
 /// Capacity of each link's telemetry queue (messages).
@@ -160,11 +184,13 @@ impl TxQueue {
     }
 }
 
-/// Non-blocking handle to the links' outgoing queues.
+/// Non-blocking handle to the links' outgoing queues; every handle of a
+/// hub shares its STATUSTEXT rate limit.
 #[derive(Clone)]
 pub struct Outbox {
     queues: Vec<Arc<TxQueue>>,
     stats: Vec<Arc<LinkStats>>,
+    status: Arc<Mutex<StatusLimiter>>,
 }
 
 impl Outbox {
@@ -174,6 +200,23 @@ impl Outbox {
                 stats.tx_dropped.fetch_add(1, Ordering::Relaxed);
             }
         }
+    }
+
+    /// Sends the STATUSTEXT summaries that have come due (repeats, texts
+    /// dropped by the rate limit); call it often.
+    pub fn poll_statustext(&mut self) {
+        let status = Arc::clone(&self.status);
+        let Ok(mut limiter) = status.lock() else {
+            return;
+        };
+        limiter.poll(monotonic_us(), &mut |to, sev, t| {
+            send_statustext(self, to, sev, t)
+        });
+    }
+
+    /// STATUSTEXTs dropped by the rate limit so far.
+    pub fn statustext_dropped(&self) -> u64 {
+        self.status.lock().map(|l| l.dropped()).unwrap_or(0)
     }
 }
 
@@ -186,6 +229,16 @@ impl Sink for Outbox {
 
     fn send(&mut self, link: usize, message: &MavMessage) {
         self.push(link, message, false);
+    }
+
+    fn statustext(&mut self, link: Option<usize>, severity: MavSeverity, text: &str) {
+        let status = Arc::clone(&self.status);
+        let Ok(mut limiter) = status.lock() else {
+            return;
+        };
+        limiter.offer(monotonic_us(), link, severity, text, &mut |to, sev, t| {
+            send_statustext(self, to, sev, t)
+        });
     }
 }
 
@@ -215,6 +268,7 @@ impl Hub {
             outbox: Outbox {
                 queues: Vec::new(),
                 stats: Vec::new(),
+                status: Arc::default(),
             },
             inbound: in_rx,
             stop: Arc::clone(&stop),

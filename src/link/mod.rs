@@ -4,7 +4,8 @@
 //! period) → [`messages`] → [`hub`] (per-link queues and threads) →
 //! [`transport`] (UDP, serial). Requests come back through the hub to the
 //! [`service`] (parameter protocol, commands), which persists through
-//! [`saver`]. [`client`] is the small ground station of `piflow param`.
+//! [`saver`]. Every STATUSTEXT passes the hub's one rate limit
+//! ([`statustext`]). [`client`] is the small ground station of `piflow param`.
 
 pub mod client;
 pub mod flow_window;
@@ -12,4 +13,5 @@ pub mod hub;
 pub mod messages;
 pub mod saver;
 pub mod service;
+pub mod statustext;
 pub mod transport;

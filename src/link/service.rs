@@ -396,9 +396,7 @@ fn whole(value: f32) -> Option<i32> {
 }
 
 fn warn(sink: &mut dyn Sink, link: usize, text: &str) {
-    for m in messages::statustext_chunks(MavSeverity::MAV_SEVERITY_WARNING, text) {
-        sink.send(link, &m);
-    }
+    sink.statustext(Some(link), MavSeverity::MAV_SEVERITY_WARNING, text);
 }
 
 fn ack(sink: &mut dyn Sink, link: usize, to: &MavHeader, command: MavCmd, result: MavResult) {

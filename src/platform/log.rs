@@ -8,8 +8,8 @@
 //! A line reads `[   12.345] piflowd warn: message` (seconds since boot,
 //! level `info`, `warn` or `error`); debug and trace records are dropped.
 //!
-//! Every warning and error reaches the ground station as one STATUSTEXT,
-//! by exactly one of two paths:
+//! Every warning and error reaches the ground station as one STATUSTEXT
+//! (within the links' STATUSTEXT rate limit), by exactly one of two paths:
 //! - what the daemon tells the operator itself (sensor and camera state,
 //!   configuration problems, failed saves) it sends as STATUSTEXT at once,
 //!   with its severity, and logs under the target [`REPORTED`]; the log

@@ -1,11 +1,11 @@
 //! The gyro thread on the chip model in real time: polling fallback, an
-//! absent chip, a consumer that falls behind.
+//! absent chip, a bus that appears late, a consumer that falls behind.
 
 use piflow::drivers::gyro_buffer::{GyroBuffer, Incomplete};
 use piflow::drivers::l3gd20h::ADDRESS_SA0_HIGH;
 use piflow::estimation::GyroSample;
 use piflow::platform::rt::ThreadRt;
-use piflow::sensors::gyro_source::{spawn_gyro, BiasSource, GyroSourceConfig};
+use piflow::sensors::gyro_source::{spawn_gyro, spawn_gyro_opening, BiasSource, GyroSourceConfig};
 use piflow::sensors::health::Health;
 use piflow::sim::chips::l3gd20h::{L3gd20hModel, ModelInt2, MonotonicClock};
 use std::sync::atomic::Ordering;
@@ -80,6 +80,36 @@ fn an_absent_chip_is_reported_and_retried() {
     let before = Instant::now();
     drop(gyro);
     assert!(before.elapsed() < Duration::from_secs(1));
+}
+
+#[test]
+fn a_bus_that_is_missing_is_opened_again_until_it_appears() {
+    let model = rotating_model([0.0; 3]);
+    let bus = model.clone();
+    let mut attempts = 0;
+    let open = move || {
+        attempts += 1;
+        if attempts < 4 {
+            Err(std::io::Error::other(format!(
+                "/dev/i2c-9: missing ({attempts})"
+            )))
+        } else {
+            Ok((bus.clone(), Some(bus.int2(0))))
+        }
+    };
+    let gyro = spawn_gyro_opening(open, stored_bias()).unwrap();
+    std::thread::sleep(Duration::from_millis(60));
+    assert_eq!(gyro.status().health.get(), Health::Absent);
+    let error = gyro.status().last_error().unwrap_or_default();
+    assert!(error.starts_with("/dev/i2c-9: missing"), "{error}");
+    // Every 50 ms: open on the 4th attempt, then detected and streaming.
+    let deadline = Instant::now() + Duration::from_secs(2);
+    while gyro.status().health.get() != Health::Ok && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert_eq!(gyro.status().health.get(), Health::Ok);
+    std::thread::sleep(Duration::from_millis(100));
+    assert!(gyro.status().samples.load(Ordering::Relaxed) > 0);
 }
 
 #[test]

@@ -198,30 +198,90 @@ where
     I2C: I2c + Send + 'static,
     E: EdgeSource + 'static,
 {
+    let mut device = Some((i2c, edges));
+    let open = move || {
+        device
+            .take()
+            .ok_or_else(|| io::Error::other("gyro bus already in use"))
+    };
+    spawn_gyro_opening(open, config)
+}
+
+/// Starts the gyro thread, which first opens its bus and INT2 line with
+/// `open`, calling it again every `redetect_interval` while it fails (the
+/// error is the status' last error): a bus that appears late is used once
+/// it does.
+pub fn spawn_gyro_opening<I2C, E>(
+    mut open: impl FnMut() -> io::Result<(I2C, Option<E>)> + Send + 'static,
+    config: GyroSourceConfig,
+) -> io::Result<GyroHandle>
+where
+    I2C: I2c + 'static,
+    E: EdgeSource + 'static,
+{
     // One queue per gyro thread, alive for the rest of the process.
     let queue: &'static mut Queue<GyroEvent, QUEUE_CAPACITY> = Box::leak(Box::new(Queue::new()));
     let (producer, consumer) = queue.split();
     let status = Arc::new(GyroStatus::new());
     let stop = Arc::new(AtomicBool::new(false));
-    let worker = Worker {
-        pump: Pump {
-            config,
-            edges,
-            status: status.clone(),
-            stop: stop.clone(),
-            dither: 0x2545_F491,
-        },
-        sink: QueueSink::new(producer),
-        bias: None,
-        earlier_overruns: 0,
-    };
-    let thread = rt::spawn("gyro", config.rt, move || worker.run(i2c))?;
+    let (thread_status, thread_stop) = (status.clone(), stop.clone());
+    let thread = rt::spawn("gyro", config.rt, move || {
+        let Some((i2c, edges)) =
+            open_until_stopped(&mut open, &config, &thread_status, &thread_stop)
+        else {
+            return;
+        };
+        let worker = Worker {
+            pump: Pump {
+                config,
+                edges,
+                status: thread_status,
+                stop: thread_stop,
+                dither: 0x2545_F491,
+            },
+            sink: QueueSink::new(producer),
+            bias: None,
+            earlier_overruns: 0,
+        };
+        worker.run(i2c)
+    })?;
     Ok(GyroHandle {
         consumer,
         status,
         stop,
         thread: Some(thread),
     })
+}
+
+/// Calls `open` until it succeeds (`None` if stopped first), every
+/// `redetect_interval`, keeping its error as the last error.
+fn open_until_stopped<T>(
+    open: &mut impl FnMut() -> io::Result<T>,
+    config: &GyroSourceConfig,
+    status: &GyroStatus,
+    stop: &AtomicBool,
+) -> Option<T> {
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            return None;
+        }
+        match open() {
+            Ok(device) => return Some(device),
+            Err(e) => status.set_error(e.to_string()),
+        }
+        pause(config.redetect_interval, stop);
+    }
+}
+
+/// Sleeps up to `duration`, waking early when `stop` is set.
+fn pause(duration: Duration, stop: &AtomicBool) {
+    let step = Duration::from_millis(10);
+    let mut left = duration;
+    while !left.is_zero() && !stop.load(Ordering::Relaxed) {
+        let nap = left.min(step);
+        std::thread::sleep(nap);
+        left -= nap;
+    }
 }
 
 /// Pushes events into the queue; a full queue or a reported gap becomes one
@@ -458,13 +518,7 @@ impl<E: EdgeSource> Pump<E> {
 
     /// Sleeps up to `duration`, waking early when asked to stop.
     fn pause(&self, duration: Duration) {
-        let step = Duration::from_millis(10);
-        let mut left = duration;
-        while !left.is_zero() && !self.stopping() {
-            let nap = left.min(step);
-            std::thread::sleep(nap);
-            left -= nap;
-        }
+        pause(duration, &self.stop);
     }
 
     /// One wake-up and FIFO service. Some(true): fine, Some(false): lost,
@@ -538,23 +592,28 @@ impl<E: EdgeSource> Pump<E> {
     }
 }
 
-/// Opens the L3GD20H on `/dev/i2c-<bus>` with INT2 on `int2` (polling when
-/// None or when the line cannot be opened) and starts its thread.
+/// Starts the thread of the L3GD20H on `/dev/i2c-<bus>` with INT2 on
+/// `int2` (polling when None or when the line cannot be opened); a bus
+/// device that is missing is looked for again until it appears.
 #[cfg(any(feature = "rpi", feature = "linux-hal"))]
 pub fn spawn_hardware_gyro(
     bus: u8,
     int2: Option<&crate::platform::hal::GpioLine>,
     config: GyroSourceConfig,
 ) -> io::Result<GyroHandle> {
-    let i2c = crate::platform::hal::open_i2c(bus)?;
-    let edges = int2.and_then(
-        |line| match crate::platform::hal::open_edges(line, Edge::Rising) {
-            Ok(edges) => Some(edges),
-            Err(e) => {
-                log::warn!("gyro interrupt line: {e}");
-                None
+    let int2 = int2.cloned();
+    let open = move || {
+        let i2c = crate::platform::hal::open_i2c(bus)?;
+        let edges = int2.as_ref().and_then(|line| {
+            match crate::platform::hal::open_edges(line, Edge::Rising) {
+                Ok(edges) => Some(edges),
+                Err(e) => {
+                    log::warn!("gyro interrupt line: {e}");
+                    None
+                }
             }
-        },
-    );
-    spawn_gyro(i2c, edges, config)
+        });
+        Ok((i2c, edges))
+    };
+    spawn_gyro_opening(open, config)
 }

@@ -29,7 +29,7 @@ use crate::platform::log::{take_notices, REPORTED};
 use mavlink::dialects::common::MavSeverity;
 
 use super::config::DaemonConfig;
-use crate::app::inputs::{GyroDevice, SensorInputs};
+use crate::app::inputs::{GyroDevice, SensorInputs, SensorMonitor};
 use crate::app::settings::{OutputSettings, Settings};
 use crate::app::source::{self, FrameSource, SensorFrame};
 use crate::estimation::frame::{FrameProcessor, ProcessorConfig};
@@ -175,6 +175,9 @@ pub fn run_with_source(
     for n in &sensor_notices {
         report(&mut outbox, MavSeverity::MAV_SEVERITY_WARNING, n);
     }
+    let sensor_monitor = sensors.monitor();
+    // Without a camera nothing reads the sensors, but they are still watched.
+    let mut unread_sensors = None;
     let frame_thread = match source {
         Some(source) => {
             let worker = FrameWorker {
@@ -192,7 +195,10 @@ pub fn run_with_source(
                 .map_err(|e| DaemonError(format!("cannot start the frame thread: {e}")))?;
             Some(thread)
         }
-        None => None,
+        None => {
+            unread_sensors = Some(sensors);
+            None
+        }
     };
     if frame_thread.is_none() {
         report(
@@ -208,11 +214,13 @@ pub fn run_with_source(
             .map(|d| monotonic_us() + d.as_micros() as Micros),
         accumulator,
         camera_alive,
+        sensors: sensor_monitor,
         latency: LatencyStats::default(),
         window_latency: LatencyStats::default(),
         distance: DistanceCadence::default(),
     };
     let exit = service_loop.run(&mut hub, &mut service, &mut outbox, stop);
+    drop(unread_sensors);
     frames_stop.store(true, Ordering::Relaxed);
     if let Some(t) = frame_thread {
         // A panicked frame thread has already reported through the camera flag.
@@ -240,6 +248,9 @@ struct ServiceLoop {
     deadline_us: Option<Micros>,
     accumulator: Arc<Mutex<FlowAccumulator>>,
     camera_alive: Arc<AtomicBool>,
+    /// The real sensors: their changes are reported, a missing one makes
+    /// HEARTBEAT CRITICAL.
+    sensors: SensorMonitor,
     latency: LatencyStats,
     window_latency: LatencyStats,
     distance: DistanceCadence,
@@ -278,9 +289,12 @@ impl ServiceLoop {
                 notify(outbox, severity, &notice.text);
             }
             outbox.poll_statustext();
+            self.sensors.check(now, |text| {
+                report(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
+            });
             let output = OutputSettings::from_params(service.params());
             if now >= next_heartbeat {
-                let healthy = self.camera_alive.load(Ordering::Relaxed);
+                let healthy = self.camera_alive.load(Ordering::Relaxed) && self.sensors.healthy();
                 outbox.broadcast(&messages::heartbeat(healthy));
                 next_heartbeat += 1_000_000;
             }
@@ -433,10 +447,6 @@ impl FrameWorker {
                 return;
             }
             self.sensors.fill(&mut frame, &self.stop);
-            let outbox = &mut self.outbox;
-            self.sensors.health_changes(monotonic_us(), |text| {
-                report(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
-            });
             let estimate = processor.process(&frame);
             let range_fresh = processor.range_used().is_some();
             watch.update(&frame, range_fresh, &mut self.outbox);

@@ -3,8 +3,11 @@
 //! samples bracketing its interval and the sonar readings since the last
 //! frame in place of whatever the frame source carried. A sensor that is
 //! missing or fails leaves the frame without gyro samples (gyro integrals
-//! NaN) or without readings (distance unknown after SONAR_TIMEOUT), and
-//! each change of state is reported once.
+//! NaN) or without readings (distance unknown after SONAR_TIMEOUT); its
+//! thread keeps looking for it (the sonar's tty reopened, the gyro's bus
+//! reopened and the chip re-detected, every 0.5 s). The [`SensorMonitor`]
+//! reports each change of state once and tells whether every configured
+//! sensor delivers (HEARTBEAT's state).
 
 use crate::app::settings::Settings;
 use crate::app::source::SensorFrame;
@@ -13,12 +16,13 @@ use crate::estimation::time::Micros;
 use crate::estimation::GyroSample;
 use crate::platform::clock::monotonic_us;
 use crate::platform::hal::{EdgeSource, GpioLine};
-use crate::sensors::gyro_source::{spawn_gyro, GyroHandle, GyroSourceConfig};
-use crate::sensors::health::HealthWatch;
-use crate::sensors::sonar_source::{spawn_sonar, SonarHandle, SonarSourceConfig};
+use crate::sensors::gyro_source::{spawn_gyro, GyroHandle, GyroSourceConfig, GyroStatus};
+use crate::sensors::health::{HealthCell, HealthWatch};
+use crate::sensors::sonar_source::{spawn_sonar, SonarHandle, SonarSourceConfig, SonarStatus};
 use embedded_hal::i2c::I2c;
 use std::io;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 /// Which real sensors the daemon uses (none: the frame source's own data).
@@ -94,13 +98,11 @@ struct GyroInput {
     scratch: Box<[GyroSample]>,
     t_prev: Option<Micros>,
     max_wait_us: Micros,
-    watch: HealthWatch,
 }
 
 struct SonarInput {
     handle: SonarHandle,
     last_t: Option<Micros>,
-    watch: HealthWatch,
 }
 
 /// The real sensors of a running daemon.
@@ -108,6 +110,8 @@ struct SonarInput {
 pub struct SensorInputs {
     gyro: Option<GyroInput>,
     sonar: Option<SonarInput>,
+    /// A configured sensor could not be started at all.
+    failed: bool,
 }
 
 impl SensorInputs {
@@ -125,7 +129,10 @@ impl SensorInputs {
         if let (Some(device), Some(config)) = (gyro, &settings.gyro) {
             match start_gyro(device, *config) {
                 Ok(input) => inputs.gyro = Some(input),
-                Err(e) => notices.push(format!("gyro: {e}")),
+                Err(e) => {
+                    inputs.failed = true;
+                    notices.push(format!("gyro: {e}"));
+                }
             }
         }
         if let Some(device) = &spec.sonar {
@@ -139,11 +146,12 @@ impl SensorInputs {
                         inputs.sonar = Some(SonarInput {
                             handle,
                             last_t: None,
-                            watch: HealthWatch::new("sonar")
-                                .missing_after(monotonic_us() + MISSING_AFTER_US),
                         })
                     }
-                    Err(e) => notices.push(format!("sonar: {e}")),
+                    Err(e) => {
+                        inputs.failed = true;
+                        notices.push(format!("sonar: {e}"));
+                    }
                 }
             }
         }
@@ -169,30 +177,89 @@ impl SensorInputs {
         }
     }
 
+    /// The watch over these sensors, starting now: a sensor not seen
+    /// within 3 s counts as missing.
+    pub fn monitor(&self) -> SensorMonitor {
+        let missing_at = monotonic_us() + MISSING_AFTER_US;
+        let watched = |name, status: Arc<dyn SensorStatus>| Watched {
+            status,
+            watch: HealthWatch::new(name).missing_after(missing_at),
+        };
+        SensorMonitor {
+            gyro: (self.gyro.as_ref()).map(|g| watched("gyro", g.handle.status().clone())),
+            sonar: (self.sonar.as_ref()).map(|s| watched("sonar", s.handle.status().clone())),
+            failed: self.failed,
+        }
+    }
+}
+
+/// What the monitor reads of a sensor thread's status.
+trait SensorStatus: Send + Sync {
+    fn health(&self) -> &HealthCell;
+    fn last_error(&self) -> Option<String>;
+}
+
+impl SensorStatus for GyroStatus {
+    fn health(&self) -> &HealthCell {
+        &self.health
+    }
+    fn last_error(&self) -> Option<String> {
+        GyroStatus::last_error(self)
+    }
+}
+
+impl SensorStatus for SonarStatus {
+    fn health(&self) -> &HealthCell {
+        &self.health
+    }
+    fn last_error(&self) -> Option<String> {
+        SonarStatus::last_error(self)
+    }
+}
+
+struct Watched {
+    status: Arc<dyn SensorStatus>,
+    watch: HealthWatch,
+}
+
+impl Watched {
+    fn check(&mut self, now_us: Micros, report: &mut impl FnMut(&str)) {
+        let health = self.status.health().get();
+        if self.watch.check_missing(health, now_us) {
+            report(&missing(self.watch.sensor(), self.status.last_error()));
+        }
+        if let Some(text) = self.watch.check(health) {
+            report(&text);
+        }
+    }
+}
+
+/// The state of the real sensors, watched from any thread (the daemon's
+/// service thread), also while no frame consumes their data.
+pub struct SensorMonitor {
+    gyro: Option<Watched>,
+    sonar: Option<Watched>,
+    failed: bool,
+}
+
+impl SensorMonitor {
     /// Reports each change of a sensor's state once ("gyro lost", "gyro
     /// back", …), and a sensor not seen within 3 s of the start as
     /// missing, with its last error; `now_us` is CLOCK_MONOTONIC.
-    pub fn health_changes(&mut self, now_us: Micros, mut report: impl FnMut(&str)) {
-        if let Some(gyro) = &mut self.gyro {
-            let status = gyro.handle.status();
-            let health = status.health.get();
-            if gyro.watch.check_missing(health, now_us) {
-                report(&missing("gyro", status.last_error()));
-            }
-            if let Some(text) = gyro.watch.check(health) {
-                report(&text);
-            }
+    pub fn check(&mut self, now_us: Micros, mut report: impl FnMut(&str)) {
+        for sensor in [&mut self.gyro, &mut self.sonar].into_iter().flatten() {
+            sensor.check(now_us, &mut report);
         }
-        if let Some(sonar) = &mut self.sonar {
-            let status = sonar.handle.status();
-            let health = status.health.get();
-            if sonar.watch.check_missing(health, now_us) {
-                report(&missing("sonar", status.last_error()));
-            }
-            if let Some(text) = sonar.watch.check(health) {
-                report(&text);
-            }
-        }
+    }
+
+    /// False while a configured sensor is missing or lost (as last
+    /// reported by [`SensorMonitor::check`]) or could not be started.
+    pub fn healthy(&self) -> bool {
+        let down = [&self.gyro, &self.sonar]
+            .into_iter()
+            .flatten()
+            .any(|s| s.watch.down());
+        !self.failed && !down
     }
 }
 
@@ -239,7 +306,6 @@ fn start_gyro(device: GyroDevice, config: GyroSourceConfig) -> io::Result<GyroIn
             .into_boxed_slice(),
         t_prev: None,
         max_wait_us: batch_us + GYRO_WAIT_MARGIN_US,
-        watch: HealthWatch::new("gyro").missing_after(monotonic_us() + MISSING_AFTER_US),
     })
 }
 

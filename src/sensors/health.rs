@@ -98,6 +98,17 @@ impl HealthWatch {
         true
     }
 
+    /// The sensor watched ("gyro", "sonar").
+    pub fn sensor(&self) -> &'static str {
+        self.sensor
+    }
+
+    /// True while the state last told is "lost" (or "missing"): until the
+    /// sensor is back.
+    pub fn down(&self) -> bool {
+        self.reported == Health::Lost
+    }
+
     /// A message for the operator when the state changed in a way worth telling.
     pub fn check(&mut self, now: Health) -> Option<String> {
         // Starting is transitional: Lost → Starting → Ok reads as "back";

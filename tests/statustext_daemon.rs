@@ -95,6 +95,7 @@ fn a_flood_of_bad_requests_gives_a_few_statustexts_per_second() {
         .filter_map(|t| t.strip_suffix(" STATUSTEXT dropped (rate limit)"))
         .map(|n| n.parse::<i32>().unwrap())
         .sum();
+    println!("{unknown} of 1000 sent, {told} told as dropped, TX_ST_DROP {dropped}");
     assert!(told > 900, "the drops are told: {texts:?}");
     assert!(dropped >= told, "TX_ST_DROP {dropped}, told {told}");
 

@@ -12,10 +12,11 @@
 //!   [`PER_SECOND`] per second; the last [`RESERVE`] of a full bucket are
 //!   kept for errors and worse, so a flood of warnings cannot hide a lost
 //!   camera. A text over the limit is dropped and counted
-//!   ([`StatusLimiter::dropped`]); once the bucket allows, before any
-//!   newer text, `N STATUSTEXT dropped (rate limit)` says how many went
-//!   missing since the last such note. A repeat summary over the
-//!   limit is dropped the same way.
+//!   ([`StatusLimiter::dropped`]); `N STATUSTEXT dropped (rate limit)` says
+//!   how many went missing since the last such note, once
+//!   [`DROP_QUIET_US`] pass without a drop or, during a flood, every
+//!   [`DROP_NOTE_EVERY_US`] (the texts in between are a sample of the
+//!   flood). A repeat summary over the limit is dropped the same way.
 //!
 //! The log is not limited: each sender logs its text before sending it
 //! (the log file is bounded by rotation), so what a ground station misses
@@ -27,8 +28,9 @@ use mavlink::dialects::common::MavSeverity;
 
 use super::messages::STATUSTEXT_MAX;
 
-/// Texts sent at once before the pacing starts.
-pub const BURST: u64 = 10;
+/// Texts sent at once before the pacing starts (a start-up report of up to
+/// eight configuration problems, the sensors and the camera fits).
+pub const BURST: u64 = 12;
 /// Texts per second after a burst.
 pub const PER_SECOND: u64 = 2;
 /// Texts of a full bucket only errors and worse may use.
@@ -37,6 +39,10 @@ pub const RESERVE: u64 = 2;
 pub const REPEAT_WINDOW_US: u64 = 2_000_000;
 /// A streak of repeats is summarised at least this often (µs).
 pub const SUMMARY_EVERY_US: u64 = 10_000_000;
+/// Dropped texts are told once none was dropped for this long (µs)…
+pub const DROP_QUIET_US: u64 = 1_000_000;
+/// …or, while drops go on, this often (µs).
+pub const DROP_NOTE_EVERY_US: u64 = 5_000_000;
 
 /// Credit one text costs (µs of refill).
 const COST_US: u64 = 1_000_000 / PER_SECOND;
@@ -68,6 +74,9 @@ pub struct StatusLimiter {
     shown: bool,
     dropped_unreported: u64,
     dropped: u64,
+    last_drop_us: u64,
+    /// When dropped texts were last told.
+    noted_us: Option<u64>,
 }
 
 impl Default for StatusLimiter {
@@ -87,6 +96,8 @@ impl Default for StatusLimiter {
             shown: false,
             dropped_unreported: 0,
             dropped: 0,
+            last_drop_us: 0,
+            noted_us: None,
         }
     }
 }
@@ -109,14 +120,14 @@ impl StatusLimiter {
             self.streak.last_seen_us = now_us;
             return;
         }
-        self.end_streak(emit);
-        self.report_dropped(emit);
+        self.end_streak(now_us, emit);
+        self.report_dropped(now_us, emit);
         self.shown = self.admit(severity);
         if self.shown {
             emit(dest, severity, text);
             self.start_streak(now_us, dest, severity, text);
         } else {
-            self.drop_one();
+            self.drop_one(now_us);
         }
     }
 
@@ -132,7 +143,7 @@ impl StatusLimiter {
             self.summarise(emit);
             self.streak.summarised_us = now_us;
         }
-        self.report_dropped(emit);
+        self.report_dropped(now_us, emit);
     }
 
     /// Texts dropped by the rate limit so far (repeats collapsed into a
@@ -162,14 +173,14 @@ impl StatusLimiter {
     }
 
     /// A different text comes: the repeats of the last one are told now.
-    fn end_streak(&mut self, emit: &mut Emit<'_>) {
+    fn end_streak(&mut self, now_us: u64, emit: &mut Emit<'_>) {
         if !self.shown || self.streak.repeats == 0 {
             return;
         }
         if self.admit(self.streak.severity) {
             self.summarise(emit);
         } else {
-            self.drop_one();
+            self.drop_one(now_us);
         }
     }
 
@@ -182,9 +193,13 @@ impl StatusLimiter {
         self.streak.repeats = 0;
     }
 
-    fn report_dropped(&mut self, emit: &mut Emit<'_>) {
-        let severity = MavSeverity::MAV_SEVERITY_WARNING;
-        if self.dropped_unreported == 0 || !self.admit(severity) {
+    fn report_dropped(&mut self, now_us: u64, emit: &mut Emit<'_>) {
+        let quiet = now_us.saturating_sub(self.last_drop_us) >= DROP_QUIET_US;
+        let noted_long_ago = self
+            .noted_us
+            .is_none_or(|t| now_us.saturating_sub(t) >= DROP_NOTE_EVERY_US);
+        let due = self.dropped_unreported > 0 && (quiet || noted_long_ago);
+        if !due || !self.admit(MavSeverity::MAV_SEVERITY_WARNING) {
             return;
         }
         let mut note = heapless::String::<48>::new();
@@ -194,13 +209,15 @@ impl StatusLimiter {
             self.dropped_unreported
         );
         log::info!("{note}; they are in the log");
-        emit(None, severity, &note);
+        emit(None, MavSeverity::MAV_SEVERITY_WARNING, &note);
         self.dropped_unreported = 0;
+        self.noted_us = Some(now_us);
     }
 
-    fn drop_one(&mut self) {
+    fn drop_one(&mut self, now_us: u64) {
         self.dropped += 1;
         self.dropped_unreported += 1;
+        self.last_drop_us = now_us;
     }
 
     fn refill(&mut self, now_us: u64) {
@@ -340,6 +357,15 @@ mod tests {
         // The burst less the reserve, then 2 per second (texts and notes).
         assert!(n <= BURST - RESERVE + 4 * PER_SECOND + 1, "{n} sent");
         assert_eq!(l.dropped() + n, 100_000 + notes(&sent));
+        let flood = texts(&sent)
+            .iter()
+            .filter(|t| t.starts_with("bad key"))
+            .count();
+        assert!(
+            flood as u64 > BURST - RESERVE + 2,
+            "beyond the burst, a sample of the flood: {:?}",
+            texts(&sent)
+        );
         assert!(texts(&sent)
             .iter()
             .any(|t| t.ends_with("STATUSTEXT dropped (rate limit)")));

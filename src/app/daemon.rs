@@ -34,7 +34,7 @@ use crate::platform::log::{take_notices, REPORTED};
 use mavlink::dialects::common::{MavMessage, MavSeverity};
 
 use super::config::DaemonConfig;
-use crate::app::inputs::{GyroDevice, SensorInputs};
+use crate::app::inputs::{GyroDevice, SensorInputs, SensorMonitor};
 use crate::app::output::{FlowOutput, Latencies, LatencySummary, LiveOutput};
 use crate::app::settings::{OutputSettings, Settings};
 use crate::app::source::{self, FrameSource, SensorFrame};
@@ -92,7 +92,7 @@ pub fn run_daemon(
     stop: &AtomicBool,
 ) -> Result<Exit, DaemonError> {
     let mut notices = notices.to_vec();
-    let settings = Settings::from_params(&config.params);
+    let settings = Settings::from_params(&config.params());
     let source = match &config.source {
         Some(spec) => match source::open(spec, &settings.camera) {
             Ok(s) => Some(Box::new(s) as Box<dyn FrameSource>),
@@ -116,7 +116,7 @@ pub fn run_with_source(
     notices: &[String],
     stop: &AtomicBool,
 ) -> Result<Exit, DaemonError> {
-    let params = &config.params;
+    let params = &config.params();
     let settings = Settings::from_params(params);
     let identity = Arc::new(Identity::new(
         settings.identity.system,
@@ -146,11 +146,12 @@ pub fn run_with_source(
     }
     let persistence = config.data_dir.as_ref().map(|dir| {
         let mut reports = hub.outbox();
-        Persistence::Async(Saver::start(Store::new(dir), move |text| {
+        let report_failure = move |text: &str| {
             report(&mut reports, MavSeverity::MAV_SEVERITY_WARNING, text);
-        }))
+        };
+        Persistence::Async(Saver::start(Store::new(dir), report_failure, hub.outbox()))
     });
-    let mut service = Service::new(params.clone(), persistence, identity);
+    let mut service = Service::from_sources(config.sources.clone(), persistence, identity);
     let heard = AutopilotDetector::default();
     let live = LiveOutput {
         settings: settings.output,
@@ -170,6 +171,9 @@ pub fn run_with_source(
     for n in &sensor_notices {
         report(&mut outbox, MavSeverity::MAV_SEVERITY_WARNING, n);
     }
+    let sensor_monitor = sensors.monitor();
+    // Without a camera nothing reads the sensors, but they are still watched.
+    let mut unread_sensors = None;
     let frame_thread = match source {
         Some(source) => {
             let worker = FrameWorker {
@@ -190,7 +194,10 @@ pub fn run_with_source(
                 .map_err(|e| DaemonError(format!("cannot start the frame thread: {e}")))?;
             Some(thread)
         }
-        None => None,
+        None => {
+            unread_sensors = Some(sensors);
+            None
+        }
     };
     if frame_thread.is_none() {
         report(
@@ -205,6 +212,7 @@ pub fn run_with_source(
             .duration
             .map(|d| monotonic_us() + d.as_micros() as Micros),
         camera_alive,
+        sensors: sensor_monitor,
         live,
         shared_live,
         heard,
@@ -212,6 +220,7 @@ pub fn run_with_source(
         distance: DistanceCadence::default(),
     };
     let exit = service_loop.run(&mut hub, &mut service, &mut outbox, stop);
+    drop(unread_sensors);
     frames_stop.store(true, Ordering::Relaxed);
     if let Some(t) = frame_thread {
         // A panicked frame thread has already reported through the camera flag.
@@ -242,6 +251,9 @@ struct ServiceLoop {
     start_us: Micros,
     deadline_us: Option<Micros>,
     camera_alive: Arc<AtomicBool>,
+    /// The real sensors: their changes are reported, a missing one makes
+    /// HEARTBEAT CRITICAL.
+    sensors: SensorMonitor,
     /// The output settings last handed to the frame thread.
     live: LiveOutput,
     shared_live: Arc<Mutex<LiveOutput>>,
@@ -283,10 +295,14 @@ impl ServiceLoop {
                 };
                 notify(outbox, severity, &notice.text);
             }
+            outbox.poll_statustext();
+            self.sensors.check(now, |text| {
+                report(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
+            });
             let output = OutputSettings::from_params(service.params());
             self.publish(output);
             if now >= next_heartbeat {
-                let healthy = self.camera_alive.load(Ordering::Relaxed);
+                let healthy = self.camera_alive.load(Ordering::Relaxed) && self.sensors.healthy();
                 outbox.broadcast(&messages::heartbeat(healthy));
                 next_heartbeat += 1_000_000;
             }
@@ -424,6 +440,7 @@ impl ServiceLoop {
             ("RX_IGNORE", service.ignored_requests() as i64),
             ("TX_FRAMES", sum(&|s| s.tx_frames.load(Ordering::Relaxed))),
             ("TX_DROP", sum(&|s| s.tx_dropped.load(Ordering::Relaxed))),
+            ("TX_ST_DROP", outbox.statustext_dropped() as i64),
             ("LAT_US", latency.mean_us as i64),
             ("LAT_MAX_US", latency.max_us as i64),
             ("LAT_P50_US", latency.p50_us as i64),
@@ -497,10 +514,6 @@ impl FrameWorker {
                 return;
             }
             self.sensors.fill(&mut frame, &self.stop);
-            let outbox = &mut self.outbox;
-            self.sensors.health_changes(monotonic_us(), |text| {
-                report(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
-            });
             let estimate = processor.process(&frame);
             let range_fresh = processor.range_used().is_some();
             watch.update(&frame, range_fresh, &mut self.outbox);
@@ -593,8 +606,6 @@ impl SensorWatch {
     }
 }
 
-/// Tells the operator: logs `text` (error for ERROR and worse, warning
-/// otherwise) as already reported and sends it as STATUSTEXT.
 /// Start-up problems sent as STATUSTEXT: a ground station shows a few
 /// lines, not thousands (a config file with a million bad keys); all of
 /// them are in the log.
@@ -615,6 +626,8 @@ fn start_notices(notices: &[String]) -> Vec<String> {
     sent
 }
 
+/// Tells the operator: logs `text` (error for ERROR and worse, warning
+/// otherwise) as already reported and sends it as STATUSTEXT.
 fn report(outbox: &mut Outbox, severity: MavSeverity, text: &str) {
     use MavSeverity::*;
     let level = match severity {
@@ -629,10 +642,9 @@ fn report(outbox: &mut Outbox, severity: MavSeverity, text: &str) {
     notify(outbox, severity, text);
 }
 
+/// Sends `text` as STATUSTEXT on every link, through the links' rate limit.
 fn notify(outbox: &mut Outbox, severity: MavSeverity, text: &str) {
-    for m in messages::statustext_chunks(severity, text) {
-        outbox.broadcast(&m);
-    }
+    outbox.statustext(None, severity, text);
 }
 
 fn on_off(on: bool) -> &'static str {

@@ -16,15 +16,18 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use mavlink::dialects::common::MavMessage;
+use mavlink::dialects::common::{MavMessage, MavSeverity};
 use mavlink::{MAVLinkV2MessageRaw, MavHeader, Message};
 
 use super::frame::{scan_datagram, Frame, StreamParser, IFLAG_SIGNED};
+use super::messages;
 use super::raw::{RawCommand, RawCommandAck};
 use super::signing::{LinkSigning, Refusal, SigningKey};
+use super::statustext::StatusLimiter;
 use super::transport::{
     self, ByteSink, ByteSource, DatagramSource, LinkUrl, OpenError, MAX_DATAGRAM,
 };
+use crate::platform::clock::monotonic_us;
 use crate::platform::rt::{self, ThreadRt};
 
 /// Capacity of each link's reply queue (messages).
@@ -137,6 +140,27 @@ pub trait Sink {
     fn send(&mut self, link: usize, message: &MavMessage);
     /// Sends a COMMAND_ACK for a command id the dialect lacks to one link.
     fn send_command_ack(&mut self, link: usize, ack: &RawCommandAck);
+    /// Sends `text` as STATUSTEXT to `link`, or to every link when `None`.
+    /// An [`Outbox`] passes it through the links' one rate limit
+    /// ([`super::statustext`]); this default sends it as is.
+    fn statustext(&mut self, link: Option<usize>, severity: MavSeverity, text: &str) {
+        send_statustext(self, link, severity, text);
+    }
+}
+
+/// `text` as STATUSTEXT chunks to `link` (every link when `None`).
+fn send_statustext<S: Sink + ?Sized>(
+    sink: &mut S,
+    link: Option<usize>,
+    severity: MavSeverity,
+    text: &str,
+) {
+    for m in messages::statustext_chunks(severity, text) {
+        match link {
+            Some(link) => sink.send(link, &m),
+            None => sink.broadcast(&m),
+        }
+    }
 }
 
 /// One queued outgoing message.
@@ -208,11 +232,13 @@ impl TxQueue {
     }
 }
 
-/// Non-blocking handle to the links' outgoing queues.
+/// Non-blocking handle to the links' outgoing queues; every handle of a
+/// hub shares its STATUSTEXT rate limit.
 #[derive(Clone)]
 pub struct Outbox {
     queues: Vec<Arc<TxQueue>>,
     stats: Vec<Arc<LinkStats>>,
+    status: Arc<Mutex<StatusLimiter>>,
 }
 
 impl Outbox {
@@ -222,6 +248,23 @@ impl Outbox {
                 stats.tx_dropped.fetch_add(1, Ordering::Relaxed);
             }
         }
+    }
+
+    /// Sends the STATUSTEXT summaries that have come due (repeats, texts
+    /// dropped by the rate limit); call it often.
+    pub fn poll_statustext(&mut self) {
+        let status = Arc::clone(&self.status);
+        let Ok(mut limiter) = status.lock() else {
+            return;
+        };
+        limiter.poll(monotonic_us(), &mut |to, sev, t| {
+            send_statustext(self, to, sev, t)
+        });
+    }
+
+    /// STATUSTEXTs dropped by the rate limit so far.
+    pub fn statustext_dropped(&self) -> u64 {
+        self.status.lock().map(|l| l.dropped()).unwrap_or(0)
     }
 }
 
@@ -238,6 +281,16 @@ impl Sink for Outbox {
 
     fn send_command_ack(&mut self, link: usize, ack: &RawCommandAck) {
         self.push(link, Outgoing::CommandAck(*ack), false);
+    }
+
+    fn statustext(&mut self, link: Option<usize>, severity: MavSeverity, text: &str) {
+        let status = Arc::clone(&self.status);
+        let Ok(mut limiter) = status.lock() else {
+            return;
+        };
+        limiter.offer(monotonic_us(), link, severity, text, &mut |to, sev, t| {
+            send_statustext(self, to, sev, t)
+        });
     }
 }
 
@@ -279,6 +332,7 @@ impl Hub {
             outbox: Outbox {
                 queues: Vec::new(),
                 stats: Vec::new(),
+                status: Arc::default(),
             },
             inbound: in_rx,
             stop: Arc::clone(&stop),

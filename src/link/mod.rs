@@ -6,7 +6,8 @@
 //! heard. Requests come back through [`frame`] (frame boundaries and CRC),
 //! [`signing`] and [`peers`] (who is served on `udpin`) to the [`service`]
 //! (parameter protocol, commands; [`raw`] for command ids the dialect
-//! lacks), which persists through [`saver`]. [`client`] is the small ground
+//! lacks), which persists through [`saver`]. Every STATUSTEXT passes the
+//! hub's one rate limit ([`statustext`]). [`client`] is the small ground
 //! station of `piflow param`.
 
 pub mod autopilot;
@@ -20,4 +21,5 @@ pub mod raw;
 pub mod saver;
 pub mod service;
 pub mod signing;
+pub mod statustext;
 pub mod transport;

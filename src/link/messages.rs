@@ -105,7 +105,10 @@ pub fn optical_flow(w: &FlowWindow, ctx: &FlowContext) -> MavMessage {
 
 /// When DISTANCE_SENSOR goes out: once per new reading, so an autopilot
 /// fuses every reading exactly once, and once when the range becomes
-/// unknown (sent as invalid), then not again until a reading arrives.
+/// unknown (sent as invalid), then not again until a reading arrives. A
+/// reading is new only if it is newer than the last one sent: when the
+/// range vote falls back to an older reading (the newest voted out as an
+/// outlier), nothing is sent again.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct DistanceCadence {
     last_sent_us: Option<Micros>,
@@ -117,7 +120,7 @@ impl DistanceCadence {
     /// ([`FlowContext::valid_range`]).
     pub fn due(&mut self, range: Option<RangeSample>) -> bool {
         match range {
-            Some(r) if self.last_sent_us != Some(r.t_us) => {
+            Some(r) if self.last_sent_us.is_none_or(|last| r.t_us > last) => {
                 self.last_sent_us = Some(r.t_us);
                 self.unknown_sent = false;
                 true
@@ -312,6 +315,22 @@ mod tests {
             "never the same reading twice"
         );
         assert!(cadence.due(Some(reading(300))), "back with a new reading");
+    }
+
+    #[test]
+    fn an_older_reading_voted_back_is_not_sent_again() {
+        let mut cadence = DistanceCadence::default();
+        let reading = |t_us| RangeSample {
+            t_us,
+            distance_m: 1.0,
+        };
+        assert!(cadence.due(Some(reading(100))));
+        assert!(cadence.due(Some(reading(200))));
+        // The reading at 300 was an outlier: the vote used the one at 200
+        // or 100, both sent already.
+        assert!(!cadence.due(Some(reading(200))));
+        assert!(!cadence.due(Some(reading(100))));
+        assert!(cadence.due(Some(reading(400))));
     }
 
     fn ctx(range: Option<RangeSample>) -> FlowContext {

@@ -5,7 +5,7 @@ PYTHON := $(VENV)/bin/python
 OUT ?= out
 PIFLOW := target/release/piflow
 
-.PHONY: run test build setup venv check unit interop cross image qemu-image qemu qemu-test
+.PHONY: run test build setup venv check unit interop sitl-test cross image qemu-image qemu qemu-test
 
 ## make run: a simulated squares flight on grass through the whole pipeline.
 run: build
@@ -44,6 +44,13 @@ unit:
 
 interop: build venv
 	$(PYTHON) -m pytest -q tests/interop
+
+## make sitl-test: piflowd against the ArduCopter and PX4 SITL binaries of
+## ../shared/sitl/ (or ARDUPILOT_SITL=path, PX4_SITL=path), with the figures
+## printed; skipped when they are missing. Part of `make interop` too.
+SITL_TESTS := tests/interop/test_sitl_ardupilot.py tests/interop/test_sitl_px4.py
+sitl-test: build venv
+	$(PYTHON) -m pytest -q -s $(SITL_TESTS)
 
 ## The SD image (see the README's "The SD-card image").
 CROSS_TARGETS := armv7-unknown-linux-gnueabihf aarch64-unknown-linux-gnu

@@ -240,30 +240,22 @@ def test_each_range_reading_reaches_ekf2_once(px4):
     # cannot be paired with PX4's to map the clocks; range is independent
     # of the image.
     for run in (runs["still"], runs["moving"]):
-        lo, hi = run.window
         readings = {}
         for t, m in run.msgs:
             if m.get_type() == "DISTANCE_SENSOR" and m.signal_quality > 0:
                 readings.setdefault(m.time_boot_ms, (clock(t), m.current_distance / 100))
-        sent = sorted(v for v in readings.values() if lo <= v[0] <= hi)
-        sel = mav & in_window(ds["timestamp"], run.window)
-        got = list(zip(ds["timestamp"][sel].tolist(), ds["current_distance"][sel].tolist()))
-        stamps = rng["timestamp_sample"][in_window(rng["timestamp_sample"], run.window)]
-        samples = len(stamps)
+        inside = sorted(v for v in readings.values() if run.window[0] <= v[0] <= run.window[1])
+        assert len(inside) > 5 * (run.window[1] - run.window[0]) / 1e6, "sonar readings at 10 Hz"
+        # Counted between midpoints of readings (100 ms apart), far from
+        # any reading in either clock; a copy of one would come 50 ms later.
+        lo = (inside[0][0] + inside[1][0]) / 2
+        hi = (inside[-2][0] + inside[-1][0]) / 2
+        sent = [d for t, d in inside if lo < t < hi]
+        sel = mav & in_window(ds["timestamp"], (lo, hi))
+        got = ds["current_distance"][sel].tolist()
+        stamps = rng["timestamp_sample"][in_window(rng["timestamp_sample"], (lo, hi))].tolist()
         print(f"PX4 {run.name}: {len(sent)} sonar readings sent, {len(got)} distance_sensor updates, "
-              f"{samples} EKF2 range samples")
-        assert len(sent) > 5 * (hi - lo) / 1e6, "sonar readings at 10 Hz"
-        # Edges: a reading within a few ms of the window's ends may fall on
-        # either side of it in the other clock.
-        assert abs(len(got) - len(sent)) <= 1, (len(got), len(sent))
-        assert abs(samples - len(sent)) <= 1, (samples, len(sent))
-        assert len(set(stamps.tolist())) == samples, "EKF2 took a range sample twice"
-        # Same readings in the same order, up to one at either edge.
-        assert same_but_edges([round(d * 100) for _, d in got], [round(d * 100) for _, d in sent]), (got, sent)
-
-
-def same_but_edges(a, b):
-    """a and b equal once at most one element is dropped at each end of
-    either."""
-    cuts = [(i, j) for i in (0, 1) for j in (0, 1)]
-    return any(a[i:len(a) - j] == b[k:len(b) - l] for i, j in cuts for k, l in cuts)
+              f"{len(stamps)} EKF2 range samples ({len(set(stamps))} different)")
+        assert len(got) == len(sent), (len(got), len(sent))
+        assert [round(d * 100) for d in got] == [round(d * 100) for d in sent]
+        assert len(stamps) == len(set(stamps)) == len(sent), (len(stamps), len(set(stamps)), len(sent))

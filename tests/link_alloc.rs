@@ -91,10 +91,10 @@ fn accumulating_building_and_queueing_do_not_allocate() {
     let live = LiveOutput {
         settings,
         // Nothing heard: every message, OPTICAL_FLOW for ArduPilot.
-        plan: settings.plan(&AutopilotDetector::default()),
+        plans: vec![settings.plan(&AutopilotDetector::default())],
     };
     let latencies = Mutex::new(Latencies::default());
-    let mut output = FlowOutput::new(1);
+    let mut output = FlowOutput::new(1, 1);
     let estimate = Estimate {
         t_us: 1_000_000,
         dt_us: 33_333,

@@ -36,7 +36,7 @@ use mavlink::dialects::common::{MavMessage, MavSeverity};
 use super::config::DaemonConfig;
 use crate::app::inputs::{GyroDevice, SensorInputs, SensorMonitor};
 use crate::app::output::{FlowOutput, Latencies, LatencySummary, LiveOutput};
-use crate::app::settings::{OutputSettings, Settings};
+use crate::app::settings::{OutputPlan, OutputSettings, Settings};
 use crate::app::source::{self, FrameSource, SensorFrame};
 use crate::estimation::frame::{FrameProcessor, ProcessorConfig};
 use crate::estimation::time::Micros;
@@ -47,6 +47,7 @@ use crate::link::messages::{self, DistanceCadence, FlowContext};
 use crate::link::saver::{Persistence, Saver};
 use crate::link::service::{ExitRequest, Service};
 use crate::link::signing;
+use crate::link::transport::LinkUrl;
 use crate::params::Store;
 use crate::platform::rt;
 
@@ -152,12 +153,12 @@ pub fn run_with_source(
         Persistence::Async(Saver::start(Store::new(dir), report_failure, hub.outbox()))
     });
     let mut service = Service::from_sources(config.sources.clone(), persistence, identity);
-    let heard = AutopilotDetector::default();
+    let heard = vec![AutopilotDetector::default(); config.links.len()];
     let live = LiveOutput {
         settings: settings.output,
-        plan: settings.output.plan(&heard),
+        plans: heard.iter().map(|h| settings.output.plan(h)).collect(),
     };
-    let shared_live = Arc::new(Mutex::new(live));
+    let shared_live = Arc::new(Mutex::new(live.clone()));
     let latencies = Arc::new(Mutex::new(Latencies::default()));
     let frames_stop = Arc::new(AtomicBool::new(false));
     let camera_alive = Arc::new(AtomicBool::new(source.is_some()));
@@ -182,9 +183,9 @@ pub fn run_with_source(
                 processor: settings.processor_for(source.camera()),
                 range_timeout_us: settings.output.range_timeout.as_micros() as Micros,
                 source,
-                output: FlowOutput::new(settings.output.min_quality),
+                output: FlowOutput::new(settings.output.min_quality, config.links.len()),
                 live: Arc::clone(&shared_live),
-                current: live,
+                current: live.clone(),
                 latencies: Arc::clone(&latencies),
                 outbox: hub.outbox(),
                 stop: Arc::clone(&frames_stop),
@@ -257,7 +258,8 @@ struct ServiceLoop {
     /// The output settings last handed to the frame thread.
     live: LiveOutput,
     shared_live: Arc<Mutex<LiveOutput>>,
-    heard: AutopilotDetector,
+    /// The autopilots heard, per link.
+    heard: Vec<AutopilotDetector>,
     latencies: Arc<Mutex<Latencies>>,
     /// DISTANCE_SENSOR while there is no camera.
     distance: DistanceCadence,
@@ -300,7 +302,7 @@ impl ServiceLoop {
                 report(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
             });
             let output = OutputSettings::from_params(service.params());
-            self.publish(output);
+            self.publish(output, hub.urls());
             if now >= next_heartbeat {
                 let healthy = self.camera_alive.load(Ordering::Relaxed) && self.sensors.healthy();
                 outbox.broadcast(&messages::heartbeat(healthy));
@@ -332,7 +334,7 @@ impl ServiceLoop {
             }
             let wait = Duration::from_micros(wake.saturating_sub(monotonic_us()));
             if let Some(request) = hub.recv(wait) {
-                self.listen(&request, outbox);
+                self.listen(&request, hub.urls(), outbox);
                 service.handle(&request, outbox);
             }
             now = monotonic_us();
@@ -340,43 +342,43 @@ impl ServiceLoop {
     }
 
     /// Hands changed output settings (or a changed plan) to the frame
-    /// thread.
-    fn publish(&mut self, settings: OutputSettings) {
-        let live = LiveOutput {
-            settings,
-            plan: settings.plan(&self.heard),
-        };
-        if live == self.live {
-            return;
+    /// thread; logs each link's plan when it changes.
+    fn publish(&mut self, settings: OutputSettings, urls: &[LinkUrl]) {
+        let mut changed = settings != self.live.settings;
+        for (link, heard) in self.heard.iter().enumerate() {
+            let plan = settings.plan(heard);
+            if self.live.plans.get(link) == Some(&plan) {
+                continue;
+            }
+            changed = true;
+            log_plan(urls.get(link), &plan);
+            if let Some(p) = self.live.plans.get_mut(link) {
+                *p = plan;
+            }
         }
-        if live.plan != self.live.plan {
-            log::info!(
-                "serving {}: OPTICAL_FLOW_RAD {}, OPTICAL_FLOW {} (flow_x/y {}), DISTANCE_SENSOR {}",
-                live.plan.autopilot.name(),
-                on_off(live.plan.messages.optical_flow_rad),
-                on_off(live.plan.messages.optical_flow),
-                if live.plan.ardupilot_flow_xy {
-                    "for ArduPilot"
-                } else {
-                    "in deci-pixels"
-                },
-                on_off(live.plan.messages.distance_sensor),
-            );
-        }
-        if let Ok(mut shared) = self.shared_live.lock() {
-            *shared = live;
-            self.live = live;
+        self.live.settings = settings;
+        if changed {
+            if let Ok(mut shared) = self.shared_live.lock() {
+                shared.clone_from(&self.live);
+            }
         }
     }
 
-    /// Tells the autopilot from the HEARTBEATs it sends.
-    fn listen(&mut self, request: &Inbound, outbox: &mut Outbox) {
+    /// Tells each link's autopilot from the HEARTBEATs it sends.
+    fn listen(&mut self, request: &Inbound, urls: &[LinkUrl], outbox: &mut Outbox) {
         let Received::Message(MavMessage::HEARTBEAT(h)) = &request.message else {
             return;
         };
-        if let Some(verdict) = self.heard.heartbeat(h) {
+        let Some(heard) = self.heard.get_mut(request.link) else {
+            return;
+        };
+        if let Some(verdict) = heard.heartbeat(h) {
+            let link = urls
+                .get(request.link)
+                .map(|u| u.to_string())
+                .unwrap_or_default();
             let text = format!(
-                "autopilot: {} (system {})",
+                "autopilot: {} (system {}) on {link}",
                 verdict.name(),
                 request.header.system_id
             );
@@ -397,15 +399,17 @@ impl ServiceLoop {
             range_limits: output.range_limits,
             temperature_c: None,
         };
-        let plan = self.live.plan;
-        if plan.messages.optical_flow_rad {
-            outbox.broadcast(&messages::optical_flow_rad(&window, &ctx));
-        }
-        if plan.messages.optical_flow {
-            outbox.broadcast(&messages::optical_flow(&window, &ctx, [0; 2]));
-        }
-        if plan.messages.distance_sensor && self.distance.due(None) {
-            outbox.broadcast(&messages::distance_sensor(&ctx));
+        let distance_due = self.distance.due(None);
+        for (link, plan) in self.live.plans.iter().enumerate() {
+            if plan.messages.optical_flow_rad {
+                outbox.telemetry(link, &messages::optical_flow_rad(&window, &ctx));
+            }
+            if plan.messages.optical_flow {
+                outbox.telemetry(link, &messages::optical_flow(&window, &ctx, [0; 2]));
+            }
+            if plan.messages.distance_sensor && distance_due {
+                outbox.telemetry(link, &messages::distance_sensor(&ctx));
+            }
         }
     }
 
@@ -518,7 +522,7 @@ impl FrameWorker {
             let range_fresh = processor.range_used().is_some();
             watch.update(&frame, range_fresh, &mut self.outbox);
             if let Ok(live) = self.live.lock() {
-                self.current = *live;
+                self.current.clone_from(&live);
             }
             let change = self.output.frame(
                 frame.t_us,
@@ -645,6 +649,23 @@ fn report(outbox: &mut Outbox, severity: MavSeverity, text: &str) {
 /// Sends `text` as STATUSTEXT on every link, through the links' rate limit.
 fn notify(outbox: &mut Outbox, severity: MavSeverity, text: &str) {
     outbox.statustext(None, severity, text);
+}
+
+/// Logs what a link gets now.
+fn log_plan(url: Option<&LinkUrl>, plan: &OutputPlan) {
+    let link = url.map(|u| u.to_string()).unwrap_or_default();
+    log::info!(
+        "{link}: serving {}: OPTICAL_FLOW_RAD {}, OPTICAL_FLOW {} (flow_x/y {}), DISTANCE_SENSOR {}",
+        plan.autopilot.name(),
+        on_off(plan.messages.optical_flow_rad),
+        on_off(plan.messages.optical_flow),
+        if plan.ardupilot_flow_xy {
+            "for ArduPilot"
+        } else {
+            "in deci-pixels"
+        },
+        on_off(plan.messages.distance_sensor),
+    );
 }
 
 fn on_off(on: bool) -> &'static str {

@@ -6,8 +6,9 @@
 //! the measured frame rate (at 30 fps and 20 Hz: 2 frames, 15 Hz), so an
 //! autopilot that divides by its own message intervals (ArduPilot's 4.6
 //! driver) sees a steady rate, and the latency from a frame to its message
-//! is the processing time alone. Nothing here allocates per frame; the
-//! service thread hands the live settings over in [`LiveOutput`].
+//! is the processing time alone. What goes out is chosen per link, for the
+//! autopilot heard on it. Nothing here allocates per frame; the service
+//! thread hands the live settings over in [`LiveOutput`].
 
 use std::sync::Mutex;
 
@@ -16,18 +17,19 @@ use crate::estimation::odometry::Estimate;
 use crate::estimation::time::Micros;
 use crate::estimation::RangeSample;
 use crate::link::flow_window::{FlowAccumulator, FlowWindow};
-use crate::link::hub::{Outbox, Sink};
+use crate::link::hub::Outbox;
 use crate::link::messages::{self, ArduPilotFlow, DistanceCadence, FlowContext};
 use crate::platform::clock::monotonic_us;
 
 /// What the service thread publishes for the frame thread: the output
-/// parameters and the plan for the autopilot heard.
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// parameters and, per link, the plan for the autopilot heard on it.
+/// Copied with `clone_from`, which reuses the plans' buffer.
+#[derive(Clone, Debug, PartialEq)]
 pub struct LiveOutput {
     /// The output parameters.
     pub settings: OutputSettings,
-    /// The messages and encodings for the autopilot served.
-    pub plan: OutputPlan,
+    /// The messages and encodings of each link.
+    pub plans: Vec<OutputPlan>,
 }
 
 /// Intervals the frame period is the median of.
@@ -215,25 +217,31 @@ pub struct CadenceChange {
     pub fps: f32,
 }
 
+/// One link's OPTICAL_FLOW state.
+#[derive(Clone, Copy, Debug, Default)]
+struct LinkFlow {
+    ardupilot: ArduPilotFlow,
+    last_sent_us: Option<Micros>,
+}
+
 /// The frame thread's output state.
 #[derive(Debug)]
 pub struct FlowOutput {
     accumulator: FlowAccumulator,
     cadence: FrameCadence,
     distance: DistanceCadence,
-    ardupilot: ArduPilotFlow,
-    last_flow_us: Option<Micros>,
+    links: Vec<LinkFlow>,
 }
 
 impl FlowOutput {
-    /// Empty, for frames below `min_quality` staying out of the flow.
-    pub fn new(min_quality: u8) -> Self {
+    /// Empty, for `links` links and frames below `min_quality` staying out
+    /// of the flow.
+    pub fn new(min_quality: u8, links: usize) -> Self {
         Self {
             accumulator: FlowAccumulator::new(min_quality),
             cadence: FrameCadence::default(),
             distance: DistanceCadence::default(),
-            ardupilot: ArduPilotFlow::default(),
-            last_flow_us: None,
+            links: vec![LinkFlow::default(); links],
         }
     }
 
@@ -269,8 +277,13 @@ impl FlowOutput {
         self.accumulator.set_temperature(temperature_c);
         self.cadence.frame(t_us);
         let ctx = context(settings, &self.accumulator, now_us);
-        if live.plan.messages.distance_sensor && self.distance.due(ctx.valid_range()) {
-            outbox.broadcast(&messages::distance_sensor(&ctx));
+        if self.distance.due(ctx.valid_range()) {
+            let m = messages::distance_sensor(&ctx);
+            for (link, plan) in live.plans.iter().enumerate() {
+                if plan.messages.distance_sensor {
+                    outbox.telemetry(link, &m);
+                }
+            }
         }
         let period_us = settings.flow_period.as_micros() as Micros;
         let (frames, changed) = self.cadence.frames_per_message(period_us);
@@ -296,23 +309,26 @@ impl FlowOutput {
         live: &LiveOutput,
         outbox: &mut Outbox,
     ) {
-        let plan = &live.plan;
-        if plan.messages.optical_flow_rad {
-            outbox.broadcast(&messages::optical_flow_rad(window, ctx));
-        }
-        if plan.messages.optical_flow {
+        let rad = messages::optical_flow_rad(window, ctx);
+        let rate = messages::flow_rate(window);
+        let nominal_us = live.settings.flow_period.as_micros() as Micros;
+        for (link, (plan, state)) in live.plans.iter().zip(&mut self.links).enumerate() {
+            if plan.messages.optical_flow_rad {
+                outbox.telemetry(link, &rad);
+            }
+            if !plan.messages.optical_flow {
+                continue;
+            }
             let flow_xy = if plan.ardupilot_flow_xy {
-                let interval_us = self
-                    .last_flow_us
-                    .map(|last| ctx.now_us.saturating_sub(last))
-                    .unwrap_or(live.settings.flow_period.as_micros() as Micros);
-                self.ardupilot
-                    .counts(messages::flow_rate(window), interval_us as f32 * 1e-6)
+                let interval_us = state
+                    .last_sent_us
+                    .map_or(nominal_us, |last| ctx.now_us.saturating_sub(last));
+                state.ardupilot.counts(rate, interval_us as f32 * 1e-6)
             } else {
                 messages::deci_pixels(window, ctx)
             };
-            outbox.broadcast(&messages::optical_flow(window, ctx, flow_xy));
-            self.last_flow_us = Some(ctx.now_us);
+            outbox.telemetry(link, &messages::optical_flow(window, ctx, flow_xy));
+            state.last_sent_us = Some(ctx.now_us);
         }
     }
 }

@@ -250,6 +250,17 @@ impl Outbox {
         }
     }
 
+    /// Number of links.
+    pub fn links(&self) -> usize {
+        self.queues.len()
+    }
+
+    /// Sends telemetry to one link (ahead of replies, like
+    /// [`Sink::broadcast`]).
+    pub fn telemetry(&mut self, link: usize, message: &MavMessage) {
+        self.push(link, Outgoing::Message(message.clone()), true);
+    }
+
     /// Sends the STATUSTEXT summaries that have come due (repeats, texts
     /// dropped by the rate limit); call it often.
     pub fn poll_statustext(&mut self) {

@@ -65,7 +65,7 @@ def test_unknown_then_ardupilot(daemon_factory, datasets):
     assert d.wait() == 0, d.stderr
     assert types(after) == {"OPTICAL_FLOW", "DISTANCE_SENSOR"}, types(after)
     texts = [m.text for m in before + settling + after if m.get_type() == "STATUSTEXT"]
-    assert "autopilot: ArduPilot (system 1)" in texts, texts
+    assert any(t.startswith("autopilot: ArduPilot (system 1) on udpout:") for t in texts), texts
 
     # What ArduPilot's 4.6 driver computes from each message: flow_x × the
     # interval since the previous arrival. Summed over the run it must give
@@ -112,3 +112,29 @@ def test_forced_autopilot_ignores_heartbeats(daemon_factory, datasets):
         msgs = collect(conn, 2.0)
     assert d.wait() == 0, d.stderr
     assert types(msgs) == {"OPTICAL_FLOW_RAD", "DISTANCE_SENSOR"}, types(msgs)
+
+
+def test_each_link_gets_what_its_autopilot_reads(daemon_factory, datasets):
+    """The autopilot's link is trimmed to what it reads; a second link on
+    which no autopilot speaks (a ground station, a logger) keeps everything."""
+    port_ap, port_gcs = free_udp_port(), free_udp_port()
+    ap, ground = gcs(port_ap), gcs(port_gcs)
+    ap.mav.srcSystem, ap.mav.srcComponent = 1, 1
+    d = daemon_factory(
+        [f"--source=replay:{datasets['squares']}", f"--link=udpout:127.0.0.1:{port_ap}",
+         f"--link=udpout:127.0.0.1:{port_gcs}"],
+        duration=4.0,
+    )
+    first_heartbeat_reply(ap)
+    on_ground = []
+    with Autopilot(ap, mav.MAV_AUTOPILOT_PX4):
+        collect(ap, 1.0)
+        while ground.recv_match(blocking=False) is not None:  # before the detection
+            pass
+        reader = threading.Thread(target=lambda: on_ground.extend(collect(ground, 1.5)))
+        reader.start()
+        on_ap = collect(ap, 1.5)
+        reader.join()
+    assert d.wait() == 0, d.stderr
+    assert types(on_ap) == {"OPTICAL_FLOW_RAD", "DISTANCE_SENSOR"}, types(on_ap)
+    assert types(on_ground) == {"OPTICAL_FLOW_RAD", "OPTICAL_FLOW", "DISTANCE_SENSOR"}, types(on_ground)

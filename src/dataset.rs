@@ -15,7 +15,7 @@ use crate::estimation::time::Micros;
 use crate::estimation::{GyroSample, RangeSample};
 use serde::{Deserialize, Serialize};
 use std::fs::File;
-use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::io::{BufRead, BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 /// Version of the dataset layout written by this code.
@@ -174,14 +174,60 @@ const TRUTH_HEADER: [&str; 11] = [
     "frame", "t_us", "x", "y", "altitude", "roll", "pitch", "yaw", "vx", "vy", "yaw_rate",
 ];
 
+/// The contents of a dataset's files, as read from disk (or from anywhere).
+#[derive(Clone, Copy, Debug)]
+pub struct DatasetFiles<'a> {
+    /// `meta.json`.
+    pub meta_json: &'a [u8],
+    /// `vectors.imv`.
+    pub imv: &'a [u8],
+    /// `frames.csv`.
+    pub frames_csv: &'a [u8],
+    /// `gyro.csv`.
+    pub gyro_csv: &'a [u8],
+    /// `range.csv`.
+    pub range_csv: &'a [u8],
+    /// `truth.csv`, if the dataset has one.
+    pub truth_csv: Option<&'a [u8]>,
+}
+
 impl Dataset {
     /// Reads and cross-checks every file of the dataset in `dir`.
     pub fn load(dir: &Path) -> Result<Dataset, DatasetError> {
-        let meta = load_meta(&dir.join("meta.json"))?;
+        let read = |name: &str| {
+            let path = dir.join(name);
+            std::fs::read(&path).map_err(|e| error(&path, None, e.to_string()))
+        };
+        let meta_json = read("meta.json")?;
+        let imv = read("vectors.imv")?;
+        let frames_csv = read("frames.csv")?;
+        let gyro_csv = read("gyro.csv")?;
+        let range_csv = read("range.csv")?;
+        let truth_csv = if dir.join("truth.csv").exists() {
+            Some(read("truth.csv")?)
+        } else {
+            None
+        };
+        let files = DatasetFiles {
+            meta_json: &meta_json,
+            imv: &imv,
+            frames_csv: &frames_csv,
+            gyro_csv: &gyro_csv,
+            range_csv: &range_csv,
+            truth_csv: truth_csv.as_deref(),
+        };
+        Self::parse(dir, &files)
+    }
+
+    /// Parses and cross-checks the files of a dataset; errors name the
+    /// files as if they were in `dir`.
+    pub fn parse(dir: &Path, files: &DatasetFiles<'_>) -> Result<Dataset, DatasetError> {
+        let meta = parse_meta(&dir.join("meta.json"), files.meta_json)?;
         let imv_path = dir.join("vectors.imv");
-        let imv = std::fs::read(&imv_path).map_err(|e| error(&imv_path, None, e.to_string()))?;
+        let imv = files.imv;
         let frame_bytes = meta.cme_frame_bytes();
-        if imv.len() % frame_bytes != 0 || imv.len() / frame_bytes != meta.frames as usize {
+        if !imv.len().is_multiple_of(frame_bytes) || imv.len() / frame_bytes != meta.frames as usize
+        {
             return Err(error(
                 &imv_path,
                 None,
@@ -195,31 +241,31 @@ impl Dataset {
                 ),
             ));
         }
-        let frame_times = load_frames(&dir.join("frames.csv"), meta.frames)?;
-        let gyro = read_csv(&dir.join("gyro.csv"), &GYRO_HEADER, |r| {
+        let frame_times = parse_frames(&dir.join("frames.csv"), files.frames_csv, meta.frames)?;
+        let gyro_path = dir.join("gyro.csv");
+        let gyro = read_csv(&gyro_path, files.gyro_csv, &GYRO_HEADER, |r| {
             Ok(GyroSample {
                 t_us: r.u64(0)?,
                 rate: [r.f32(1)?, r.f32(2)?, r.f32(3)?],
             })
         })?;
-        check_time_order(&dir.join("gyro.csv"), gyro.iter().map(|g| g.t_us))?;
-        let range = read_csv(&dir.join("range.csv"), &RANGE_HEADER, |r| {
+        check_time_order(&gyro_path, gyro.iter().map(|g| g.t_us))?;
+        let range_path = dir.join("range.csv");
+        let range = read_csv(&range_path, files.range_csv, &RANGE_HEADER, |r| {
             Ok(RangeSample {
                 t_us: r.u64(0)?,
                 distance_m: r.f32(1)?,
             })
         })?;
-        check_time_order(&dir.join("range.csv"), range.iter().map(|g| g.t_us))?;
-        let truth_path = dir.join("truth.csv");
-        let truth = if truth_path.exists() {
-            load_truth(&truth_path, &frame_times)?
-        } else {
-            Vec::new()
+        check_time_order(&range_path, range.iter().map(|g| g.t_us))?;
+        let truth = match files.truth_csv {
+            Some(text) => parse_truth(&dir.join("truth.csv"), text, &frame_times)?,
+            None => Vec::new(),
         };
         Ok(Dataset {
             meta,
             frame_times,
-            imv,
+            imv: imv.to_vec(),
             gyro,
             range,
             truth,
@@ -233,10 +279,9 @@ impl Dataset {
     }
 }
 
-fn load_meta(path: &Path) -> Result<Meta, DatasetError> {
-    let text = std::fs::read_to_string(path).map_err(|e| error(path, None, e.to_string()))?;
+fn parse_meta(path: &Path, json: &[u8]) -> Result<Meta, DatasetError> {
     let meta: Meta =
-        serde_json::from_str(&text).map_err(|e| error(path, Some(e.line()), e.to_string()))?;
+        serde_json::from_slice(json).map_err(|e| error(path, Some(e.line()), e.to_string()))?;
     if meta.format_version != FORMAT_VERSION {
         return Err(error(
             path,
@@ -257,8 +302,10 @@ fn load_meta(path: &Path) -> Result<Meta, DatasetError> {
     Ok(meta)
 }
 
-fn load_frames(path: &Path, frames: u32) -> Result<Vec<Micros>, DatasetError> {
-    let rows = read_csv(path, &FRAMES_HEADER, |r| Ok((r.u64(0)?, r.u64(1)?, r.line)))?;
+fn parse_frames(path: &Path, text: &[u8], frames: u32) -> Result<Vec<Micros>, DatasetError> {
+    let rows = read_csv(path, text, &FRAMES_HEADER, |r| {
+        Ok((r.u64(0)?, r.u64(1)?, r.line))
+    })?;
     if rows.len() != frames as usize {
         return Err(error(
             path,
@@ -280,8 +327,12 @@ fn load_frames(path: &Path, frames: u32) -> Result<Vec<Micros>, DatasetError> {
     Ok(times)
 }
 
-fn load_truth(path: &Path, frame_times: &[Micros]) -> Result<Vec<TruthRow>, DatasetError> {
-    let rows = read_csv(path, &TRUTH_HEADER, |r| {
+fn parse_truth(
+    path: &Path,
+    text: &[u8],
+    frame_times: &[Micros],
+) -> Result<Vec<TruthRow>, DatasetError> {
+    let rows = read_csv(path, text, &TRUTH_HEADER, |r| {
         Ok((
             TruthRow {
                 frame: r.u32(0)?,
@@ -377,15 +428,16 @@ impl Row<'_> {
     }
 }
 
-/// Reads a CSV file with a header containing at least `required` (any
-/// order, extra columns ignored) and maps each data row through `parse`.
+/// Reads CSV text (the file `path`) with a header containing at least
+/// `required` (any order, extra columns ignored) and maps each data row
+/// through `parse`.
 fn read_csv<T>(
     path: &Path,
+    text: &[u8],
     required: &[&str],
     mut parse: impl FnMut(&Row) -> Result<T, DatasetError>,
 ) -> Result<Vec<T>, DatasetError> {
-    let file = File::open(path).map_err(|e| error(path, None, e.to_string()))?;
-    let mut lines = BufReader::new(file).lines();
+    let mut lines = text.lines();
     let header = match lines.next() {
         Some(line) => line.map_err(|e| error(path, Some(1), e.to_string()))?,
         None => return Err(error(path, None, "empty file (no header)")),

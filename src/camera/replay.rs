@@ -22,13 +22,13 @@ impl ReplayBackend {
     /// Loads the dataset in `dir`.
     pub fn open(dir: &Path) -> Result<Self, SourceError> {
         let data = Dataset::load(dir).map_err(|e| SourceError(format!("replay: {e}")))?;
-        if data.frame_times.is_empty() {
-            return Err(SourceError(format!(
-                "replay: {} has no frames",
-                dir.display()
-            )));
-        }
-        Ok(Self {
+        Self::new(data)
+            .ok_or_else(|| SourceError(format!("replay: {} has no frames", dir.display())))
+    }
+
+    /// Plays a dataset already in memory; `None` if it has no frames.
+    pub fn new(data: Dataset) -> Option<Self> {
+        (!data.frame_times.is_empty()).then_some(Self {
             data,
             index: 0,
             pass_offset_us: 0,

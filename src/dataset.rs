@@ -235,7 +235,8 @@ impl Dataset {
                     "size {} bytes, expected {} frames × {frame_bytes} bytes = {} (from meta.json {}×{})",
                     imv.len(),
                     meta.frames,
-                    meta.frames as usize * frame_bytes,
+                    // Frame counts and sizes from meta.json can be absurd.
+                    u128::from(meta.frames) * frame_bytes as u128,
                     meta.width,
                     meta.height
                 ),

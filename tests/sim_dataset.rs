@@ -202,3 +202,21 @@ fn missing_files_are_named() {
     let d = Dataset::load(dir.path()).expect("loads without truth");
     assert!(d.truth.is_empty());
 }
+
+#[test]
+fn absurd_sizes_in_meta_json_are_reported_not_overflowed() {
+    // The expected size used to overflow while the message was written.
+    let dir = tempfile::tempdir().expect("tempdir");
+    simulate(dir.path(), false);
+    let huge = 4_000_000_000u32;
+    edit(dir.path(), "meta.json", |text| {
+        let mut meta: serde_json::Value = serde_json::from_str(&text).expect("json");
+        for key in ["width", "height", "frames"] {
+            meta[key] = huge.into();
+        }
+        meta.to_string()
+    });
+    let err = load_error(dir.path());
+    let total = frame_bytes(huge, huge) as u128 * u128::from(huge);
+    assert!(err.contains(&format!("= {total} ")), "{err}");
+}

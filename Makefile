@@ -5,7 +5,8 @@ PYTHON := $(VENV)/bin/python
 OUT ?= out
 PIFLOW := target/release/piflow
 
-.PHONY: run test build setup venv check unit interop cross image qemu-image qemu qemu-test
+.PHONY: run test build setup venv check unit interop cross image qemu-image qemu qemu-test \
+	fuzz fuzz-smoke fuzz-setup
 
 ## make run: a simulated squares flight on grass through the whole pipeline.
 run: build
@@ -30,15 +31,20 @@ $(VENV)/.installed: tests/interop/requirements.txt
 ## make check: formatting, and clippy on every feature set that ships: the
 ## host (default, with the simulator), the card (std,rpi; std alone is the
 ## card without hardware access), generic Linux boards (std,linux-hal) and
-## the no_std core.
+## the no_std core. The fuzz crate's target bodies (fuzz/src/lib.rs) are
+## checked with the tests that include them; its own build is not (an
+## instrumented build of its own, minutes: `make fuzz-smoke`).
 check:
 	$(CARGO) fmt --all -- --check
+	$(CARGO) fmt --manifest-path fuzz/Cargo.toml -- --check
 	$(CARGO) clippy --all-targets -- -D warnings
 	$(CARGO) clippy --all-targets --no-default-features --features std -- -D warnings
 	$(CARGO) clippy --all-targets --no-default-features --features std,rpi -- -D warnings
 	$(CARGO) clippy --all-targets --no-default-features --features std,linux-hal -- -D warnings
 	$(CARGO) clippy --lib --no-default-features -- -D warnings
 
+## make unit: every Rust test; tests/fuzz_corpus.rs among them replays the
+## committed fuzz corpora through the fuzz targets' checks (a second or so).
 unit:
 	$(CARGO) test --release
 
@@ -83,3 +89,38 @@ qemu: qemu-image
 ## make qemu-test: boot tests on the emulated board (pymavlink on the UART).
 qemu-test: qemu-image venv
 	$(PYTHON) -m pytest -q tests/qemu
+
+## Fuzzing (see the README's "Fuzzing"): cargo-fuzz (libFuzzer) on the
+## stable toolchain, RUSTC_BOOTSTRAP=1 letting it pass the coverage flags.
+## cargo-fuzz is installed once into target/tools (pinned, --locked).
+FUZZ_TARGETS := mavlink_in sonar imv config params_store dataset
+CARGO_FUZZ_VERSION := 0.13.2
+FUZZ_TOOLS := $(CURDIR)/target/tools
+FUZZ_ENV := PATH="$(FUZZ_TOOLS)/bin:$$PATH" RUSTC_BOOTSTRAP=1
+## make fuzz: the campaign, FUZZ_RUNS executions per target, one target at a
+## time at nice 19; prints the README's table and leaves the minimised
+## corpora in fuzz/corpus (FUZZ=target... to pick targets).
+FUZZ_RUNS ?= 10000000
+FUZZ ?= $(FUZZ_TARGETS)
+## make fuzz-smoke: each target for FUZZ_SMOKE_SECONDS from its corpus (new
+## finds go to a scratch directory), after replaying the whole corpus.
+FUZZ_SMOKE_SECONDS ?= 10
+FUZZ_BIN := fuzz/target/x86_64-unknown-linux-gnu/release
+
+fuzz-setup: $(FUZZ_TOOLS)/bin/cargo-fuzz
+$(FUZZ_TOOLS)/bin/cargo-fuzz:
+	$(CARGO) install cargo-fuzz --version $(CARGO_FUZZ_VERSION) --locked --root $(FUZZ_TOOLS)
+
+fuzz: fuzz-setup
+	$(FUZZ_ENV) fuzz/campaign.sh $(FUZZ_RUNS) $(FUZZ)
+
+fuzz-smoke: fuzz-setup
+	$(FUZZ_ENV) cargo fuzz build -s none
+	@for t in $(FUZZ_TARGETS); do \
+		scratch=target/fuzz-smoke/$$t; rm -rf $$scratch; mkdir -p $$scratch fuzz/artifacts/$$t; \
+		for pass in "-runs=0" "-max_total_time=$(FUZZ_SMOKE_SECONDS)"; do \
+			$(FUZZ_BIN)/$$t $$pass -artifact_prefix=fuzz/artifacts/$$t/ $$scratch fuzz/corpus/$$t \
+				>$$scratch.log 2>&1 || { cat $$scratch.log; exit 1; }; \
+			echo "fuzz-smoke $$t $$pass: $$(grep -E '^#[0-9]+' $$scratch.log | tail -n 1)"; \
+		done; \
+	done

@@ -491,7 +491,10 @@ impl Intake {
 }
 
 /// The message of a frame: a dialect message, or an unknown command.
-fn decode(frame: &Frame<'_>) -> Option<Received> {
+/// The message of a CRC-valid frame, as the link readers decode it: a
+/// message of the dialect, or a command with an id the dialect lacks;
+/// `None` when it does not decode.
+pub fn decode(frame: &Frame<'_>) -> Option<Received> {
     let (id, payload) = (frame.message_id(), frame.payload());
     match MavMessage::parse(frame.version(), id, payload) {
         Ok(message) => Some(Received::Message(message)),

@@ -10,12 +10,15 @@
 //! - `range.csv`: `t_us,distance_m` (as the sonar reported them);
 //! - `truth.csv` (optional, simulator only): [`TruthRow`] per frame;
 //! - `frames/NNNNNN.pgm` (optional): the raw gray frames.
+//!
+//! A recording made on the sensor (see `crate::app::record`) has no
+//! `truth.csv` and may end torn (see [`Meta::live`]).
 
 use crate::estimation::time::Micros;
 use crate::estimation::{GyroSample, RangeSample};
 use serde::{Deserialize, Serialize};
 use std::fs::File;
-use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 /// Version of the dataset layout written by this code.
@@ -111,6 +114,12 @@ pub struct Meta {
     /// Simulator scenario (absent for recorded flights).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub scenario: Option<ScenarioMeta>,
+    /// Written while recording, not (yet) closed: `frames` is not final.
+    /// Such a dataset holds as many frames as both `vectors.imv` and
+    /// `frames.csv` hold whole, and a CSV file's last line without its
+    /// newline (torn by a power cut) is ignored.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub live: bool,
 }
 
 impl Meta {
@@ -177,10 +186,20 @@ const TRUTH_HEADER: [&str; 11] = [
 impl Dataset {
     /// Reads and cross-checks every file of the dataset in `dir`.
     pub fn load(dir: &Path) -> Result<Dataset, DatasetError> {
-        let meta = load_meta(&dir.join("meta.json"))?;
+        let mut meta = load_meta(&dir.join("meta.json"))?;
+        let torn = Torn(meta.live);
         let imv_path = dir.join("vectors.imv");
-        let imv = std::fs::read(&imv_path).map_err(|e| error(&imv_path, None, e.to_string()))?;
+        let mut imv =
+            std::fs::read(&imv_path).map_err(|e| error(&imv_path, None, e.to_string()))?;
         let frame_bytes = meta.cme_frame_bytes();
+        let frames_path = dir.join("frames.csv");
+        let mut frame_rows = load_frame_rows(&frames_path, torn)?;
+        if meta.live {
+            let whole = (imv.len() / frame_bytes).min(frame_rows.len());
+            imv.truncate(whole * frame_bytes);
+            frame_rows.truncate(whole);
+            meta.frames = whole as u32;
+        }
         if imv.len() % frame_bytes != 0 || imv.len() / frame_bytes != meta.frames as usize {
             return Err(error(
                 &imv_path,
@@ -195,15 +214,15 @@ impl Dataset {
                 ),
             ));
         }
-        let frame_times = load_frames(&dir.join("frames.csv"), meta.frames)?;
-        let gyro = read_csv(&dir.join("gyro.csv"), &GYRO_HEADER, |r| {
+        let frame_times = check_frames(&frames_path, &frame_rows, meta.frames)?;
+        let gyro = read_csv(&dir.join("gyro.csv"), &GYRO_HEADER, torn, |r| {
             Ok(GyroSample {
                 t_us: r.u64(0)?,
                 rate: [r.f32(1)?, r.f32(2)?, r.f32(3)?],
             })
         })?;
         check_time_order(&dir.join("gyro.csv"), gyro.iter().map(|g| g.t_us))?;
-        let range = read_csv(&dir.join("range.csv"), &RANGE_HEADER, |r| {
+        let range = read_csv(&dir.join("range.csv"), &RANGE_HEADER, torn, |r| {
             Ok(RangeSample {
                 t_us: r.u64(0)?,
                 distance_m: r.f32(1)?,
@@ -212,7 +231,7 @@ impl Dataset {
         check_time_order(&dir.join("range.csv"), range.iter().map(|g| g.t_us))?;
         let truth_path = dir.join("truth.csv");
         let truth = if truth_path.exists() {
-            load_truth(&truth_path, &frame_times)?
+            load_truth(&truth_path, &frame_times, torn)?
         } else {
             Vec::new()
         };
@@ -257,8 +276,19 @@ fn load_meta(path: &Path) -> Result<Meta, DatasetError> {
     Ok(meta)
 }
 
-fn load_frames(path: &Path, frames: u32) -> Result<Vec<Micros>, DatasetError> {
-    let rows = read_csv(path, &FRAMES_HEADER, |r| Ok((r.u64(0)?, r.u64(1)?, r.line)))?;
+/// `frames.csv` rows: frame number, time, line.
+fn load_frame_rows(path: &Path, torn: Torn) -> Result<Vec<(u64, Micros, usize)>, DatasetError> {
+    read_csv(path, &FRAMES_HEADER, torn, |r| {
+        Ok((r.u64(0)?, r.u64(1)?, r.line))
+    })
+}
+
+/// Checks the `frames.csv` rows against the frame count; their times.
+fn check_frames(
+    path: &Path,
+    rows: &[(u64, Micros, usize)],
+    frames: u32,
+) -> Result<Vec<Micros>, DatasetError> {
     if rows.len() != frames as usize {
         return Err(error(
             path,
@@ -280,8 +310,12 @@ fn load_frames(path: &Path, frames: u32) -> Result<Vec<Micros>, DatasetError> {
     Ok(times)
 }
 
-fn load_truth(path: &Path, frame_times: &[Micros]) -> Result<Vec<TruthRow>, DatasetError> {
-    let rows = read_csv(path, &TRUTH_HEADER, |r| {
+fn load_truth(
+    path: &Path,
+    frame_times: &[Micros],
+    torn: Torn,
+) -> Result<Vec<TruthRow>, DatasetError> {
+    let rows = read_csv(path, &TRUTH_HEADER, torn, |r| {
         Ok((
             TruthRow {
                 frame: r.u32(0)?,
@@ -377,18 +411,29 @@ impl Row<'_> {
     }
 }
 
+/// Whether a CSV file's last line may be torn (missing its newline); it is
+/// then ignored.
+#[derive(Clone, Copy, Debug)]
+struct Torn(bool);
+
 /// Reads a CSV file with a header containing at least `required` (any
 /// order, extra columns ignored) and maps each data row through `parse`.
 fn read_csv<T>(
     path: &Path,
     required: &[&str],
+    torn: Torn,
     mut parse: impl FnMut(&Row) -> Result<T, DatasetError>,
 ) -> Result<Vec<T>, DatasetError> {
-    let file = File::open(path).map_err(|e| error(path, None, e.to_string()))?;
-    let mut lines = BufReader::new(file).lines();
-    let header = match lines.next() {
-        Some(line) => line.map_err(|e| error(path, Some(1), e.to_string()))?,
-        None => return Err(error(path, None, "empty file (no header)")),
+    let mut text = std::fs::read_to_string(path).map_err(|e| error(path, None, e.to_string()))?;
+    if torn.0 && !text.ends_with('\n') {
+        let whole = text.rfind('\n').map_or(0, |i| i + 1);
+        if whole > 0 {
+            text.truncate(whole);
+        }
+    }
+    let mut lines = text.lines();
+    let Some(header) = lines.next() else {
+        return Err(error(path, None, "empty file (no header)"));
     };
     let columns: Vec<&str> = header.split(',').map(str::trim).collect();
     let mut index = Vec::with_capacity(required.len());
@@ -405,7 +450,6 @@ fn read_csv<T>(
     let mut out = Vec::new();
     for (i, line) in lines.enumerate() {
         let line_no = i + 2;
-        let line = line.map_err(|e| error(path, Some(line_no), e.to_string()))?;
         if line.trim().is_empty() {
             continue;
         }

@@ -232,6 +232,7 @@ impl Rig {
                 cy: camera.cy,
             },
             distortion: camera.distortion,
+            live: false,
             scenario: Some(dataset::ScenarioMeta {
                 trajectory: s.trajectory.name().to_string(),
                 texture: s.texture.to_string(),

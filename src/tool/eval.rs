@@ -521,7 +521,9 @@ pub fn run(args: &EvalArgs) -> Result<(), EvalError> {
     if ds.truth.is_empty() {
         return Err(EvalError::Truth {
             file: truth_file,
-            message: "no ground truth in this dataset".into(),
+            message: "no ground truth in this dataset (a recording from the sensor has none): \
+                      nothing to evaluate; `piflow replay` gives its estimates"
+                .into(),
         });
     }
     let paired = pair(&rows, &ds.truth, &truth_file)?;

@@ -12,6 +12,8 @@
 //! data_dir = "/data"
 //! sonar = "/dev/ttyAMA0"
 //! gyro = "i2c:1:24"
+//! record = "/data/rec"
+//! record_limit_mib = 256
 //!
 //! [params]
 //! BFLOW_RATE = 20
@@ -25,6 +27,7 @@ use std::time::Duration;
 use serde::Deserialize;
 
 use crate::app::inputs::{GyroSpec, SensorSpec};
+use crate::app::record::{RecordConfig, DEFAULT_LIMIT_MIB, MAX_LIMIT_MIB};
 use crate::app::source::SourceSpec;
 use crate::link::transport::LinkUrl;
 use crate::platform::files::read_bounded_text;
@@ -47,6 +50,10 @@ pub struct ConfigFile {
     pub sonar: Option<String>,
     /// L3GD20H location, `i2c:BUS[:GPIO]` (overrides the frame source's gyro).
     pub gyro: Option<String>,
+    /// Recording directory (see [`crate::app::record`]).
+    pub record: Option<PathBuf>,
+    /// Bound of the recording directory, MiB.
+    pub record_limit_mib: Option<u64>,
     /// Parameter values by name.
     pub params: Option<toml::Table>,
 }
@@ -108,6 +115,10 @@ pub struct Overrides {
     pub sonar: Option<String>,
     /// `--gyro`.
     pub gyro: Option<String>,
+    /// `--record`.
+    pub record: Option<PathBuf>,
+    /// `--record-limit` (MiB).
+    pub record_limit_mib: Option<u64>,
 }
 
 /// Everything the daemon needs to run.
@@ -125,6 +136,8 @@ pub struct DaemonConfig {
     pub sources: ParamSources,
     /// Real sensors replacing the frame source's gyro and range.
     pub sensors: SensorSpec,
+    /// Record the frames to a dataset; `None` records nothing.
+    pub record: Option<RecordConfig>,
 }
 
 impl DaemonConfig {
@@ -220,8 +233,33 @@ pub fn resolve(file: Option<&ConfigFile>, cli: &Overrides) -> (DaemonConfig, Vec
         duration: cli.duration,
         sources,
         sensors,
+        record: record_config(file, cli, &mut warnings),
     };
     (config, warnings)
+}
+
+/// The recording directory and its bound, if one is given; a bound of 0
+/// is a warning and records nothing.
+fn record_config(
+    file: &ConfigFile,
+    cli: &Overrides,
+    warnings: &mut Vec<String>,
+) -> Option<RecordConfig> {
+    let dir = cli.record.clone().or_else(|| file.record.clone())?;
+    let limit_mib = cli
+        .record_limit_mib
+        .or(file.record_limit_mib)
+        .unwrap_or(DEFAULT_LIMIT_MIB);
+    if limit_mib == 0 || limit_mib > MAX_LIMIT_MIB {
+        warnings.push(format!(
+            "record: limit {limit_mib} MiB out of 1..={MAX_LIMIT_MIB}: not recording"
+        ));
+        return None;
+    }
+    Some(RecordConfig {
+        dir,
+        limit_bytes: limit_mib << 20,
+    })
 }
 
 /// The config file's `[params]`; each bad entry is a warning.

@@ -36,6 +36,7 @@ use mavlink::dialects::common::{MavMessage, MavSeverity};
 use super::config::DaemonConfig;
 use crate::app::inputs::{GyroDevice, SensorInputs, SensorMonitor};
 use crate::app::output::{FlowOutput, Latencies, LatencySummary, LiveOutput};
+use crate::app::record::RecordHook;
 use crate::app::settings::{OutputSettings, Settings};
 use crate::app::source::{self, FrameSource, SensorFrame};
 use crate::estimation::frame::{FrameProcessor, ProcessorConfig};
@@ -176,10 +177,20 @@ pub fn run_with_source(
     let mut unread_sensors = None;
     let frame_thread = match source {
         Some(source) => {
+            let processor = settings.processor_for(source.camera());
+            let record = config.record.clone().map(|r| {
+                let mut outbox = hub.outbox();
+                let tell = move |text: &str| {
+                    report(&mut outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
+                };
+                let camera = processor.pipeline.camera;
+                RecordHook::new(r, settings.camera.fps, camera, Box::new(tell))
+            });
             let worker = FrameWorker {
                 sensors,
+                record,
                 data_watch,
-                processor: settings.processor_for(source.camera()),
+                processor,
                 range_timeout_us: settings.output.range_timeout.as_micros() as Micros,
                 source,
                 output: FlowOutput::new(settings.output.min_quality),
@@ -456,6 +467,8 @@ impl ServiceLoop {
 struct FrameWorker {
     source: Box<dyn FrameSource>,
     sensors: SensorInputs,
+    /// Records what the sensors produced (`--record`).
+    record: Option<RecordHook>,
     /// Whether the frame data's gyro / range are watched for gaps.
     data_watch: (bool, bool),
     processor: ProcessorConfig,
@@ -514,6 +527,9 @@ impl FrameWorker {
                 return;
             }
             self.sensors.fill(&mut frame, &self.stop);
+            if let Some(record) = &mut self.record {
+                record.frame(self.source.video(), &frame);
+            }
             let estimate = processor.process(&frame);
             let range_fresh = processor.range_used().is_some();
             watch.update(&frame, range_fresh, &mut self.outbox);

@@ -32,6 +32,11 @@ pub trait FrameSource: Send {
     /// The camera model of the frames, when the source knows it better than
     /// the CAM_* parameters (simulated and recorded data).
     fn camera(&self) -> Option<CameraModel>;
+
+    /// What the camera captured for the last frame, if the source has it.
+    fn video(&self) -> Option<&VideoFrame> {
+        None
+    }
 }
 
 /// A video backend and the flow estimator that reads its frames, with the
@@ -68,6 +73,10 @@ impl FrameSource for CameraSource {
 
     fn camera(&self) -> Option<CameraModel> {
         self.backend.camera()
+    }
+
+    fn video(&self) -> Option<&VideoFrame> {
+        Some(&self.video)
     }
 }
 

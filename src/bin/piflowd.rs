@@ -24,7 +24,8 @@ use piflow::system::{self, Pid1};
 #[derive(Parser)]
 #[command(version, about, long_about)]
 struct Cli {
-    /// TOML config file: `source`, `links`, `data_dir`, `sonar`, `gyro` and a `[params]` table.
+    /// TOML config file: `source`, `links`, `data_dir`, `sonar`, `gyro`,
+    /// `record`, `record_limit_mib` and a `[params]` table.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
     /// Frame source: `replay:DIR` plays a recorded dataset in a loop;
@@ -58,6 +59,15 @@ struct Cli {
     /// build with --features rpi or linux-hal).
     #[arg(long, value_name = "SPEC")]
     gyro: Option<String>,
+    /// Record what the sensors produce (CME buffers, frame times, gyro,
+    /// range) as datasets for `piflow replay`, each in a new numbered
+    /// directory under DIR (e.g. /data/rec).
+    #[arg(long, value_name = "DIR")]
+    record: Option<PathBuf>,
+    /// Most MiB the recording directory may hold (default 256); recording
+    /// stops cleanly when the next frame would exceed it.
+    #[arg(long, value_name = "MIB")]
+    record_limit: Option<u64>,
 }
 
 impl Cli {
@@ -79,6 +89,8 @@ impl Cli {
             params: self.set.clone(),
             sonar: self.sonar.clone(),
             gyro: self.gyro.clone(),
+            record: self.record.clone(),
+            record_limit_mib: self.record_limit,
         })
     }
 

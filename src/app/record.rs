@@ -1,0 +1,714 @@
+//! Recording on the sensor: what the real sensors produced (the camera's
+//! CME buffers, the frame times, the gyro samples and the range readings,
+//! all on CLOCK_MONOTONIC) written as a dataset that `piflow replay` reads
+//! (see [`crate::dataset`]; a recording has no `truth.csv`).
+//!
+//! The frame thread hands each frame to [`Recorder::push`], which copies it
+//! into one of a fixed number of preallocated slots and queues it for the
+//! writer thread without waiting: when no slot is free the frame is dropped
+//! and counted. The writer thread owns the files.
+//!
+//! Every recording goes into a new numbered directory under the recording
+//! directory (`DIR/0001`, `DIR/0002`, …), so a restart never overwrites a
+//! flight. The whole recording directory is bounded: before a frame would
+//! take it over the limit the recording is closed and the operator told.
+//!
+//! Durability: `meta.json` is written first, marked [`live`](Meta::live);
+//! the files are flushed and `fdatasync`ed every [`SYNC_INTERVAL`], so a
+//! power cut loses at most that plus the queue (about one second at
+//! 30 fps). The reader takes a live dataset's frames as far as both
+//! `vectors.imv` and `frames.csv` hold them whole and ignores a torn last
+//! line. A clean stop rewrites `meta.json` (atomically) with the frame
+//! count.
+
+use std::fmt::Write as _;
+use std::fs::{self, File};
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TryRecvError, TrySendError};
+use std::sync::Arc;
+use std::thread::{self, JoinHandle};
+use std::time::{Duration, Instant};
+
+use crate::camera::{PayloadKind, VideoFrame};
+use crate::dataset::{self, Meta, FORMAT_VERSION};
+use crate::estimation::flow::cme;
+use crate::estimation::frame::{SensorFrame, MAX_GYRO_PER_FRAME, MAX_RANGE_PER_FRAME};
+use crate::estimation::motion::camera::CameraModel;
+use crate::estimation::time::Micros;
+use crate::estimation::{GyroSample, RangeSample};
+
+/// Default bound of the recording directory, MiB (about half an hour at
+/// 480×480, 30 fps, gyro at 800 Hz).
+pub const DEFAULT_LIMIT_MIB: u64 = 256;
+/// Largest bound accepted, MiB.
+pub const MAX_LIMIT_MIB: u64 = 1 << 20;
+/// Frames the queue between the frame thread and the writer holds.
+pub const QUEUE_FRAMES: usize = 16;
+/// Interval between two flush + fdatasync of the files.
+pub const SYNC_INTERVAL: Duration = Duration::from_millis(500);
+
+/// Where and how much to record.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RecordConfig {
+    /// The recording directory (each recording in a numbered directory).
+    pub dir: PathBuf,
+    /// Most bytes the recording directory may hold, all recordings.
+    pub limit_bytes: u64,
+}
+
+/// What the recording is of: the frame size, rate and camera model.
+#[derive(Clone, Copy, Debug)]
+pub struct RecordFormat {
+    /// Frame width, px.
+    pub width: u32,
+    /// Frame height, px.
+    pub height: u32,
+    /// Nominal frame rate, Hz.
+    pub fps: f32,
+    /// The camera model the frames are processed with.
+    pub camera: CameraModel,
+    /// Bytes of the largest CME buffer.
+    pub max_frame_bytes: usize,
+}
+
+/// One queued frame.
+struct Slot {
+    t_us: Micros,
+    cme: Vec<u8>,
+    gyro: heapless::Vec<GyroSample, MAX_GYRO_PER_FRAME>,
+    range: heapless::Vec<RangeSample, MAX_RANGE_PER_FRAME>,
+}
+
+/// State shared between the frame thread and the writer.
+#[derive(Default)]
+struct Shared {
+    /// The writer stopped (limit reached or write error).
+    ended: AtomicBool,
+    /// Frames dropped because no slot was free (or the buffer too big).
+    dropped: AtomicU64,
+}
+
+/// The frame thread's end of a recording; dropping it closes the
+/// recording (the writer writes what is queued, then `meta.json`).
+pub struct Recorder {
+    free: Receiver<Box<Slot>>,
+    full: Option<SyncSender<Box<Slot>>>,
+    shared: Arc<Shared>,
+    writer: Option<JoinHandle<()>>,
+}
+
+/// Tells the operator (log and STATUSTEXT).
+pub type Report = Box<dyn FnMut(&str) + Send>;
+
+/// The frame thread's recording: opened at the first frame (when the
+/// frame size is known), then fed every frame.
+pub struct RecordHook {
+    pending: Option<(RecordConfig, Report)>,
+    fps: f32,
+    camera: CameraModel,
+    recorder: Option<Recorder>,
+}
+
+impl RecordHook {
+    /// A recording per `config` of frames processed with `camera` at a
+    /// nominal `fps`; `report` tells the operator.
+    pub fn new(config: RecordConfig, fps: f32, camera: CameraModel, report: Report) -> Self {
+        Self {
+            pending: Some((config, report)),
+            fps,
+            camera,
+            recorder: None,
+        }
+    }
+
+    /// Records `frame` with its camera payload `video` (none: the source
+    /// has no camera payload, nothing is recorded). Opens the recording at
+    /// the first call (logged, once); never blocks afterwards.
+    pub fn frame(&mut self, video: Option<&VideoFrame>, frame: &SensorFrame) {
+        let Some(video) = video else { return };
+        if let Some((config, mut report)) = self.pending.take() {
+            if video.kind != PayloadKind::Cme {
+                report("record: the camera delivers no CME buffers: not recording");
+                return;
+            }
+            let format = RecordFormat {
+                width: video.width,
+                height: video.height,
+                fps: self.fps,
+                camera: self.camera,
+                max_frame_bytes: cme::frame_bytes(video.width, video.height),
+            };
+            match Recorder::start(&config, &format, report) {
+                Ok(r) => self.recorder = Some(r),
+                Err(e) => log::error!("{e}"),
+            }
+        }
+        if let Some(r) = &mut self.recorder {
+            r.push(video, frame);
+        }
+    }
+}
+
+impl Recorder {
+    /// Opens a new recording under `config.dir` and starts its writer.
+    /// `report` tells the operator when it ends; an error says why it could
+    /// not start.
+    pub fn start(
+        config: &RecordConfig,
+        format: &RecordFormat,
+        mut report: Report,
+    ) -> Result<Self, String> {
+        let files = RecordingFiles::create(config, format)?;
+        report(&format!("recording to {}", files.dir.display()));
+        let (free_tx, free) = mpsc::sync_channel(QUEUE_FRAMES);
+        let (full, full_rx) = mpsc::sync_channel(QUEUE_FRAMES);
+        for _ in 0..QUEUE_FRAMES {
+            let slot = Box::new(Slot {
+                t_us: 0,
+                cme: Vec::with_capacity(format.max_frame_bytes),
+                gyro: heapless::Vec::new(),
+                range: heapless::Vec::new(),
+            });
+            // Cannot fail: the channel holds QUEUE_FRAMES and its receiver is alive.
+            let _ = free_tx.try_send(slot);
+        }
+        let shared = Arc::new(Shared::default());
+        let writer_shared = Arc::clone(&shared);
+        let writer = thread::Builder::new()
+            .name("record".into())
+            .spawn(move || write_loop(files, full_rx, free_tx, writer_shared, report))
+            .map_err(|e| format!("record: cannot start the writer thread: {e}"))?;
+        Ok(Self {
+            free,
+            full: Some(full),
+            shared,
+            writer: Some(writer),
+        })
+    }
+
+    /// Queues one frame: its CME buffer and the samples `frame` carries.
+    /// Never blocks, never allocates; drops (and counts) the frame when the
+    /// writer is behind.
+    pub fn push(&mut self, video: &VideoFrame, frame: &SensorFrame) {
+        if self.shared.ended.load(Ordering::Relaxed) {
+            return;
+        }
+        let mut slot = match self.free.try_recv() {
+            Ok(slot) => slot,
+            Err(TryRecvError::Empty | TryRecvError::Disconnected) => {
+                self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+                return;
+            }
+        };
+        if video.data.len() > slot.cme.capacity() {
+            self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+            return;
+        }
+        slot.t_us = frame.t_us;
+        slot.cme.clear();
+        slot.cme.extend_from_slice(&video.data);
+        slot.gyro.clone_from(&frame.gyro);
+        slot.range.clone_from(&frame.range);
+        if let Some(full) = &self.full {
+            match full.try_send(slot) {
+                Ok(()) => {}
+                Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => {
+                    self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        }
+    }
+
+    /// Frames dropped so far.
+    pub fn dropped(&self) -> u64 {
+        self.shared.dropped.load(Ordering::Relaxed)
+    }
+
+    /// Whether the recording has ended (size limit, write error).
+    pub fn ended(&self) -> bool {
+        self.shared.ended.load(Ordering::Relaxed)
+    }
+}
+
+impl Drop for Recorder {
+    fn drop(&mut self) {
+        self.full = None;
+        if let Some(writer) = self.writer.take() {
+            // A panicked writer has nothing left to close.
+            let _ = writer.join();
+        }
+    }
+}
+
+/// The writer thread: writes queued frames until the frame thread closes
+/// the queue or the limit is reached, then closes the recording.
+fn write_loop(
+    mut files: RecordingFiles,
+    full: Receiver<Box<Slot>>,
+    free: SyncSender<Box<Slot>>,
+    shared: Arc<Shared>,
+    mut report: Report,
+) {
+    let mut outcome = Ok(Step::Written);
+    let mut last_sync = Instant::now();
+    loop {
+        match full.recv_timeout(SYNC_INTERVAL) {
+            Ok(slot) => {
+                outcome = files.write(&slot);
+                // Cannot block: the channel has room for every slot.
+                let _ = free.try_send(slot);
+                if !matches!(outcome, Ok(Step::Written)) {
+                    break;
+                }
+            }
+            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Disconnected) => break,
+        }
+        if last_sync.elapsed() >= SYNC_INTERVAL {
+            if let Err(e) = files.sync() {
+                outcome = Err(e);
+                break;
+            }
+            last_sync = Instant::now();
+        }
+    }
+    shared.ended.store(true, Ordering::Relaxed);
+    let dropped = shared.dropped.load(Ordering::Relaxed);
+    let closed = files.close();
+    let text = match (outcome, closed) {
+        (Ok(Step::Written), Ok(frames)) => format!(
+            "recording {} closed: {frames} frames, {dropped} dropped",
+            files.dir.display()
+        ),
+        (Ok(Step::Limit), Ok(frames)) => format!(
+            "recording stopped: size limit {} MiB reached ({}: {frames} frames, {dropped} dropped)",
+            files.limit_bytes >> 20,
+            files.dir.display()
+        ),
+        (Err(e), _) | (_, Err(e)) => format!("recording stopped: {e}"),
+    };
+    report(&text);
+}
+
+/// What became of a frame given to the writer.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Step {
+    /// Written.
+    Written,
+    /// Not written: it would take the directory over the limit.
+    Limit,
+}
+
+/// The open files of one recording.
+struct RecordingFiles {
+    dir: PathBuf,
+    meta: Meta,
+    imv: BufWriter<File>,
+    frames_csv: BufWriter<File>,
+    gyro_csv: BufWriter<File>,
+    range_csv: BufWriter<File>,
+    frames: u32,
+    first_last: Option<(Micros, Micros)>,
+    /// Bytes of the recording directory (all recordings) so far.
+    used_bytes: u64,
+    limit_bytes: u64,
+    /// Text of the frame being written (reused).
+    frame_text: String,
+    gyro_text: String,
+    range_text: String,
+}
+
+impl RecordingFiles {
+    /// Creates the next numbered directory and its files.
+    fn create(config: &RecordConfig, format: &RecordFormat) -> Result<Self, String> {
+        let io = |p: &Path, e: std::io::Error| format!("record: {}: {e}", p.display());
+        fs::create_dir_all(&config.dir).map_err(|e| io(&config.dir, e))?;
+        let used = tree_bytes(&config.dir);
+        if used >= config.limit_bytes {
+            return Err(format!(
+                "record: {} holds {} MiB, limit {} MiB: not recording",
+                config.dir.display(),
+                used >> 20,
+                config.limit_bytes >> 20
+            ));
+        }
+        let dir = config.dir.join(format!("{:04}", next_number(&config.dir)));
+        fs::create_dir(&dir).map_err(|e| io(&dir, e))?;
+        let meta = meta_for(format);
+        write_meta(&dir, &meta).map_err(|e| io(&dir.join("meta.json"), e))?;
+        let open = |name: &str, header: &str| -> Result<BufWriter<File>, String> {
+            let path = dir.join(name);
+            let mut file = File::create(&path).map_err(|e| io(&path, e))?;
+            if !header.is_empty() {
+                writeln!(file, "{header}").map_err(|e| io(&path, e))?;
+            }
+            Ok(BufWriter::with_capacity(64 * 1024, file))
+        };
+        let mut files = Self {
+            imv: open("vectors.imv", "")?,
+            frames_csv: open("frames.csv", "frame,t_us")?,
+            gyro_csv: open("gyro.csv", "t_us,wx,wy,wz")?,
+            range_csv: open("range.csv", "t_us,distance_m")?,
+            meta,
+            frames: 0,
+            first_last: None,
+            used_bytes: 0,
+            limit_bytes: config.limit_bytes,
+            frame_text: String::new(),
+            gyro_text: String::new(),
+            range_text: String::new(),
+            dir,
+        };
+        files.sync().map_err(|e| format!("record: {e}"))?;
+        sync_dir(&config.dir).map_err(|e| io(&config.dir, e))?;
+        files.used_bytes = tree_bytes(&config.dir);
+        Ok(files)
+    }
+
+    /// Appends one frame, unless it would take the directory over the limit.
+    fn write(&mut self, slot: &Slot) -> Result<Step, String> {
+        self.frame_text.clear();
+        self.gyro_text.clear();
+        self.range_text.clear();
+        // Writing into a String cannot fail.
+        let _ = writeln!(self.frame_text, "{},{}", self.frames, slot.t_us);
+        for g in &slot.gyro {
+            let [x, y, z] = g.rate;
+            let _ = writeln!(self.gyro_text, "{},{x},{y},{z}", g.t_us);
+        }
+        for r in &slot.range {
+            let _ = writeln!(self.range_text, "{},{}", r.t_us, r.distance_m);
+        }
+        let cost =
+            (slot.cme.len() + self.frame_text.len()) + self.gyro_text.len() + self.range_text.len();
+        // Room for the final meta.json, which may grow by a few digits.
+        let reserve = 64;
+        if self.used_bytes + cost as u64 + reserve > self.limit_bytes {
+            return Ok(Step::Limit);
+        }
+        let io = |name: &str, e: std::io::Error| format!("{}/{name}: {e}", self.dir.display());
+        self.imv
+            .write_all(&slot.cme)
+            .map_err(|e| io("vectors.imv", e))?;
+        self.frames_csv
+            .write_all(self.frame_text.as_bytes())
+            .map_err(|e| io("frames.csv", e))?;
+        self.gyro_csv
+            .write_all(self.gyro_text.as_bytes())
+            .map_err(|e| io("gyro.csv", e))?;
+        self.range_csv
+            .write_all(self.range_text.as_bytes())
+            .map_err(|e| io("range.csv", e))?;
+        self.used_bytes += cost as u64;
+        self.frames += 1;
+        let first = self.first_last.map_or(slot.t_us, |(f, _)| f);
+        self.first_last = Some((first, slot.t_us));
+        Ok(Step::Written)
+    }
+
+    /// Flushes every file to the card (data only: their sizes are the
+    /// only metadata that matters and fdatasync covers it).
+    fn sync(&mut self) -> Result<(), String> {
+        let dir = &self.dir;
+        for (name, w) in [
+            ("vectors.imv", &mut self.imv),
+            ("frames.csv", &mut self.frames_csv),
+            ("gyro.csv", &mut self.gyro_csv),
+            ("range.csv", &mut self.range_csv),
+        ] {
+            w.flush()
+                .and_then(|()| w.get_ref().sync_data())
+                .map_err(|e| format!("{}/{name}: {e}", dir.display()))?;
+        }
+        Ok(())
+    }
+
+    /// Syncs the files and replaces `meta.json` by the closed one; the
+    /// frame count.
+    fn close(&mut self) -> Result<u32, String> {
+        self.sync()?;
+        self.meta.frames = self.frames;
+        self.meta.live = false;
+        if let Some((first, last)) = self.first_last {
+            if self.frames > 1 && last > first {
+                let span_s = (last - first) as f64 * 1e-6;
+                self.meta.fps = (f64::from(self.frames - 1) / span_s) as f32;
+            }
+        }
+        write_meta(&self.dir, &self.meta)
+            .map_err(|e| format!("{}/meta.json: {e}", self.dir.display()))?;
+        Ok(self.frames)
+    }
+}
+
+/// The `meta.json` of a recording just opened.
+fn meta_for(format: &RecordFormat) -> Meta {
+    let k = &format.camera.intrinsics;
+    Meta {
+        format_version: FORMAT_VERSION,
+        width: format.width,
+        height: format.height,
+        fps: format.fps,
+        frames: 0,
+        intrinsics: dataset::Intrinsics {
+            fx: f64::from(k.fx),
+            fy: f64::from(k.fy),
+            cx: f64::from(k.cx),
+            cy: f64::from(k.cy),
+        },
+        distortion: format.camera.distortion.map(f64::from),
+        scenario: None,
+        live: true,
+    }
+}
+
+/// Writes `meta.json` atomically (temporary file, fsync, rename, fsync of
+/// the directory).
+fn write_meta(dir: &Path, meta: &Meta) -> std::io::Result<()> {
+    let json = serde_json::to_string_pretty(meta).map_err(std::io::Error::other)?;
+    let tmp = dir.join("meta.json.tmp");
+    let mut file = File::create(&tmp)?;
+    file.write_all(json.as_bytes())?;
+    file.write_all(b"\n")?;
+    file.sync_all()?;
+    fs::rename(&tmp, dir.join("meta.json"))?;
+    sync_dir(dir)
+}
+
+fn sync_dir(dir: &Path) -> std::io::Result<()> {
+    File::open(dir)?.sync_all()
+}
+
+/// One more than the largest numbered directory in `dir` (1 for none).
+fn next_number(dir: &Path) -> u32 {
+    let Ok(entries) = fs::read_dir(dir) else {
+        return 1;
+    };
+    entries
+        .filter_map(|e| e.ok()?.file_name().to_str()?.parse::<u32>().ok())
+        .max()
+        .map_or(1, |n| n.saturating_add(1))
+}
+
+/// Bytes of the regular files under `dir` (unreadable entries count 0).
+fn tree_bytes(dir: &Path) -> u64 {
+    let Ok(entries) = fs::read_dir(dir) else {
+        return 0;
+    };
+    entries
+        .filter_map(Result::ok)
+        .map(|e| match e.file_type() {
+            Ok(t) if t.is_dir() => tree_bytes(&e.path()),
+            Ok(t) if t.is_file() => e.metadata().map_or(0, |m| m.len()),
+            _ => 0,
+        })
+        .sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::Dataset;
+    use std::sync::Mutex;
+
+    const W: u32 = 64;
+    const H: u32 = 32;
+
+    fn format() -> RecordFormat {
+        RecordFormat {
+            width: W,
+            height: H,
+            fps: 30.0,
+            camera: CameraModel::camera_v2(W, H),
+            max_frame_bytes: cme::frame_bytes(W, H),
+        }
+    }
+
+    /// A recorder whose reports land in the returned list.
+    fn start(dir: &Path, limit_bytes: u64) -> (Recorder, Arc<Mutex<Vec<String>>>) {
+        let texts = Arc::new(Mutex::new(Vec::new()));
+        let sink = Arc::clone(&texts);
+        let report: Report = Box::new(move |t: &str| sink.lock().unwrap().push(t.to_string()));
+        let config = RecordConfig {
+            dir: dir.to_path_buf(),
+            limit_bytes,
+        };
+        (Recorder::start(&config, &format(), report).unwrap(), texts)
+    }
+
+    /// Frame `i`: a CME buffer of byte `i`, 8 gyro samples, 1 range reading.
+    fn frame(i: u64) -> (VideoFrame, Box<SensorFrame>) {
+        let mut video = VideoFrame::with_capacity(PayloadKind::Cme, cme::frame_bytes(W, H));
+        video.fill(
+            1_000_000 + i * 33_333,
+            W,
+            H,
+            &vec![i as u8; cme::frame_bytes(W, H)],
+        );
+        let mut f = SensorFrame::boxed();
+        f.t_us = video.t_us;
+        for k in 0..8 {
+            let g = GyroSample {
+                t_us: video.t_us - 33_333 + (k + 1) * 4_166,
+                rate: [0.01 * k as f32, -0.5, 1.0 / 3.0],
+            };
+            f.gyro.push(g).unwrap();
+        }
+        f.range
+            .push(RangeSample {
+                t_us: video.t_us - 1,
+                distance_m: 0.5 + i as f32 * 1e-3,
+            })
+            .unwrap();
+        (video, f)
+    }
+
+    /// Pushes frames `from..to`, pausing so the writer keeps up.
+    fn push(recorder: &mut Recorder, range: std::ops::Range<u64>) {
+        for i in range {
+            let (video, f) = frame(i);
+            recorder.push(&video, &f);
+            thread::sleep(Duration::from_millis(2));
+        }
+    }
+
+    #[test]
+    fn a_closed_recording_loads_with_every_value() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut recorder, texts) = start(dir.path(), 1 << 30);
+        push(&mut recorder, 0..20);
+        assert_eq!(recorder.dropped(), 0);
+        drop(recorder);
+        let d = Dataset::load(&dir.path().join("0001")).unwrap();
+        assert!(!d.meta.live);
+        assert_eq!(d.meta.frames, 20);
+        assert!(d.truth.is_empty());
+        assert_eq!(d.cme_frame(7).unwrap()[0], 7);
+        assert_eq!(d.gyro.len(), 160);
+        let (_, f) = frame(19);
+        assert_eq!(d.gyro[159], f.gyro[7]);
+        assert_eq!(d.range[19], f.range[0]);
+        assert_eq!(d.frame_times[19], f.t_us);
+        let texts = texts.lock().unwrap();
+        assert!(
+            texts[1].ends_with("closed: 20 frames, 0 dropped"),
+            "{texts:?}"
+        );
+    }
+
+    #[test]
+    fn each_recording_gets_a_new_directory() {
+        let dir = tempfile::tempdir().unwrap();
+        for _ in 0..2 {
+            let (mut recorder, _) = start(dir.path(), 1 << 30);
+            push(&mut recorder, 0..2);
+        }
+        assert_eq!(
+            Dataset::load(&dir.path().join("0001")).unwrap().meta.frames,
+            2
+        );
+        assert_eq!(
+            Dataset::load(&dir.path().join("0002")).unwrap().meta.frames,
+            2
+        );
+    }
+
+    #[test]
+    fn the_size_limit_stops_the_recording_cleanly() {
+        let dir = tempfile::tempdir().unwrap();
+        let limit = 8_000;
+        let (mut recorder, texts) = start(dir.path(), limit);
+        push(&mut recorder, 0..40);
+        let waited = Instant::now();
+        while !recorder.ended() && waited.elapsed() < Duration::from_secs(5) {
+            thread::sleep(Duration::from_millis(10));
+        }
+        assert!(recorder.ended());
+        drop(recorder);
+        let used = tree_bytes(dir.path());
+        assert!(used <= limit, "{used} bytes over the limit {limit}");
+        let d = Dataset::load(&dir.path().join("0001")).unwrap();
+        assert!((5..40).contains(&d.meta.frames), "{} frames", d.meta.frames);
+        let texts = texts.lock().unwrap();
+        assert!(
+            texts
+                .last()
+                .unwrap()
+                .starts_with("recording stopped: size limit"),
+            "{texts:?}"
+        );
+        // A full directory refuses the next recording.
+        let config = RecordConfig {
+            dir: dir.path().to_path_buf(),
+            limit_bytes: used,
+        };
+        let refused = Recorder::start(&config, &format(), Box::new(|_: &str| {}));
+        assert!(refused.err().unwrap().contains("not recording"));
+    }
+
+    #[test]
+    fn a_full_queue_drops_and_counts_without_waiting() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut recorder, _) = start(dir.path(), 1 << 30);
+        let frames: Vec<_> = (0..2000).map(frame).collect();
+        // Faster than any writer: some frames find no free slot.
+        for (video, f) in &frames {
+            recorder.push(video, f);
+        }
+        let dropped = recorder.dropped();
+        drop(recorder);
+        let written = Dataset::load(&dir.path().join("0001")).unwrap().meta.frames;
+        assert!(dropped > 0);
+        assert_eq!(u64::from(written) + dropped, 2000);
+    }
+
+    /// What a power cut leaves: the files of a live recording, each cut
+    /// at an arbitrary byte.
+    #[test]
+    fn a_recording_cut_by_a_power_loss_still_loads() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut recorder, _) = start(dir.path(), 1 << 30);
+        push(&mut recorder, 0..20);
+        thread::sleep(SYNC_INTERVAL * 3);
+        let live = dir.path().join("0001");
+        let cut = dir.path().join("cut");
+        fs::create_dir(&cut).unwrap();
+        for name in [
+            "meta.json",
+            "vectors.imv",
+            "frames.csv",
+            "gyro.csv",
+            "range.csv",
+        ] {
+            let bytes = fs::read(live.join(name)).unwrap();
+            let keep = match name {
+                "vectors.imv" => bytes.len() - cme::frame_bytes(W, H) / 2,
+                "frames.csv" | "gyro.csv" | "range.csv" => bytes.len() - 3,
+                _ => bytes.len(),
+            };
+            fs::write(cut.join(name), &bytes[..keep]).unwrap();
+        }
+        assert_eq!(recorder.dropped(), 0);
+        drop(recorder);
+        let d = Dataset::load(&cut).unwrap();
+        assert!(d.meta.live);
+        // Frame 19 is torn in vectors.imv and frames.csv.
+        assert_eq!(d.meta.frames, 19);
+        assert_eq!(d.frame_times.len(), 19);
+        assert_eq!(d.imv.len(), 19 * cme::frame_bytes(W, H));
+        // The torn last gyro and range lines are left out.
+        assert_eq!(d.gyro.len(), 159);
+        assert_eq!(d.range.len(), 19);
+        // A closed dataset with a torn line is still refused.
+        let mut meta: Meta =
+            serde_json::from_str(&fs::read_to_string(live.join("meta.json")).unwrap()).unwrap();
+        meta.live = false;
+        meta.frames = 19;
+        fs::write(cut.join("meta.json"), serde_json::to_string(&meta).unwrap()).unwrap();
+        fs::write(cut.join("vectors.imv"), &d.imv).unwrap();
+        let e = Dataset::load(&cut).unwrap_err();
+        assert!(e.file.ends_with("frames.csv"), "{e}");
+    }
+}

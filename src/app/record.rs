@@ -42,6 +42,8 @@ use crate::estimation::{GyroSample, RangeSample};
 /// Default bound of the recording directory, MiB (about half an hour at
 /// 480×480, 30 fps, gyro at 800 Hz).
 pub const DEFAULT_LIMIT_MIB: u64 = 256;
+/// Space left free on the file system for the parameters and the log.
+pub const KEEP_FREE_BYTES: u64 = 4 << 20;
 /// Largest bound accepted, MiB.
 pub const MAX_LIMIT_MIB: u64 = 1 << 20;
 /// Frames the queue between the frame thread and the writer holds.
@@ -326,12 +328,13 @@ impl RecordingFiles {
         let io = |p: &Path, e: std::io::Error| format!("record: {}: {e}", p.display());
         fs::create_dir_all(&config.dir).map_err(|e| io(&config.dir, e))?;
         let used = tree_bytes(&config.dir);
-        if used >= config.limit_bytes {
+        let limit_bytes = effective_limit(config, used);
+        if used >= limit_bytes {
             return Err(format!(
-                "record: {} holds {} MiB, limit {} MiB: not recording",
+                "record: {} holds {} MiB, limit {} MiB (file system free space included): not recording",
                 config.dir.display(),
                 used >> 20,
-                config.limit_bytes >> 20
+                limit_bytes >> 20
             ));
         }
         let dir = config.dir.join(format!("{:04}", next_number(&config.dir)));
@@ -355,7 +358,7 @@ impl RecordingFiles {
             frames: 0,
             first_last: None,
             used_bytes: 0,
-            limit_bytes: config.limit_bytes,
+            limit_bytes,
             frame_text: String::new(),
             gyro_text: String::new(),
             range_text: String::new(),
@@ -479,6 +482,29 @@ fn write_meta(dir: &Path, meta: &Meta) -> std::io::Result<()> {
 
 fn sync_dir(dir: &Path) -> std::io::Result<()> {
     File::open(dir)?.sync_all()
+}
+
+/// The bound of the recording directory: the configured one, or less when
+/// the file system has not that much room (keeping [`KEEP_FREE_BYTES`]).
+fn effective_limit(config: &RecordConfig, used: u64) -> u64 {
+    match free_bytes(&config.dir) {
+        Ok(free) => {
+            let room = used + free.saturating_sub(KEEP_FREE_BYTES);
+            config.limit_bytes.min(room)
+        }
+        Err(e) => {
+            log::warn!("record: {}: {e}", config.dir.display());
+            config.limit_bytes
+        }
+    }
+}
+
+/// Bytes an unprivileged writer may still use on the file system of `dir`.
+// The statvfs fields are 32-bit on armv7, 64-bit on the host.
+#[allow(clippy::useless_conversion)]
+fn free_bytes(dir: &Path) -> nix::Result<u64> {
+    let fs = nix::sys::statvfs::statvfs(dir)?;
+    Ok(u64::from(fs.blocks_available()).saturating_mul(u64::from(fs.fragment_size())))
 }
 
 /// One more than the largest numbered directory in `dir` (1 for none).
@@ -646,6 +672,26 @@ mod tests {
         };
         let refused = Recorder::start(&config, &format(), Box::new(|_: &str| {}));
         assert!(refused.err().unwrap().contains("not recording"));
+    }
+
+    #[test]
+    fn the_file_systems_free_space_bounds_the_limit() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = RecordConfig {
+            dir: dir.path().to_path_buf(),
+            limit_bytes: u64::MAX,
+        };
+        let free = free_bytes(dir.path()).unwrap();
+        let limit = effective_limit(&config, 1000);
+        assert!(
+            limit < u64::MAX && limit <= free + 1000,
+            "{limit} of {free}"
+        );
+        let small = RecordConfig {
+            limit_bytes: 5000,
+            ..config
+        };
+        assert_eq!(effective_limit(&small, 1000), 5000);
     }
 
     #[test]

@@ -11,7 +11,7 @@
 //! - `truth.csv` (optional, simulator only): [`TruthRow`] per frame;
 //! - `frames/NNNNNN.pgm` (optional): the raw gray frames.
 //!
-//! A recording made on the sensor (see `crate::app::record`) has no
+//! A recording made on the sensor (`piflowd --record`) has no
 //! `truth.csv` and may end torn (see [`Meta::live`]).
 
 use crate::estimation::time::Micros;

@@ -10,6 +10,9 @@
 //! - `range.csv`: `t_us,distance_m` (as the sonar reported them);
 //! - `truth.csv` (optional, simulator only): [`TruthRow`] per frame;
 //! - `frames/NNNNNN.pgm` (optional): the raw gray frames.
+//!
+//! A recording made on the sensor (`piflowd --record`) has no
+//! `truth.csv` and may end torn (see [`Meta::live`]).
 
 use crate::estimation::time::Micros;
 use crate::estimation::{GyroSample, RangeSample};
@@ -111,6 +114,12 @@ pub struct Meta {
     /// Simulator scenario (absent for recorded flights).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub scenario: Option<ScenarioMeta>,
+    /// Written while recording, not (yet) closed: `frames` is not final.
+    /// Such a dataset holds as many frames as both `vectors.imv` and
+    /// `frames.csv` hold whole, and a CSV file's last line without its
+    /// newline (torn by a power cut) is ignored.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub live: bool,
 }
 
 impl Meta {
@@ -222,10 +231,19 @@ impl Dataset {
     /// Parses and cross-checks the files of a dataset; errors name the
     /// files as if they were in `dir`.
     pub fn parse(dir: &Path, files: &DatasetFiles<'_>) -> Result<Dataset, DatasetError> {
-        let meta = parse_meta(&dir.join("meta.json"), files.meta_json)?;
+        let mut meta = parse_meta(&dir.join("meta.json"), files.meta_json)?;
+        let torn = Torn(meta.live);
         let imv_path = dir.join("vectors.imv");
-        let imv = files.imv;
+        let mut imv = files.imv;
         let frame_bytes = meta.cme_frame_bytes();
+        let frames_path = dir.join("frames.csv");
+        let mut frame_rows = parse_frame_rows(&frames_path, files.frames_csv, torn)?;
+        if meta.live {
+            let whole = (imv.len() / frame_bytes).min(frame_rows.len());
+            imv = &imv[..whole * frame_bytes];
+            frame_rows.truncate(whole);
+            meta.frames = whole as u32;
+        }
         if !imv.len().is_multiple_of(frame_bytes) || imv.len() / frame_bytes != meta.frames as usize
         {
             return Err(error(
@@ -242,9 +260,9 @@ impl Dataset {
                 ),
             ));
         }
-        let frame_times = parse_frames(&dir.join("frames.csv"), files.frames_csv, meta.frames)?;
+        let frame_times = check_frames(&frames_path, &frame_rows, meta.frames)?;
         let gyro_path = dir.join("gyro.csv");
-        let gyro = read_csv(&gyro_path, files.gyro_csv, &GYRO_HEADER, |r| {
+        let gyro = read_csv(&gyro_path, files.gyro_csv, &GYRO_HEADER, torn, |r| {
             Ok(GyroSample {
                 t_us: r.u64(0)?,
                 rate: [r.f32(1)?, r.f32(2)?, r.f32(3)?],
@@ -252,7 +270,7 @@ impl Dataset {
         })?;
         check_time_order(&gyro_path, gyro.iter().map(|g| g.t_us))?;
         let range_path = dir.join("range.csv");
-        let range = read_csv(&range_path, files.range_csv, &RANGE_HEADER, |r| {
+        let range = read_csv(&range_path, files.range_csv, &RANGE_HEADER, torn, |r| {
             Ok(RangeSample {
                 t_us: r.u64(0)?,
                 distance_m: r.f32(1)?,
@@ -260,7 +278,7 @@ impl Dataset {
         })?;
         check_time_order(&range_path, range.iter().map(|g| g.t_us))?;
         let truth = match files.truth_csv {
-            Some(text) => parse_truth(&dir.join("truth.csv"), text, &frame_times)?,
+            Some(text) => parse_truth(&dir.join("truth.csv"), text, &frame_times, torn)?,
             None => Vec::new(),
         };
         Ok(Dataset {
@@ -303,10 +321,23 @@ fn parse_meta(path: &Path, json: &[u8]) -> Result<Meta, DatasetError> {
     Ok(meta)
 }
 
-fn parse_frames(path: &Path, text: &[u8], frames: u32) -> Result<Vec<Micros>, DatasetError> {
-    let rows = read_csv(path, text, &FRAMES_HEADER, |r| {
+/// `frames.csv` rows: frame number, time, line.
+fn parse_frame_rows(
+    path: &Path,
+    text: &[u8],
+    torn: Torn,
+) -> Result<Vec<(u64, Micros, usize)>, DatasetError> {
+    read_csv(path, text, &FRAMES_HEADER, torn, |r| {
         Ok((r.u64(0)?, r.u64(1)?, r.line))
-    })?;
+    })
+}
+
+/// Checks the `frames.csv` rows against the frame count; their times.
+fn check_frames(
+    path: &Path,
+    rows: &[(u64, Micros, usize)],
+    frames: u32,
+) -> Result<Vec<Micros>, DatasetError> {
     if rows.len() != frames as usize {
         return Err(error(
             path,
@@ -332,8 +363,9 @@ fn parse_truth(
     path: &Path,
     text: &[u8],
     frame_times: &[Micros],
+    torn: Torn,
 ) -> Result<Vec<TruthRow>, DatasetError> {
-    let rows = read_csv(path, text, &TRUTH_HEADER, |r| {
+    let rows = read_csv(path, text, &TRUTH_HEADER, torn, |r| {
         Ok((
             TruthRow {
                 frame: r.u32(0)?,
@@ -429,6 +461,11 @@ impl Row<'_> {
     }
 }
 
+/// Whether a CSV file's last line may be torn (missing its newline); it is
+/// then ignored.
+#[derive(Clone, Copy, Debug)]
+struct Torn(bool);
+
 /// Reads CSV text (the file `path`) with a header containing at least
 /// `required` (any order, extra columns ignored) and maps each data row
 /// through `parse`.
@@ -436,8 +473,17 @@ fn read_csv<T>(
     path: &Path,
     text: &[u8],
     required: &[&str],
+    torn: Torn,
     mut parse: impl FnMut(&Row) -> Result<T, DatasetError>,
 ) -> Result<Vec<T>, DatasetError> {
+    let text = if torn.0 && !text.ends_with(b"\n") {
+        match text.iter().rposition(|&b| b == b'\n') {
+            Some(end) => &text[..end + 1],
+            None => text,
+        }
+    } else {
+        text
+    };
     let mut lines = text.lines();
     let header = match lines.next() {
         Some(line) => line.map_err(|e| error(path, Some(1), e.to_string()))?,

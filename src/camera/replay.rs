@@ -126,6 +126,7 @@ mod tests {
             },
             distortion: [0.0; 5],
             scenario: None,
+            live: false,
         };
         Dataset {
             imv: vec![0; times.len() * meta.cme_frame_bytes()],

@@ -29,13 +29,15 @@ $(VENV)/.installed: tests/interop/requirements.txt
 
 ## make check: formatting, and clippy on every feature set that ships: the
 ## host (default, with the simulator), the card (std,rpi; std alone is the
-## card without hardware access), generic Linux boards (std,linux-hal) and
+## card without hardware access; std,rpi,mmal with the camera, checked, not
+## linked: the userland libraries exist for armv7 only), generic Linux boards (std,linux-hal) and
 ## the no_std core.
 check:
 	$(CARGO) fmt --all -- --check
 	$(CARGO) clippy --all-targets -- -D warnings
 	$(CARGO) clippy --all-targets --no-default-features --features std -- -D warnings
 	$(CARGO) clippy --all-targets --no-default-features --features std,rpi -- -D warnings
+	$(CARGO) clippy --all-targets --no-default-features --features std,rpi,mmal -- -D warnings
 	$(CARGO) clippy --all-targets --no-default-features --features std,linux-hal -- -D warnings
 	$(CARGO) clippy --lib --no-default-features -- -D warnings
 

@@ -8,6 +8,7 @@
 //! simulate a whole rig (dataset replay, the simulator) also deliver the
 //! gyro samples and range readings recorded with each frame.
 
+pub mod mmal;
 pub mod replay;
 
 use std::fmt;
@@ -46,6 +47,10 @@ pub struct VideoFrame {
     pub kind: PayloadKind,
     /// The captured bytes.
     pub data: Vec<u8>,
+    /// `false` when the frame carries no motion information (an intra
+    /// frame, lost vectors): no estimate is made from it, and the next
+    /// frame's interval starts at its time.
+    pub motion: bool,
 }
 
 impl VideoFrame {
@@ -57,7 +62,17 @@ impl VideoFrame {
             height: 0,
             kind,
             data: Vec::with_capacity(capacity),
+            motion: true,
         }
+    }
+
+    /// A frame at `t_us` without motion information.
+    pub fn mark_no_motion(&mut self, t_us: Micros, width: u32, height: u32) {
+        self.t_us = t_us;
+        self.width = width;
+        self.height = height;
+        self.data.clear();
+        self.motion = false;
     }
 
     /// Replaces the contents with `bytes` (no allocation while they fit the
@@ -68,6 +83,7 @@ impl VideoFrame {
         self.height = height;
         self.data.clear();
         self.data.extend_from_slice(bytes);
+        self.motion = true;
     }
 
     /// The contents as a flow estimator reads them.
@@ -123,6 +139,12 @@ pub trait VideoBackend: Send {
     /// The camera model of the frames, when the backend knows it better
     /// than the CAM_* parameters (simulated and recorded data).
     fn camera(&self) -> Option<CameraModel>;
+
+    /// A live camera: its times are CLOCK_MONOTONIC already, and after an
+    /// error `next` may be called again to restart it.
+    fn live(&self) -> bool {
+        false
+    }
 }
 
 /// Puts the samples of `gyro` and `range` taken in (`t_prev`, `t`] into

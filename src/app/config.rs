@@ -37,7 +37,7 @@ use crate::params::{format_value, ParamLayer, ParamSources, Params, Store, Store
 #[derive(Clone, Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ConfigFile {
-    /// Frame source (`sim:…` or `replay:DIR`).
+    /// Frame source (`sim:…`, `replay:DIR` or `mmal[:…]`).
     pub source: Option<String>,
     /// MAVLink links.
     pub links: Option<Vec<String>>,

@@ -488,21 +488,28 @@ impl FrameWorker {
             self.processor.use_range && watch_sonar,
             self.range_timeout_us,
         );
+        let mut backoff = source::Backoff::CAMERA;
         while !self.stop.load(Ordering::Relaxed) {
             match self.source.next_frame(&mut frame) {
-                Ok(true) => {}
+                Ok(true) => self.back(&mut backoff),
                 Ok(false) => {
                     self.lost("camera: source ended");
                     return;
                 }
                 Err(e) => {
                     self.lost(&format!("camera lost: {e}"));
+                    let retry = monotonic_us() + backoff.failed().as_micros() as Micros;
+                    if self.source.live() && sleep_until(retry, &self.stop) {
+                        continue;
+                    }
                     return;
                 }
             }
             let source_t = frame.t_us as i64;
             let now = monotonic_us() as i64;
             let off = match offset {
+                // A live camera's times are CLOCK_MONOTONIC already.
+                _ if self.source.live() => 0,
                 Some(o) if now - (source_t + o) <= MAX_LAG_US => o,
                 _ => {
                     let o = now - source_t;
@@ -547,6 +554,18 @@ impl FrameWorker {
     fn lost(&mut self, text: &str) {
         self.alive.store(false, Ordering::Relaxed);
         report(&mut self.outbox, MavSeverity::MAV_SEVERITY_CRITICAL, text);
+    }
+
+    /// A frame came: a camera that was lost is back.
+    fn back(&mut self, backoff: &mut source::Backoff) {
+        backoff.succeeded();
+        if !self.alive.swap(true, Ordering::Relaxed) {
+            report(
+                &mut self.outbox,
+                MavSeverity::MAV_SEVERITY_INFO,
+                "camera back",
+            );
+        }
     }
 }
 

@@ -1,6 +1,6 @@
 //! Frame sources for the daemon: a video backend (dataset replay, the
-//! simulated rig with the `sim` feature; cameras to come) combined with a
-//! flow estimator.
+//! simulated rig with the `sim` feature, the Raspberry Pi camera with the
+//! `mmal` feature) combined with a flow estimator.
 //!
 //! A [`FrameSource`] delivers one [`SensorFrame`] per camera frame: the
 //! motion field, and the gyro samples and range readings recorded with it
@@ -9,7 +9,11 @@
 //! CLOCK_MONOTONIC.
 
 use std::path::PathBuf;
+use std::time::Duration;
 
+#[cfg(feature = "mmal")]
+use crate::camera::mmal::MmalBackend;
+use crate::camera::mmal::MmalOptions;
 pub use crate::camera::SourceError;
 use crate::camera::{ReplayBackend, VideoBackend, VideoFrame};
 use crate::estimation::flow::cme::CmeFlow;
@@ -32,6 +36,12 @@ pub trait FrameSource: Send {
     /// The camera model of the frames, when the source knows it better than
     /// the CAM_* parameters (simulated and recorded data).
     fn camera(&self) -> Option<CameraModel>;
+
+    /// A live camera: times are CLOCK_MONOTONIC already, and after an error
+    /// the source may be asked again (it restarts the camera).
+    fn live(&self) -> bool {
+        false
+    }
 }
 
 /// A video backend and the flow estimator that reads its frames, with the
@@ -60,6 +70,10 @@ impl FrameSource for CameraSource {
             return Ok(false);
         }
         frame.t_us = self.video.t_us;
+        if !self.video.motion {
+            frame.field.clear();
+            return Ok(true);
+        }
         self.flow
             .estimate(self.video.payload(), &mut frame.field)
             .map_err(|e| SourceError(format!("flow: {e}")))?;
@@ -68,6 +82,10 @@ impl FrameSource for CameraSource {
 
     fn camera(&self) -> Option<CameraModel> {
         self.backend.camera()
+    }
+
+    fn live(&self) -> bool {
+        self.backend.live()
     }
 }
 
@@ -88,6 +106,30 @@ pub enum SourceSpec {
     },
     /// `replay:DIR` — a dataset played in a loop.
     Replay(PathBuf),
+    /// `mmal[:width=W,height=H,fps=F]` — the Raspberry Pi camera; unset
+    /// options come from the camera settings. Only in builds with the
+    /// `mmal` feature.
+    #[cfg(feature = "mmal")]
+    Mmal(MmalOptions),
+}
+
+/// What `--source` accepts, for error messages.
+const SOURCES: &str = if cfg!(feature = "sim") {
+    "sim:TRAJECTORY[,key=value...], replay:DIR or mmal[:width=W,height=H,fps=F]"
+} else {
+    "replay:DIR or mmal[:width=W,height=H,fps=F]"
+};
+
+/// Parses the options of an `mmal` source (after `mmal:`).
+fn parse_mmal(rest: &str) -> Result<SourceSpec, String> {
+    let options = MmalOptions::parse(rest)?;
+    #[cfg(feature = "mmal")]
+    return Ok(SourceSpec::Mmal(options));
+    #[cfg(not(feature = "mmal"))]
+    {
+        let _ = options;
+        Err("mmal: this build has no camera support (built without the `mmal` feature)".into())
+    }
 }
 
 impl std::str::FromStr for SourceSpec {
@@ -100,17 +142,18 @@ impl std::str::FromStr for SourceSpec {
             }
             return Ok(Self::Replay(PathBuf::from(dir)));
         }
+        if s == "mmal" {
+            return parse_mmal("");
+        }
+        if let Some(rest) = s.strip_prefix("mmal:") {
+            return parse_mmal(rest);
+        }
         match s.strip_prefix("sim:") {
             #[cfg(feature = "sim")]
             Some(rest) => parse_sim(rest),
             #[cfg(not(feature = "sim"))]
-            Some(_) => Err(format!(
-                "{s:?}: this build has no simulator; use replay:DIR"
-            )),
-            None if cfg!(feature = "sim") => Err(format!(
-                "bad source {s:?}: expected sim:TRAJECTORY[,key=value...] or replay:DIR"
-            )),
-            None => Err(format!("bad source {s:?}: expected replay:DIR")),
+            Some(_) => Err(format!("{s:?}: this build has no simulator; use {SOURCES}")),
+            None => Err(format!("bad source {s:?}: expected {SOURCES}")),
         }
     }
 }
@@ -181,11 +224,53 @@ pub fn open(spec: &SourceSpec, camera: &CameraSettings) -> Result<CameraSource, 
             Box::new(SimBackend::new(&scenario)?)
         }
         SourceSpec::Replay(dir) => Box::new(ReplayBackend::open(dir)?),
+        #[cfg(feature = "mmal")]
+        SourceSpec::Mmal(options) => {
+            let config = options
+                .resolve(camera.width, camera.height, camera.fps)
+                .map_err(SourceError)?;
+            Box::new(MmalBackend::new(config))
+        }
     };
     Ok(CameraSource::new(
         backend,
         Box::new(CmeFlow::new(camera.max_sad)),
     ))
+}
+
+/// Delays between attempts to restart a live camera: doubling from `min`
+/// to `max`, back to `min` after a frame came.
+#[derive(Clone, Copy, Debug)]
+pub struct Backoff {
+    min: Duration,
+    max: Duration,
+    next: Duration,
+}
+
+impl Backoff {
+    /// 0.5 s doubling up to 30 s.
+    pub const CAMERA: Self = Self::new(Duration::from_millis(500), Duration::from_secs(30));
+
+    /// Delays from `min` to `max`.
+    pub const fn new(min: Duration, max: Duration) -> Self {
+        Self {
+            min,
+            max,
+            next: min,
+        }
+    }
+
+    /// The delay before the next attempt after a failure.
+    pub fn failed(&mut self) -> Duration {
+        let d = self.next;
+        self.next = (d * 2).min(self.max);
+        d
+    }
+
+    /// A frame came: the next failure waits `min` again.
+    pub fn succeeded(&mut self) {
+        self.next = self.min;
+    }
 }
 
 #[cfg(test)]
@@ -201,6 +286,100 @@ mod tests {
         for bad in ["replay:", "cam"] {
             assert!(bad.parse::<SourceSpec>().is_err(), "{bad} accepted");
         }
+    }
+
+    #[test]
+    fn bad_mmal_options_are_named_in_every_build() {
+        let e = "mmal:width=640,iso=100".parse::<SourceSpec>().unwrap_err();
+        assert!(e.contains("iso"), "{e}");
+        let e = "cam".parse::<SourceSpec>().unwrap_err();
+        assert!(e.contains("mmal[:"), "{e}");
+    }
+
+    #[cfg(feature = "mmal")]
+    #[test]
+    fn parses_mmal_sources() {
+        assert_eq!(
+            "mmal".parse::<SourceSpec>(),
+            Ok(SourceSpec::Mmal(MmalOptions::default()))
+        );
+        assert_eq!(
+            "mmal:fps=60,width=640,height=480".parse::<SourceSpec>(),
+            Ok(SourceSpec::Mmal(MmalOptions {
+                width: Some(640),
+                height: Some(480),
+                fps: Some(60.0)
+            }))
+        );
+    }
+
+    #[cfg(not(feature = "mmal"))]
+    #[test]
+    fn mmal_sources_need_the_feature() {
+        for spec in ["mmal", "mmal:fps=60"] {
+            let e = spec.parse::<SourceSpec>().unwrap_err();
+            assert!(e.contains("`mmal` feature"), "{e}");
+        }
+    }
+
+    #[test]
+    fn backoff_doubles_to_its_limit_and_resets() {
+        let ms = Duration::from_millis;
+        let mut b = Backoff::new(ms(100), ms(350));
+        let delays: Vec<_> = (0..4).map(|_| b.failed()).collect();
+        assert_eq!(delays, [ms(100), ms(200), ms(350), ms(350)]);
+        b.succeeded();
+        assert_eq!(b.failed(), ms(100));
+    }
+
+    /// A backend that delivers one CME frame with motion and one without.
+    struct TwoFrames(u32);
+
+    impl VideoBackend for TwoFrames {
+        fn kind(&self) -> crate::camera::PayloadKind {
+            crate::camera::PayloadKind::Cme
+        }
+        fn max_frame_bytes(&self) -> usize {
+            crate::estimation::flow::cme::frame_bytes(64, 32)
+        }
+        fn next(
+            &mut self,
+            video: &mut VideoFrame,
+            _: &mut SensorFrame,
+        ) -> Result<bool, SourceError> {
+            self.0 += 1;
+            let t = u64::from(self.0) * 1000;
+            if self.0 == 2 {
+                video.mark_no_motion(t, 64, 32);
+            } else {
+                video.fill(t, 64, 32, &vec![2; self.max_frame_bytes()]);
+            }
+            Ok(true)
+        }
+        fn camera(&self) -> Option<CameraModel> {
+            None
+        }
+    }
+
+    #[test]
+    fn frames_without_motion_give_an_empty_field_and_skip_the_estimator() {
+        let mut source =
+            CameraSource::new(Box::new(TwoFrames(0)), Box::new(CmeFlow::new(u16::MAX)));
+        let mut frame = SensorFrame::boxed();
+        for _ in 0..3 {
+            source.next_frame(&mut frame).unwrap();
+        }
+        // Frame 3 follows a frame without motion: the estimator saw only
+        // frames 1 and 3, so 3 is not its first buffer and has vectors.
+        assert_eq!(frame.t_us, 3000);
+        assert!(!frame.field.vectors.is_empty());
+        let mut source =
+            CameraSource::new(Box::new(TwoFrames(0)), Box::new(CmeFlow::new(u16::MAX)));
+        source.next_frame(&mut frame).unwrap();
+        source.next_frame(&mut frame).unwrap();
+        assert_eq!(frame.t_us, 2000);
+        assert!(frame.field.vectors.is_empty());
+        assert!(!source.live());
     }
 
     #[cfg(feature = "sim")]

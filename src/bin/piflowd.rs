@@ -30,7 +30,10 @@ struct Cli {
     /// Frame source: `replay:DIR` plays a recorded dataset in a loop;
     /// `sim:TRAJECTORY[,texture=X,noise=L,seed=N,altitude=M,fps=F,size=WxH,duration=S,rest=S]`
     /// (squares, circles, hover-yaw, flight) runs the simulated rig in real
-    /// time (builds with the `sim` feature, the default; not the card's).
+    /// time (builds with the `sim` feature, the default; not the card's);
+    /// `mmal[:width=W,height=H,fps=F]` is the Raspberry Pi camera's encoder
+    /// vectors (builds with the `mmal` feature; unset options come from
+    /// IMAGE_WIDTH, IMAGE_HEIGHT and CAM_FPS).
     #[arg(long, value_name = "SOURCE")]
     source: Option<String>,
     /// MAVLink link, repeatable: `udpout:HOST:PORT`, `udpin:HOST:PORT`,

@@ -5,7 +5,7 @@ PYTHON := $(VENV)/bin/python
 OUT ?= out
 PIFLOW := target/release/piflow
 
-.PHONY: run test build setup venv check unit interop sitl-test cross image qemu-image qemu qemu-test
+.PHONY: run test build setup venv check unit interop sitl-test mmal-test cross image qemu-image qemu qemu-test
 
 ## make run: a simulated squares flight on grass through the whole pipeline.
 run: build
@@ -16,7 +16,7 @@ build:
 	$(CARGO) build --release
 
 ## make test: install what the tests need, then run all of them.
-test: setup check unit interop qemu-test
+test: setup check unit mmal-test interop qemu-test
 
 setup: venv
 	tests/qemu/install-deps.sh host
@@ -53,6 +53,15 @@ interop: build venv
 SITL_TESTS := tests/interop/test_sitl_ardupilot.py tests/interop/test_sitl_px4.py
 sitl-test: build venv
 	$(PYTHON) -m pytest -q -s $(SITL_TESTS)
+
+## make mmal-test: the MMAL camera backend linked against the fake libmmal
+## (fakes/mmal) on the host; part of `make test` (about 50 s: the crate is
+## rebuilt with the feature, the tests run 6 s).
+FAKE_MMAL := $(CURDIR)/fakes/mmal/target/release
+mmal-test:
+	cd fakes/mmal && $(CARGO) build --release
+	PIFLOW_MMAL_LIB_DIR=$(FAKE_MMAL) PIFLOW_MMAL_LIBS=fakemmal LD_LIBRARY_PATH=$(FAKE_MMAL) \
+		$(CARGO) test --release --features mmal --test mmal_fake
 
 ## The SD image (see the README's "The SD-card image").
 CROSS_TARGETS := armv7-unknown-linux-gnueabihf aarch64-unknown-linux-gnu

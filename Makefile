@@ -5,7 +5,7 @@ PYTHON := $(VENV)/bin/python
 OUT ?= out
 PIFLOW := target/release/piflow
 
-.PHONY: run test build setup venv check unit interop sitl-test cross image qemu-image qemu qemu-test \
+.PHONY: run test build setup venv check unit interop sitl-test mmal-test cross image qemu-image qemu qemu-test \
 	fuzz fuzz-smoke fuzz-setup
 
 ## make run: a simulated squares flight on grass through the whole pipeline.
@@ -17,7 +17,7 @@ build:
 	$(CARGO) build --release
 
 ## make test: install what the tests need, then run all of them.
-test: setup check unit interop qemu-test
+test: setup check unit mmal-test interop qemu-test
 
 setup: venv
 	tests/qemu/install-deps.sh host
@@ -30,16 +30,19 @@ $(VENV)/.installed: tests/interop/requirements.txt
 
 ## make check: formatting, and clippy on every feature set that ships: the
 ## host (default, with the simulator), the card (std,rpi; std alone is the
-## card without hardware access), generic Linux boards (std,linux-hal) and
-## the no_std core. The fuzz crate's target bodies (fuzz/src/lib.rs) are
-## checked with the tests that include them; its own build is not (an
-## instrumented build of its own, minutes: `make fuzz-smoke`).
+## card without hardware access; std,rpi,mmal with the camera, checked, not
+## linked: the userland libraries exist for armv7 only), generic Linux
+## boards (std,linux-hal) and the no_std core. The fuzz crate's target
+## bodies (fuzz/src/lib.rs) are checked with the tests that include them;
+## its own build is not (an instrumented build of its own, minutes: `make
+## fuzz-smoke`).
 check:
 	$(CARGO) fmt --all -- --check
 	$(CARGO) fmt --manifest-path fuzz/Cargo.toml -- --check
 	$(CARGO) clippy --all-targets -- -D warnings
 	$(CARGO) clippy --all-targets --no-default-features --features std -- -D warnings
 	$(CARGO) clippy --all-targets --no-default-features --features std,rpi -- -D warnings
+	$(CARGO) clippy --all-targets --no-default-features --features std,rpi,mmal -- -D warnings
 	$(CARGO) clippy --all-targets --no-default-features --features std,linux-hal -- -D warnings
 	$(CARGO) clippy --lib --no-default-features -- -D warnings
 
@@ -57,6 +60,15 @@ interop: build venv
 SITL_TESTS := tests/interop/test_sitl_ardupilot.py tests/interop/test_sitl_px4.py
 sitl-test: build venv
 	$(PYTHON) -m pytest -q -s $(SITL_TESTS)
+
+## make mmal-test: the MMAL camera backend linked against the fake libmmal
+## (fakes/mmal) on the host; part of `make test` (about 50 s: the crate is
+## rebuilt with the feature, the tests run 6 s).
+FAKE_MMAL := $(CURDIR)/fakes/mmal/target/release
+mmal-test:
+	cd fakes/mmal && $(CARGO) build --release
+	PIFLOW_MMAL_LIB_DIR=$(FAKE_MMAL) PIFLOW_MMAL_LIBS=fakemmal LD_LIBRARY_PATH=$(FAKE_MMAL) \
+		$(CARGO) test --release --features mmal --test mmal_fake
 
 ## The SD image (see the README's "The SD-card image").
 CROSS_TARGETS := armv7-unknown-linux-gnueabihf aarch64-unknown-linux-gnu

@@ -44,7 +44,7 @@ use crate::estimation::time::Micros;
 use crate::link::autopilot::AutopilotDetector;
 use crate::link::flow_window::FlowWindow;
 use crate::link::hub::{Hub, Identity, Inbound, Outbox, Received, Sink};
-use crate::link::messages::{self, DistanceCadence, FlowContext};
+use crate::link::messages::{self, DistanceCadence};
 use crate::link::saver::{Persistence, Saver};
 use crate::link::service::{ExitRequest, Service};
 use crate::link::signing;
@@ -401,15 +401,7 @@ impl ServiceLoop {
     /// sensor without an image rather than none.
     fn send_no_flow(&mut self, output: &OutputSettings, now: Micros, outbox: &mut Outbox) {
         let window = FlowWindow::default();
-        let ctx = FlowContext {
-            now_us: now,
-            sensor_id: output.sensor_id,
-            focal_px: output.focal_px,
-            range: None,
-            range_timeout_us: output.range_timeout.as_micros() as Micros,
-            range_limits: output.range_limits,
-            temperature_c: None,
-        };
+        let ctx = super::output::context(output, None, None, now);
         let distance_due = self.distance.due(None);
         for (link, plan) in self.live.plans.iter().enumerate() {
             if plan.messages.optical_flow_rad {

@@ -276,7 +276,8 @@ impl FlowOutput {
         }
         self.accumulator.set_temperature(temperature_c);
         self.cadence.frame(t_us);
-        let ctx = context(settings, &self.accumulator, now_us);
+        let acc = &self.accumulator;
+        let ctx = context(settings, acc.last_range(), acc.temperature_c(), now_us);
         if self.distance.due(ctx.valid_range()) {
             let m = messages::distance_sensor(&ctx);
             for (link, plan) in live.plans.iter().enumerate() {
@@ -333,17 +334,22 @@ impl FlowOutput {
     }
 }
 
-/// The message context of `settings` and the accumulator's newest range
-/// and temperature, at `now_us`.
-pub fn context(settings: &OutputSettings, acc: &FlowAccumulator, now_us: Micros) -> FlowContext {
+/// The message context of `settings` with the newest `range` and
+/// `temperature_c`, at `now_us`.
+pub fn context(
+    settings: &OutputSettings,
+    range: Option<RangeSample>,
+    temperature_c: Option<f32>,
+    now_us: Micros,
+) -> FlowContext {
     FlowContext {
         now_us,
         sensor_id: settings.sensor_id,
         focal_px: settings.focal_px,
-        range: acc.last_range(),
+        range,
         range_timeout_us: settings.range_timeout.as_micros() as Micros,
         range_limits: settings.range_limits,
-        temperature_c: acc.temperature_c(),
+        temperature_c,
     }
 }
 

@@ -489,15 +489,13 @@ fn checked_body(text: &str) -> Result<(u32, std::str::Lines<'_>), StoreError> {
     if version != STORE_VERSION && version != LEGACY_STORE_VERSION {
         return Err(StoreError::UnknownVersion(version));
     }
-    let stored_crc = trailer
-        .trim()
-        .strip_prefix("crc32 ")
-        .and_then(|h| u32::from_str_radix(h.trim(), 16).ok())
-        .ok_or_else(|| StoreError::Corrupt("bad checksum line".into()))?;
+    // Exactly as written: a checksum line that reads the same after a
+    // change (letter case, trailing white space) is a change all the same.
     let crc = crc32(body.as_bytes());
-    if crc != stored_crc {
+    if trailer != format!("crc32 {crc:08x}\n") {
         return Err(StoreError::Corrupt(format!(
-            "checksum {crc:08x} does not match stored {stored_crc:08x}"
+            "checksum {crc:08x} does not match the checksum line {:?}",
+            trailer.trim_end()
         )));
     }
     Ok((version, lines))

@@ -68,6 +68,31 @@ fn unknown_names_in_a_valid_store_are_skipped_with_a_note() {
     assert!(notes[0].contains("FUTURE_PARAM"));
 }
 
+/// Changes the checksum line's parse would forgive: the property below
+/// met the first by chance (1 run in about 20).
+#[test]
+fn a_checksum_line_changed_in_white_space_or_case_is_refused() {
+    let text = changed().to_store_text();
+    let tab_for_newline = format!("{}\t", text.trim_end_matches('\n'));
+    let crc_at = text.rfind("crc32 ").unwrap() + "crc32 ".len();
+    let upper = format!(
+        "{}{}",
+        &text[..crc_at],
+        text[crc_at..].to_ascii_uppercase()
+    );
+    let crlf = text.replace('\n', "\r\n");
+    for damaged in [tab_for_newline, upper, crlf] {
+        assert_ne!(damaged, text);
+        assert!(
+            matches!(
+                ParamLayer::from_store_text(&damaged),
+                Err(StoreError::Corrupt(_))
+            ),
+            "{damaged:?} accepted"
+        );
+    }
+}
+
 proptest! {
     #[test]
     fn any_single_byte_change_is_detected(pos in 0usize..10_000, flip in 1u8..=255) {

@@ -5,7 +5,11 @@
 //! - `vectors.imv`: the CME buffers of every frame concatenated, no header
 //!   (the first frame included, all zeros);
 //! - `meta.json`: [`Meta`];
-//! - `frames.csv`: `frame,t_us`;
+//! - `frames.csv`: `frame,t_us[,motion]`; `motion` 0 marks a frame that
+//!   carries no motion information (an intra frame, lost vectors, or the
+//!   frame after one the recorder dropped): no estimate is made from its
+//!   buffer and the next interval starts at its time. Absent: every frame
+//!   has motion;
 //! - `gyro.csv`: `t_us,wx,wy,wz` (rad/s, sensor frame);
 //! - `range.csv`: `t_us,distance_m` (as the sonar reported them);
 //! - `truth.csv` (optional, simulator only): [`TruthRow`] per frame;
@@ -20,6 +24,10 @@ use serde::{Deserialize, Serialize};
 use std::fs::File;
 use std::io::{BufRead, BufWriter, Write};
 use std::path::{Path, PathBuf};
+
+/// Largest frame width or height a dataset may have, px (its buffer sizes
+/// must be computable on a 32-bit sensor).
+pub const MAX_SIDE: u32 = 8192;
 
 /// Version of the dataset layout written by this code.
 pub const FORMAT_VERSION: u32 = 1;
@@ -136,6 +144,9 @@ pub struct Dataset {
     pub meta: Meta,
     /// Frame timestamps, µs (`frames.csv`).
     pub frame_times: Vec<Micros>,
+    /// Whether each frame carries motion information (`frames.csv`'s
+    /// `motion` column; all `true` without it).
+    pub motion: Vec<bool>,
     /// `vectors.imv`: `meta.frames` CME buffers back to back.
     pub imv: Vec<u8>,
     /// Gyro samples, time order.
@@ -177,6 +188,8 @@ fn error(file: &Path, line: Option<usize>, message: impl Into<String>) -> Datase
 }
 
 const FRAMES_HEADER: [&str; 2] = ["frame", "t_us"];
+/// The optional column of `frames.csv`.
+const MOTION_COLUMN: &str = "motion";
 const GYRO_HEADER: [&str; 4] = ["t_us", "wx", "wy", "wz"];
 const RANGE_HEADER: [&str; 2] = ["t_us", "distance_m"];
 const TRUTH_HEADER: [&str; 11] = [
@@ -261,6 +274,7 @@ impl Dataset {
             ));
         }
         let frame_times = check_frames(&frames_path, &frame_rows, meta.frames)?;
+        let motion = frame_rows.iter().map(|r| r.motion).collect();
         let gyro_path = dir.join("gyro.csv");
         let gyro = read_csv(&gyro_path, files.gyro_csv, &GYRO_HEADER, torn, |r| {
             Ok(GyroSample {
@@ -284,6 +298,7 @@ impl Dataset {
         Ok(Dataset {
             meta,
             frame_times,
+            motion,
             imv: imv.to_vec(),
             gyro,
             range,
@@ -311,33 +326,53 @@ fn parse_meta(path: &Path, json: &[u8]) -> Result<Meta, DatasetError> {
             ),
         ));
     }
-    if meta.width == 0 || meta.height == 0 || !meta.fps.is_finite() || meta.fps <= 0.0 {
+    let size_ok = |side: u32| (1..=MAX_SIDE).contains(&side);
+    if !size_ok(meta.width) || !size_ok(meta.height) || !meta.fps.is_finite() || meta.fps <= 0.0 {
         return Err(error(
             path,
             None,
-            format!("bad size/fps {}×{} @ {}", meta.width, meta.height, meta.fps),
+            format!(
+                "bad size/fps {}×{} @ {} (sides 1..={MAX_SIDE} px, fps above 0)",
+                meta.width, meta.height, meta.fps
+            ),
         ));
     }
     Ok(meta)
 }
 
-/// `frames.csv` rows: frame number, time, line.
-fn parse_frame_rows(
-    path: &Path,
-    text: &[u8],
-    torn: Torn,
-) -> Result<Vec<(u64, Micros, usize)>, DatasetError> {
+/// One row of `frames.csv`.
+struct FrameRow {
+    frame: u64,
+    t_us: Micros,
+    motion: bool,
+    line: usize,
+}
+
+/// `frames.csv` rows.
+fn parse_frame_rows(path: &Path, text: &[u8], torn: Torn) -> Result<Vec<FrameRow>, DatasetError> {
     read_csv(path, text, &FRAMES_HEADER, torn, |r| {
-        Ok((r.u64(0)?, r.u64(1)?, r.line))
+        let motion = match r.optional(MOTION_COLUMN).map(str::trim) {
+            None | Some("1") => true,
+            Some("0") => false,
+            Some(other) => {
+                return Err(error(
+                    path,
+                    Some(r.line),
+                    format!("column {MOTION_COLUMN}: '{other}' is not 0 or 1"),
+                ))
+            }
+        };
+        Ok(FrameRow {
+            frame: r.u64(0)?,
+            t_us: r.u64(1)?,
+            motion,
+            line: r.line,
+        })
     })
 }
 
 /// Checks the `frames.csv` rows against the frame count; their times.
-fn check_frames(
-    path: &Path,
-    rows: &[(u64, Micros, usize)],
-    frames: u32,
-) -> Result<Vec<Micros>, DatasetError> {
+fn check_frames(path: &Path, rows: &[FrameRow], frames: u32) -> Result<Vec<Micros>, DatasetError> {
     if rows.len() != frames as usize {
         return Err(error(
             path,
@@ -345,16 +380,16 @@ fn check_frames(
             format!("{} rows, meta.json says {frames} frames", rows.len()),
         ));
     }
-    for (i, &(frame, _, line)) in rows.iter().enumerate() {
-        if frame != i as u64 {
+    for (i, row) in rows.iter().enumerate() {
+        if row.frame != i as u64 {
             return Err(error(
                 path,
-                Some(line),
-                format!("frame {frame}, expected {i}"),
+                Some(row.line),
+                format!("frame {}, expected {i}", row.frame),
             ));
         }
     }
-    let times: Vec<Micros> = rows.iter().map(|r| r.1).collect();
+    let times: Vec<Micros> = rows.iter().map(|r| r.t_us).collect();
     check_time_order(path, times.iter().copied())?;
     Ok(times)
 }
@@ -434,9 +469,12 @@ struct Row<'a> {
     line: usize,
     fields: Vec<&'a str>,
     names: &'a [&'a str],
+    /// The header's columns and this row's fields, all of them.
+    header: &'a [&'a str],
+    all: &'a [&'a str],
 }
 
-impl Row<'_> {
+impl<'a> Row<'a> {
     fn parse<T: std::str::FromStr>(&self, column: usize, kind: &str) -> Result<T, DatasetError> {
         let text = self.fields[column];
         text.trim().parse().map_err(|_| {
@@ -446,6 +484,11 @@ impl Row<'_> {
                 format!("column {}: '{text}' is not {kind}", self.names[column]),
             )
         })
+    }
+    /// The field of a column the header may lack.
+    fn optional(&self, name: &str) -> Option<&'a str> {
+        let column = self.header.iter().position(|c| *c == name)?;
+        self.all.get(column).copied()
     }
     fn u64(&self, column: usize) -> Result<u64, DatasetError> {
         self.parse(column, "an unsigned integer")
@@ -521,6 +564,8 @@ fn read_csv<T>(
             line: line_no,
             fields: index.iter().map(|&c| all[c]).collect(),
             names: required,
+            header: &columns,
+            all: &all,
         };
         out.push(parse(&row)?);
     }

@@ -209,14 +209,22 @@ fn absurd_sizes_in_meta_json_are_reported_not_overflowed() {
     let dir = tempfile::tempdir().expect("tempdir");
     simulate(dir.path(), false);
     let huge = 4_000_000_000u32;
-    edit(dir.path(), "meta.json", |text| {
-        let mut meta: serde_json::Value = serde_json::from_str(&text).expect("json");
-        for key in ["width", "height", "frames"] {
-            meta[key] = huge.into();
-        }
-        meta.to_string()
-    });
+    let set = |keys: &[&str], value: u32| {
+        edit(dir.path(), "meta.json", |text| {
+            let mut meta: serde_json::Value = serde_json::from_str(&text).expect("json");
+            for key in keys {
+                meta[*key] = value.into();
+            }
+            meta.to_string()
+        });
+    };
+    set(&["frames"], huge);
     let err = load_error(dir.path());
-    let total = frame_bytes(huge, huge) as u128 * u128::from(huge);
+    let (width, height) = (80, 64);
+    let total = frame_bytes(width, height) as u128 * u128::from(huge);
     assert!(err.contains(&format!("= {total} ")), "{err}");
+    // A frame size whose buffer size a 32-bit sensor cannot compute.
+    set(&["width", "height"], huge);
+    let err = load_error(dir.path());
+    assert!(err.contains("sides 1..=8192 px"), "{err}");
 }

@@ -616,6 +616,7 @@ fn check_dataset(ds: &Dataset) {
     let frames = ds.meta.frames as usize;
     assert_eq!(ds.imv.len(), frames * ds.meta.cme_frame_bytes());
     assert_eq!(ds.frame_times.len(), frames);
+    assert_eq!(ds.motion.len(), frames);
     assert!(ds.frame_times.windows(2).all(|w| w[0] < w[1]));
     assert!(ds.gyro.windows(2).all(|w| w[0].t_us < w[1].t_us));
     assert!(ds.range.windows(2).all(|w| w[0].t_us < w[1].t_us));
@@ -631,9 +632,9 @@ fn check_dataset(ds: &Dataset) {
 
 /// The CSV files of `ds` in the format `DatasetWriter` writes.
 fn csv_texts(ds: &Dataset) -> [String; 4] {
-    let mut frames = String::from("frame,t_us\n");
-    for (i, t) in ds.frame_times.iter().enumerate() {
-        frames += &format!("{i},{t}\n");
+    let mut frames = String::from("frame,t_us,motion\n");
+    for (i, (t, motion)) in ds.frame_times.iter().zip(&ds.motion).enumerate() {
+        frames += &format!("{i},{t},{}\n", u8::from(*motion));
     }
     let mut gyro = String::from("t_us,wx,wy,wz\n");
     for g in &ds.gyro {
@@ -699,7 +700,10 @@ fn check_replay(mut backend: ReplayBackend, ds: &Dataset) {
             );
         }
         last = Some(video.t_us);
-        flow.estimate(video.payload(), &mut field)
-            .expect("a whole frame");
+        assert_eq!(video.motion, ds.motion[k % n], "frame {k}");
+        if video.motion {
+            flow.estimate(video.payload(), &mut field)
+                .expect("a whole frame");
+        }
     }
 }

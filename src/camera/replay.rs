@@ -88,6 +88,9 @@ impl VideoBackend for ReplayBackend {
             .ok_or_else(|| SourceError(format!("replay: frame {i} missing")))?;
         let (width, height) = (self.data.meta.width, self.data.meta.height);
         video.fill(t, width, height, bytes);
+        if !self.data.motion.get(i).copied().unwrap_or(true) {
+            video.mark_no_motion(t, width, height);
+        }
         fill_samples(samples, &self.data.gyro, &self.data.range, t_prev, t);
         samples.t_us = t;
         samples.temperature_c = None;
@@ -132,6 +135,7 @@ mod tests {
             imv: vec![0; times.len() * meta.cme_frame_bytes()],
             meta,
             frame_times: times.to_vec(),
+            motion: vec![true; times.len()],
             gyro: Vec::new(),
             range: Vec::new(),
             truth: Vec::new(),
@@ -148,6 +152,21 @@ mod tests {
             times.push(video.t_us);
         }
         times
+    }
+
+    #[test]
+    fn a_frame_recorded_without_motion_is_delivered_without_motion() {
+        let mut data = dataset(&[1_000, 2_000, 3_000]);
+        data.motion[1] = false;
+        let mut backend = ReplayBackend::new(data).expect("frames");
+        let mut video = VideoFrame::with_capacity(PayloadKind::Cme, backend.max_frame_bytes());
+        let mut samples = SensorFrame::boxed();
+        let mut seen = Vec::new();
+        for _ in 0..3 {
+            assert!(backend.next(&mut video, &mut samples).expect("replay"));
+            seen.push((video.t_us, video.motion));
+        }
+        assert_eq!(seen, [(1_000, true), (2_000, false), (3_000, true)]);
     }
 
     #[test]

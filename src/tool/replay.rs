@@ -74,6 +74,9 @@ pub struct Recording<'a> {
     pub camera: CameraModel,
     /// Timestamp of every frame.
     pub frame_times: &'a [Micros],
+    /// Whether each frame carries motion information (a frame past its
+    /// end does).
+    pub motion: &'a [bool],
     /// CME buffers of every frame, concatenated.
     pub imv: &'a [u8],
     /// Gyro samples, time order.
@@ -99,6 +102,7 @@ impl<'a> Recording<'a> {
                 distortion: m.distortion.map(|k| k as f32),
             },
             frame_times: &ds.frame_times,
+            motion: &ds.motion,
             imv: &ds.imv,
             gyro: &ds.gyro,
             range: &ds.range,
@@ -243,20 +247,27 @@ pub fn replay(
         fill_samples(&mut frame, rec.gyro, rec.range, t_prev, t);
         frame.t_us = t;
         let start = Instant::now();
-        let payload = Payload::Cme {
-            bytes,
-            width: rec.width,
-            height: rec.height,
+        let selection = if rec.motion.get(index).copied().unwrap_or(true) {
+            let payload = Payload::Cme {
+                bytes,
+                width: rec.width,
+                height: rec.height,
+            };
+            flow.estimate(payload, &mut frame.field)
+                .map_err(|error| ReplayError::Flow {
+                    file: imv_file.clone(),
+                    frame: index,
+                    error,
+                })?;
+            flow.last
+        } else {
+            // As the daemon does: no estimate from the buffer.
+            frame.field.clear();
+            Some(Selection::NoMotionInfo)
         };
-        flow.estimate(payload, &mut frame.field)
-            .map_err(|error| ReplayError::Flow {
-                file: imv_file.clone(),
-                frame: index,
-                error,
-            })?;
         let estimate = processor.process(&frame);
         let elapsed_us = start.elapsed().as_secs_f64() * 1e6;
-        if let (Some(estimate), Some(selection)) = (estimate, flow.last) {
+        if let (Some(estimate), Some(selection)) = (estimate, selection) {
             rows.push(ReplayRow {
                 frame: index,
                 estimate,
@@ -358,6 +369,7 @@ mod tests {
             height: 32,
             camera: CameraModel::camera_v2(64, 32),
             frame_times: times,
+            motion: &[],
             imv,
             gyro: &[],
             range: &[],

@@ -148,6 +148,7 @@ param_table! {
     LinkAutopilot = "LINK_AUTOPILOT", Int, [0, 3], [], 0, "", RW, Live, "the autopilot: 0 detect from its HEARTBEAT, 1 PX4, 2 ArduPilot, 3 other (OPTICAL_FLOW flow_x/y in deci-pixels as the spec says)";
     LinkStatPer = "LINK_STAT_PER", Int, [0, 3600], [], 5, "s", RW, Live, "period of the link statistics (NAMED_VALUE_INT), 0 off";
     LinkBaud = "LINK_BAUD", Int, [9600, 3_000_000], [], 115200, "Bd", RW, Restart, "speed of serial links given without a speed";
+    RecEnable = "REC_ENABLE", Int, [0, 1], [], 0, "", RW, Live, "record the sensors (the --record directory, else DATA_DIR/rec): 1 starts a new recording, 0 closes it";
 }
 
 /// SYS_SW_VER encoding of this build's crate version.
@@ -725,7 +726,7 @@ mod tests {
             }
         }
         assert_eq!(TABLE[ParamId::SysId as usize].name, "SYS_ID");
-        assert_eq!(ParamId::LinkBaud as usize, COUNT - 1);
+        assert_eq!(ParamId::RecEnable as usize, COUNT - 1);
     }
 
     #[test]

@@ -108,3 +108,65 @@ fn eval_says_a_recording_has_no_truth_and_replay_works_without() {
     let err = String::from_utf8_lossy(&eval.stderr);
     assert!(err.contains("no ground truth in this dataset"), "{err}");
 }
+
+/// REC_ENABLE set over MAVLink starts and closes recordings while the
+/// daemon runs; with no `--record` they go to the data directory's `rec/`.
+#[test]
+fn rec_enable_over_mavlink_starts_and_stops_recordings() {
+    use piflow::app::run_with_source;
+    use piflow::app::settings::Settings;
+    use piflow::app::source;
+    use piflow::link::client::Client;
+
+    let tmp = tempfile::tempdir().unwrap();
+    let listen = std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let overrides = Overrides {
+        links: vec![format!("udpin:127.0.0.1:{listen}")],
+        data_dir: Some(tmp.path().to_path_buf()),
+        duration: Some(Duration::from_secs(5)),
+        ..Overrides::default()
+    };
+    let (daemon_config, warnings) = config::resolve(None, &overrides);
+    assert!(warnings.is_empty(), "{warnings:?}");
+    let spec: SourceSpec = "sim:circles,size=160x160,fps=20,rest=0".parse().unwrap();
+    let camera = Settings::from_params(&daemon_config.params()).camera;
+    let source = source::open(&spec, &camera).unwrap();
+    let daemon = std::thread::spawn(move || {
+        let stop = AtomicBool::new(false);
+        run_with_source(&daemon_config, Some(Box::new(source)), None, &[], &stop)
+    });
+
+    let url = format!("udpout:127.0.0.1:{listen}").parse().unwrap();
+    let mut gcs = Client::connect(&url, 0, Duration::from_secs(2)).unwrap();
+    let rec = tmp.path().join("rec");
+    assert_eq!(gcs.get("REC_ENABLE").unwrap().value, 0.0);
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(!rec.exists(), "nothing recorded before REC_ENABLE");
+    for (value, hold_ms) in [("1", 1000), ("0", 500), ("1", 800)] {
+        assert_eq!(
+            gcs.set("REC_ENABLE", value).unwrap().value.to_string(),
+            value
+        );
+        std::thread::sleep(Duration::from_millis(hold_ms));
+    }
+    assert_eq!(daemon.join().unwrap().unwrap(), Exit::Elapsed);
+
+    // 1 s at 20 fps, then 0.8 s until the daemon ended, give or take the
+    // frames in flight when the parameter changed.
+    let first = Dataset::load(&rec.join("0001")).unwrap();
+    let second = Dataset::load(&rec.join("0002")).unwrap();
+    assert!(!first.meta.live && !second.meta.live, "both closed");
+    assert!(
+        (12..=24).contains(&first.meta.frames),
+        "{}",
+        first.meta.frames
+    );
+    assert!(second.meta.frames >= 10, "{}", second.meta.frames);
+    assert!(!first.motion[0] && first.motion[1..].iter().all(|&m| m));
+    assert!(replay(&rec.join("0001")).len() + 1 >= first.meta.frames as usize);
+    assert!(!rec.join("0003").exists());
+}

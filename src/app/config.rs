@@ -27,14 +27,14 @@ use std::time::Duration;
 use serde::Deserialize;
 
 use crate::app::inputs::{GyroSpec, SensorSpec};
-use crate::app::record::{RecordConfig, DEFAULT_LIMIT_MIB, MAX_LIMIT_MIB};
+use crate::app::record::{RecordConfig, DEFAULT_LIMIT_MIB, MAX_LIMIT_MIB, RECORD_SUBDIR};
 use crate::app::source::SourceSpec;
 use crate::link::transport::LinkUrl;
 use crate::platform::files::read_bounded_text;
 
 /// Largest config file read (a real one is a few hundred bytes).
 const MAX_CONFIG_BYTES: u64 = 64 * 1024;
-use crate::params::{format_value, ParamLayer, ParamSources, Params, Store, StoreError};
+use crate::params::{format_value, ParamId, ParamLayer, ParamSources, Params, Store, StoreError};
 
 /// The TOML config file, as written.
 #[derive(Clone, Debug, Default, Deserialize)]
@@ -50,7 +50,8 @@ pub struct ConfigFile {
     pub sonar: Option<String>,
     /// L3GD20H location, `i2c:BUS[:GPIO]` (overrides the frame source's gyro).
     pub gyro: Option<String>,
-    /// Recording directory (see [`crate::app::record`]).
+    /// Recording directory (see [`crate::app::record`]); giving one
+    /// starts recording at boot (REC_ENABLE 1 unless `[params]` says).
     pub record: Option<PathBuf>,
     /// Bound of the recording directory, MiB.
     pub record_limit_mib: Option<u64>,
@@ -136,7 +137,8 @@ pub struct DaemonConfig {
     pub sources: ParamSources,
     /// Real sensors replacing the frame source's gyro and range.
     pub sensors: SensorSpec,
-    /// Record the frames to a dataset; `None` records nothing.
+    /// Where REC_ENABLE records to; `None`: no directory (no `--record`,
+    /// `record` or data directory), REC_ENABLE is refused.
     pub record: Option<RecordConfig>,
 }
 
@@ -175,12 +177,26 @@ pub fn resolve(file: Option<&ConfigFile>, cli: &Overrides) -> (DaemonConfig, Vec
         file: file_params(file, &mut warnings),
         ..ParamSources::default()
     };
+    // A recording directory given means "record from the start".
+    let start_recording = |layer: &mut ParamLayer| {
+        let index = ParamId::RecEnable as usize;
+        if layer.get(index).is_none() {
+            // Valid: REC_ENABLE takes 0 and 1.
+            let _ = layer.set(index, 1.0);
+        }
+    };
+    if file.record.is_some() {
+        start_recording(&mut sources.file);
+    }
     let data_dir = cli.data_dir.clone().or_else(|| file.data_dir.clone());
     if let Some(dir) = &data_dir {
         sources.stored = load_persisted(&Store::new(dir), &mut warnings);
     }
     if let Err(e) = sources.cli.apply_overrides(&cli.params) {
         warnings.push(format!("command line: {e}"));
+    }
+    if cli.record.is_some() {
+        start_recording(&mut sources.cli);
     }
     for (def, file_value, stored) in sources.shadowed() {
         warnings.push(format!(
@@ -226,6 +242,7 @@ pub fn resolve(file: Option<&ConfigFile>, cli: &Overrides) -> (DaemonConfig, Vec
         gyro,
         sonar: cli.sonar.clone().or_else(|| file.sonar.clone()),
     };
+    let record = record_config(file, cli, data_dir_of(&data_dir), &mut warnings);
     let config = DaemonConfig {
         source,
         links,
@@ -233,19 +250,30 @@ pub fn resolve(file: Option<&ConfigFile>, cli: &Overrides) -> (DaemonConfig, Vec
         duration: cli.duration,
         sources,
         sensors,
-        record: record_config(file, cli, &mut warnings),
+        record,
     };
     (config, warnings)
 }
 
-/// The recording directory and its bound, if one is given; a bound of 0
-/// is a warning and records nothing.
+/// The default recording directory inside the data directory.
+fn data_dir_of(data_dir: &Option<PathBuf>) -> Option<PathBuf> {
+    data_dir.as_ref().map(|d| d.join(RECORD_SUBDIR))
+}
+
+/// The recording directory (`--record`, the file's `record`, else
+/// `default_dir`) and its bound; `None` when there is no directory. A
+/// bound out of range is a warning and records nothing.
 fn record_config(
     file: &ConfigFile,
     cli: &Overrides,
+    default_dir: Option<PathBuf>,
     warnings: &mut Vec<String>,
 ) -> Option<RecordConfig> {
-    let dir = cli.record.clone().or_else(|| file.record.clone())?;
+    let dir = cli
+        .record
+        .clone()
+        .or_else(|| file.record.clone())
+        .or(default_dir)?;
     let limit_mib = cli
         .record_limit_mib
         .or(file.record_limit_mib)
@@ -305,7 +333,55 @@ fn load_persisted(store: &Store, warnings: &mut Vec<String>) -> ParamLayer {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::params::ParamId;
+
+    #[test]
+    fn a_recording_directory_starts_recording_and_the_data_dir_gives_one() {
+        let rec_enable = |c: &DaemonConfig| c.params().int(ParamId::RecEnable);
+        let data = Overrides {
+            data_dir: Some("/data".into()),
+            ..Overrides::default()
+        };
+        let (config, _) = resolve(None, &data);
+        assert_eq!(
+            rec_enable(&config),
+            0,
+            "a data directory alone records nothing"
+        );
+        assert_eq!(config.record.unwrap().dir, Path::new("/data/rec"));
+        let (config, _) = resolve(None, &Overrides::default());
+        assert!(config.record.is_none(), "nowhere to record");
+
+        let file = ConfigFile::parse("record = \"/data/flights\"\n").unwrap();
+        let (config, _) = resolve(Some(&file), &data);
+        assert_eq!(rec_enable(&config), 1);
+        assert_eq!(
+            config.sources.file.get(ParamId::RecEnable as usize),
+            Some(1.0)
+        );
+        assert_eq!(config.record.unwrap().dir, Path::new("/data/flights"));
+        let off = ConfigFile::parse("record = \"/r\"\n[params]\nREC_ENABLE = 0\n").unwrap();
+        assert_eq!(
+            rec_enable(&resolve(Some(&off), &data).0),
+            0,
+            "[params] decides"
+        );
+
+        let cli = Overrides {
+            record: Some("/tmp/r".into()),
+            ..Overrides::default()
+        };
+        let (config, _) = resolve(Some(&off), &cli);
+        assert_eq!(
+            config.sources.cli.get(ParamId::RecEnable as usize),
+            Some(1.0)
+        );
+        assert_eq!(config.record.unwrap().dir, Path::new("/tmp/r"));
+        let cli_off = Overrides {
+            params: vec!["REC_ENABLE=0".into()],
+            ..cli
+        };
+        assert_eq!(rec_enable(&resolve(None, &cli_off).0), 0, "--set decides");
+    }
 
     #[test]
     fn precedence_defaults_file_store_cli() {

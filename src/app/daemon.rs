@@ -24,7 +24,7 @@
 //! [`crate::platform::log`] for the rule).
 
 use std::fmt;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread;
 use std::time::Duration;
@@ -36,7 +36,7 @@ use mavlink::dialects::common::{MavMessage, MavSeverity};
 use super::config::DaemonConfig;
 use crate::app::inputs::{GyroDevice, SensorInputs, SensorMonitor};
 use crate::app::output::{FlowOutput, Latencies, LatencySummary, LiveOutput};
-use crate::app::record::RecordHook;
+use crate::app::record::{RecordHook, RecordStats};
 use crate::app::settings::{OutputPlan, OutputSettings, Settings};
 use crate::app::source::{self, FrameSource, SensorFrame};
 use crate::estimation::frame::{FrameProcessor, ProcessorConfig};
@@ -161,6 +161,7 @@ pub fn run_with_source(
     };
     let shared_live = Arc::new(Mutex::new(live.clone()));
     let latencies = Arc::new(Mutex::new(Latencies::default()));
+    let record_stats = Arc::new(RecordStats::default());
     let frames_stop = Arc::new(AtomicBool::new(false));
     let camera_alive = Arc::new(AtomicBool::new(source.is_some()));
     // Real sensors report their own state changes; the data watch covers
@@ -179,14 +180,19 @@ pub fn run_with_source(
     let frame_thread = match source {
         Some(source) => {
             let processor = settings.processor_for(source.camera());
-            let record = config.record.clone().map(|r| {
-                let mut outbox = hub.outbox();
-                let tell = move |text: &str| {
-                    report(&mut outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
-                };
-                let camera = processor.pipeline.camera;
-                RecordHook::new(r, settings.camera.fps, camera, Box::new(tell))
-            });
+            let outbox = Mutex::new(hub.outbox());
+            let tell = move |text: &str| {
+                if let Ok(mut outbox) = outbox.lock() {
+                    report(&mut outbox, MavSeverity::MAV_SEVERITY_INFO, text);
+                }
+            };
+            let record = RecordHook::new(
+                config.record.clone(),
+                settings.camera.fps,
+                processor.pipeline.camera,
+                Arc::new(tell),
+                Arc::clone(&record_stats),
+            );
             let worker = FrameWorker {
                 sensors,
                 record,
@@ -229,6 +235,7 @@ pub fn run_with_source(
         shared_live,
         heard,
         latencies,
+        record_stats,
         distance: DistanceCadence::default(),
     };
     let exit = service_loop.run(&mut hub, &mut service, &mut outbox, stop);
@@ -272,6 +279,8 @@ struct ServiceLoop {
     /// The autopilots heard, per link.
     heard: Vec<AutopilotDetector>,
     latencies: Arc<Mutex<Latencies>>,
+    /// The frame thread's recording counts.
+    record_stats: Arc<RecordStats>,
     /// DISTANCE_SENSOR while there is no camera.
     distance: DistanceCadence,
 }
@@ -424,6 +433,7 @@ impl ServiceLoop {
             Ok(mut l) => l.take_period(),
             Err(_) => LatencySummary::default(),
         };
+        let load = |counter: &AtomicU64| counter.load(Ordering::Relaxed) as i64;
         let sum = |f: &dyn Fn(&crate::link::hub::LinkStats) -> u64| -> i64 {
             hub.stats().iter().map(|s| f(s)).sum::<u64>() as i64
         };
@@ -452,6 +462,8 @@ impl ServiceLoop {
             ("LAT_MAX_US", latency.max_us as i64),
             ("LAT_P50_US", latency.p50_us as i64),
             ("LAT_P99_US", latency.p99_us as i64),
+            ("REC_FRAMES", load(&self.record_stats.queued)),
+            ("REC_DROP", load(&self.record_stats.dropped)),
         ];
         for (name, value) in counters {
             outbox.broadcast(&messages::named_int(ms, name, value));
@@ -463,8 +475,8 @@ impl ServiceLoop {
 struct FrameWorker {
     source: Box<dyn FrameSource>,
     sensors: SensorInputs,
-    /// Records what the sensors produced (`--record`).
-    record: Option<RecordHook>,
+    /// Records what the sensors produced (REC_ENABLE).
+    record: RecordHook,
     /// Whether the frame data's gyro / range are watched for gaps.
     data_watch: (bool, bool),
     processor: ProcessorConfig,
@@ -530,15 +542,14 @@ impl FrameWorker {
                 return;
             }
             self.sensors.fill(&mut frame, &self.stop);
-            if let Some(record) = &mut self.record {
-                record.frame(self.source.video(), &frame);
-            }
-            let estimate = processor.process(&frame);
-            let range_fresh = processor.range_used().is_some();
-            watch.update(&frame, range_fresh, &mut self.outbox);
             if let Ok(live) = self.live.lock() {
                 self.current.clone_from(&live);
             }
+            let recording = self.current.settings.record;
+            self.record.frame(recording, self.source.video(), &frame);
+            let estimate = processor.process(&frame);
+            let range_fresh = processor.range_used().is_some();
+            watch.update(&frame, range_fresh, &mut self.outbox);
             let change = self.output.frame(
                 frame.t_us,
                 estimate.as_ref(),

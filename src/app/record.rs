@@ -3,10 +3,20 @@
 //! all on CLOCK_MONOTONIC) written as a dataset that `piflow replay` reads
 //! (see [`crate::dataset`]; a recording has no `truth.csv`).
 //!
+//! REC_ENABLE switches recording on and off while the sensor runs
+//! ([`RecordHook`]); `--record DIR` (or `record` in the config file) names
+//! the directory and starts recording at boot, and without one the data
+//! directory's `rec/` is used.
+//!
 //! The frame thread hands each frame to [`Recorder::push`], which copies it
 //! into one of a fixed number of preallocated slots and queues it for the
 //! writer thread without waiting: when no slot is free the frame is dropped
-//! and counted. The writer thread owns the files.
+//! and counted, and the next recorded frame is marked as carrying no motion
+//! (`frames.csv`'s `motion` 0), as is a frame the camera delivered without
+//! motion information and the first frame of each recording: a replay never
+//! pairs vectors with the wrong interval. Each recording has its own writer
+//! thread, which opens, writes and closes the files; starting and closing a
+//! recording never wait for them.
 //!
 //! Every recording goes into a new numbered directory under the recording
 //! directory (`DIR/0001`, `DIR/0002`, …), so a restart never overwrites a
@@ -26,7 +36,7 @@ use std::fs::{self, File};
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TryRecvError, TrySendError};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::Arc;
 use std::thread::{self, JoinHandle};
 use std::time::{Duration, Instant};
@@ -46,6 +56,9 @@ pub const DEFAULT_LIMIT_MIB: u64 = 256;
 pub const KEEP_FREE_BYTES: u64 = 4 << 20;
 /// Largest bound accepted, MiB.
 pub const MAX_LIMIT_MIB: u64 = 1 << 20;
+/// The recording directory inside the data directory, when no other is
+/// given.
+pub const RECORD_SUBDIR: &str = "rec";
 /// Frames the queue between the frame thread and the writer holds.
 pub const QUEUE_FRAMES: usize = 16;
 /// Interval between two flush + fdatasync of the files.
@@ -78,97 +91,203 @@ pub struct RecordFormat {
 /// One queued frame.
 struct Slot {
     t_us: Micros,
+    /// Whether the frame carries motion information; `cme` is all zeros
+    /// when it does not.
+    motion: bool,
     cme: Vec<u8>,
     gyro: heapless::Vec<GyroSample, MAX_GYRO_PER_FRAME>,
     range: heapless::Vec<RangeSample, MAX_RANGE_PER_FRAME>,
 }
 
-/// State shared between the frame thread and the writer.
+/// State shared between the frame thread and the writer of one recording.
 #[derive(Default)]
 struct Shared {
-    /// The writer stopped (limit reached or write error).
+    /// The writer stopped (limit reached, write error, could not open).
     ended: AtomicBool,
     /// Frames dropped because no slot was free (or the buffer too big).
     dropped: AtomicU64,
 }
 
+/// Counts over every recording of a run, for the link statistics.
+#[derive(Debug, Default)]
+pub struct RecordStats {
+    /// Frames queued for writing.
+    pub queued: AtomicU64,
+    /// Frames dropped because the writer was behind.
+    pub dropped: AtomicU64,
+}
+
 /// The frame thread's end of a recording; dropping it closes the
-/// recording (the writer writes what is queued, then `meta.json`).
+/// recording and waits for the writer ([`Recorder::finish`] does not wait).
 pub struct Recorder {
     free: Receiver<Box<Slot>>,
     full: Option<SyncSender<Box<Slot>>>,
     shared: Arc<Shared>,
+    stats: Arc<RecordStats>,
     writer: Option<JoinHandle<()>>,
+    /// Frame size of the recording.
+    size: (u32, u32),
+    /// Bytes of each frame's CME buffer.
+    frame_bytes: usize,
+    /// The frame before the next one was not recorded (dropped, or the
+    /// recording starts): the next is marked as without motion.
+    gap: bool,
 }
 
-/// Tells the operator (log and STATUSTEXT).
-pub type Report = Box<dyn FnMut(&str) + Send>;
+/// Tells the operator (log and STATUSTEXT); called from the frame thread
+/// and from the writer threads.
+pub type Report = Arc<dyn Fn(&str) + Send + Sync>;
 
-/// The frame thread's recording: opened at the first frame (when the
-/// frame size is known), then fed every frame.
+/// The frame thread's recording, switched on and off by REC_ENABLE: a
+/// recording starts at the first frame with it on (when the frame size is
+/// known) and closes when it goes off. Neither waits for the files.
 pub struct RecordHook {
-    pending: Option<(RecordConfig, Report)>,
+    config: Option<RecordConfig>,
     fps: f32,
     camera: CameraModel,
+    report: Report,
+    stats: Arc<RecordStats>,
     recorder: Option<Recorder>,
+    /// A start was refused (no directory, no CME buffers): none is tried
+    /// again until REC_ENABLE has been off.
+    refused: bool,
+    /// Writers still closing their recordings.
+    closing: Vec<JoinHandle<()>>,
 }
 
 impl RecordHook {
-    /// A recording per `config` of frames processed with `camera` at a
-    /// nominal `fps`; `report` tells the operator.
-    pub fn new(config: RecordConfig, fps: f32, camera: CameraModel, report: Report) -> Self {
+    /// Recordings into `config` (`None`: there is nowhere to record) of
+    /// frames processed with `camera` at a nominal `fps`, counted in
+    /// `stats`; `report` tells the operator.
+    pub fn new(
+        config: Option<RecordConfig>,
+        fps: f32,
+        camera: CameraModel,
+        report: Report,
+        stats: Arc<RecordStats>,
+    ) -> Self {
         Self {
-            pending: Some((config, report)),
+            config,
             fps,
             camera,
+            report,
+            stats,
             recorder: None,
+            refused: false,
+            closing: Vec::new(),
         }
     }
 
-    /// Records `frame` with its camera payload `video` (none: the source
-    /// has no camera payload, nothing is recorded). Opens the recording at
-    /// the first call (logged, once); never blocks afterwards.
-    pub fn frame(&mut self, video: Option<&VideoFrame>, frame: &SensorFrame) {
+    /// Records `frame` with its camera payload `video` while `enabled`
+    /// (REC_ENABLE); none: the source has no camera payload, nothing is
+    /// recorded. Starts and closes recordings as `enabled` changes, and
+    /// starts a new one when the frame size changes; never blocks.
+    pub fn frame(&mut self, enabled: bool, video: Option<&VideoFrame>, frame: &SensorFrame) {
+        if !enabled {
+            self.refused = false;
+            self.finish();
+            return;
+        }
         let Some(video) = video else { return };
-        if let Some((config, mut report)) = self.pending.take() {
-            if video.kind != PayloadKind::Cme {
-                report("record: the camera delivers no CME buffers: not recording");
-                return;
-            }
-            let format = RecordFormat {
-                width: video.width,
-                height: video.height,
-                fps: self.fps,
-                camera: self.camera,
-                max_frame_bytes: cme::frame_bytes(video.width, video.height),
-            };
-            match Recorder::start(&config, &format, report) {
-                Ok(r) => self.recorder = Some(r),
-                Err(e) => log::error!("{e}"),
-            }
+        if self
+            .recorder
+            .as_ref()
+            .is_some_and(|r| r.size != (video.width, video.height))
+        {
+            (self.report)(&format!(
+                "record: the frame size changed to {}x{}: a new recording",
+                video.width, video.height
+            ));
+            self.finish();
+        }
+        if self.recorder.is_none() && !self.refused {
+            self.start(video);
         }
         if let Some(r) = &mut self.recorder {
             r.push(video, frame);
         }
     }
+
+    /// Starts a recording of frames like `video`, or says why not.
+    fn start(&mut self, video: &VideoFrame) {
+        self.reap();
+        let refusal = match (&self.config, video.kind) {
+            (None, _) => Some(
+                "record: nowhere to record (no --record directory or data directory): not recording"
+                    .to_string(),
+            ),
+            (Some(_), kind) if kind != PayloadKind::Cme => {
+                Some("record: the camera delivers no CME buffers: not recording".to_string())
+            }
+            (Some(config), _) => {
+                let format = RecordFormat {
+                    width: video.width,
+                    height: video.height,
+                    fps: self.fps,
+                    camera: self.camera,
+                    max_frame_bytes: cme::frame_bytes(video.width, video.height),
+                };
+                let report = Arc::clone(&self.report);
+                let stats = Arc::clone(&self.stats);
+                match Recorder::start(config, &format, report, stats) {
+                    Ok(r) => {
+                        self.recorder = Some(r);
+                        None
+                    }
+                    Err(e) => Some(e),
+                }
+            }
+        };
+        if let Some(text) = refusal {
+            (self.report)(&text);
+            self.refused = true;
+        }
+    }
+
+    /// Closes the recording without waiting for its writer.
+    fn finish(&mut self) {
+        if let Some(writer) = self.recorder.take().and_then(Recorder::finish) {
+            self.closing.push(writer);
+        }
+    }
+
+    /// Joins the writers that have closed their recordings.
+    fn reap(&mut self) {
+        let (done, open): (Vec<_>, Vec<_>) =
+            self.closing.drain(..).partition(JoinHandle::is_finished);
+        self.closing = open;
+        for writer in done {
+            // A panicked writer has nothing left to close.
+            let _ = writer.join();
+        }
+    }
+}
+
+impl Drop for RecordHook {
+    fn drop(&mut self) {
+        self.finish();
+        for writer in self.closing.drain(..) {
+            let _ = writer.join();
+        }
+    }
 }
 
 impl Recorder {
-    /// Opens a new recording under `config.dir` and starts its writer.
-    /// `report` tells the operator when it ends; an error says why it could
-    /// not start.
+    /// Starts the writer of a new recording under `config.dir`; the writer
+    /// opens the files and tells through `report` where it records, why it
+    /// cannot, and when it ends. Frames pushed meanwhile wait in the queue.
     pub fn start(
         config: &RecordConfig,
         format: &RecordFormat,
-        mut report: Report,
+        report: Report,
+        stats: Arc<RecordStats>,
     ) -> Result<Self, String> {
-        let files = RecordingFiles::create(config, format)?;
-        report(&format!("recording to {}", files.dir.display()));
         let (free_tx, free) = mpsc::sync_channel(QUEUE_FRAMES);
         let (full, full_rx) = mpsc::sync_channel(QUEUE_FRAMES);
         for _ in 0..QUEUE_FRAMES {
             let slot = Box::new(Slot {
                 t_us: 0,
+                motion: false,
                 cme: Vec::with_capacity(format.max_frame_bytes),
                 gyro: heapless::Vec::new(),
                 range: heapless::Vec::new(),
@@ -178,49 +297,72 @@ impl Recorder {
         }
         let shared = Arc::new(Shared::default());
         let writer_shared = Arc::clone(&shared);
+        let (config, writer_format) = (config.clone(), *format);
         let writer = thread::Builder::new()
             .name("record".into())
-            .spawn(move || write_loop(files, full_rx, free_tx, writer_shared, report))
+            .spawn(move || {
+                match RecordingFiles::create(&config, &writer_format) {
+                    Ok(files) => {
+                        report(&format!("recording to {}", files.dir.display()));
+                        write_loop(files, full_rx, free_tx, &writer_shared, &*report);
+                    }
+                    Err(e) => report(&e),
+                }
+                writer_shared.ended.store(true, Ordering::Relaxed);
+            })
             .map_err(|e| format!("record: cannot start the writer thread: {e}"))?;
         Ok(Self {
             free,
             full: Some(full),
             shared,
+            stats,
             writer: Some(writer),
+            size: (format.width, format.height),
+            frame_bytes: format.max_frame_bytes,
+            gap: true,
         })
     }
 
     /// Queues one frame: its CME buffer and the samples `frame` carries.
-    /// Never blocks, never allocates; drops (and counts) the frame when the
-    /// writer is behind.
+    /// A frame without motion information, or after a frame that was not
+    /// recorded, is written as such (zeros, `motion` 0). Never blocks, never
+    /// allocates; drops (and counts) the frame when the writer is behind.
     pub fn push(&mut self, video: &VideoFrame, frame: &SensorFrame) {
         if self.shared.ended.load(Ordering::Relaxed) {
             return;
         }
-        let mut slot = match self.free.try_recv() {
-            Ok(slot) => slot,
-            Err(TryRecvError::Empty | TryRecvError::Disconnected) => {
-                self.shared.dropped.fetch_add(1, Ordering::Relaxed);
-                return;
-            }
-        };
-        if video.data.len() > slot.cme.capacity() {
-            self.shared.dropped.fetch_add(1, Ordering::Relaxed);
-            return;
+        let motion = video.motion && !self.gap;
+        // A buffer of another size is not this recording's.
+        if video.motion && video.data.len() != self.frame_bytes {
+            return self.drop_frame();
         }
+        let Ok(mut slot) = self.free.try_recv() else {
+            return self.drop_frame();
+        };
         slot.t_us = frame.t_us;
+        slot.motion = motion;
         slot.cme.clear();
-        slot.cme.extend_from_slice(&video.data);
+        if motion {
+            slot.cme.extend_from_slice(&video.data);
+        } else {
+            slot.cme.resize(self.frame_bytes, 0);
+        }
         slot.gyro.clone_from(&frame.gyro);
         slot.range.clone_from(&frame.range);
-        if let Some(full) = &self.full {
-            match full.try_send(slot) {
-                Ok(()) => {}
-                Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => {
-                    self.shared.dropped.fetch_add(1, Ordering::Relaxed);
-                }
+        let Some(full) = &self.full else { return };
+        match full.try_send(slot) {
+            Ok(()) => {
+                self.gap = false;
+                self.stats.queued.fetch_add(1, Ordering::Relaxed);
             }
+            Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => self.drop_frame(),
         }
+    }
+
+    fn drop_frame(&mut self) {
+        self.gap = true;
+        self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+        self.stats.dropped.fetch_add(1, Ordering::Relaxed);
     }
 
     /// Frames dropped so far.
@@ -228,9 +370,17 @@ impl Recorder {
         self.shared.dropped.load(Ordering::Relaxed)
     }
 
-    /// Whether the recording has ended (size limit, write error).
+    /// Whether the recording has ended (size limit, write error, could not
+    /// open its files).
     pub fn ended(&self) -> bool {
         self.shared.ended.load(Ordering::Relaxed)
+    }
+
+    /// Closes the queue: the writer writes what is queued, closes the
+    /// recording and ends. Its thread, to join.
+    pub fn finish(mut self) -> Option<JoinHandle<()>> {
+        self.full = None;
+        self.writer.take()
     }
 }
 
@@ -250,8 +400,8 @@ fn write_loop(
     mut files: RecordingFiles,
     full: Receiver<Box<Slot>>,
     free: SyncSender<Box<Slot>>,
-    shared: Arc<Shared>,
-    mut report: Report,
+    shared: &Shared,
+    report: &dyn Fn(&str),
 ) {
     let mut outcome = Ok(Step::Written);
     let mut last_sync = Instant::now();
@@ -351,7 +501,7 @@ impl RecordingFiles {
         };
         let mut files = Self {
             imv: open("vectors.imv", "")?,
-            frames_csv: open("frames.csv", "frame,t_us")?,
+            frames_csv: open("frames.csv", "frame,t_us,motion")?,
             gyro_csv: open("gyro.csv", "t_us,wx,wy,wz")?,
             range_csv: open("range.csv", "t_us,distance_m")?,
             meta,
@@ -376,7 +526,8 @@ impl RecordingFiles {
         self.gyro_text.clear();
         self.range_text.clear();
         // Writing into a String cannot fail.
-        let _ = writeln!(self.frame_text, "{},{}", self.frames, slot.t_us);
+        let motion = u8::from(slot.motion);
+        let _ = writeln!(self.frame_text, "{},{},{motion}", self.frames, slot.t_us);
         for g in &slot.gyro {
             let [x, y, z] = g.rate;
             let _ = writeln!(self.gyro_text, "{},{x},{y},{z}", g.t_us);
@@ -552,16 +703,44 @@ mod tests {
         }
     }
 
-    /// A recorder whose reports land in the returned list.
-    fn start(dir: &Path, limit_bytes: u64) -> (Recorder, Arc<Mutex<Vec<String>>>) {
+    type Texts = Arc<Mutex<Vec<String>>>;
+
+    /// A report that lands in the returned list.
+    fn reports() -> (Report, Texts) {
         let texts = Arc::new(Mutex::new(Vec::new()));
         let sink = Arc::clone(&texts);
-        let report: Report = Box::new(move |t: &str| sink.lock().unwrap().push(t.to_string()));
-        let config = RecordConfig {
+        let report: Report = Arc::new(move |t: &str| sink.lock().unwrap().push(t.to_string()));
+        (report, texts)
+    }
+
+    fn config(dir: &Path, limit_bytes: u64) -> RecordConfig {
+        RecordConfig {
             dir: dir.to_path_buf(),
             limit_bytes,
-        };
-        (Recorder::start(&config, &format(), report).unwrap(), texts)
+        }
+    }
+
+    /// A recorder whose reports land in the returned list, once its
+    /// writer has opened the files (or failed to).
+    fn start(dir: &Path, limit_bytes: u64) -> (Recorder, Texts) {
+        let (report, texts) = reports();
+        let stats = Arc::new(RecordStats::default());
+        let config = config(dir, limit_bytes);
+        let recorder = Recorder::start(&config, &format(), report, stats).unwrap();
+        let waited = Instant::now();
+        while texts.lock().unwrap().is_empty() && waited.elapsed() < Duration::from_secs(5) {
+            thread::sleep(Duration::from_millis(2));
+        }
+        (recorder, texts)
+    }
+
+    /// Waits until the writer of `recorder` has ended.
+    fn wait_ended(recorder: &Recorder) {
+        let waited = Instant::now();
+        while !recorder.ended() && waited.elapsed() < Duration::from_secs(5) {
+            thread::sleep(Duration::from_millis(10));
+        }
+        assert!(recorder.ended());
     }
 
     /// Frame `i`: a CME buffer of byte `i`, 8 gyro samples, 1 range reading.
@@ -612,6 +791,9 @@ mod tests {
         assert_eq!(d.meta.frames, 20);
         assert!(d.truth.is_empty());
         assert_eq!(d.cme_frame(7).unwrap()[0], 7);
+        // The first frame's vectors come from a frame not recorded.
+        assert_eq!(d.cme_frame(0).unwrap(), vec![0; cme::frame_bytes(W, H)]);
+        assert!(!d.motion[0] && d.motion[1..].iter().all(|&m| m));
         assert_eq!(d.gyro.len(), 160);
         let (_, f) = frame(19);
         assert_eq!(d.gyro[159], f.gyro[7]);
@@ -647,11 +829,7 @@ mod tests {
         let limit = 8_000;
         let (mut recorder, texts) = start(dir.path(), limit);
         push(&mut recorder, 0..40);
-        let waited = Instant::now();
-        while !recorder.ended() && waited.elapsed() < Duration::from_secs(5) {
-            thread::sleep(Duration::from_millis(10));
-        }
-        assert!(recorder.ended());
+        wait_ended(&recorder);
         drop(recorder);
         let used = tree_bytes(dir.path());
         assert!(used <= limit, "{used} bytes over the limit {limit}");
@@ -665,13 +843,14 @@ mod tests {
                 .starts_with("recording stopped: size limit"),
             "{texts:?}"
         );
+        drop(texts);
         // A full directory refuses the next recording.
-        let config = RecordConfig {
-            dir: dir.path().to_path_buf(),
-            limit_bytes: used,
-        };
-        let refused = Recorder::start(&config, &format(), Box::new(|_: &str| {}));
-        assert!(refused.err().unwrap().contains("not recording"));
+        let (mut refused, texts) = start(dir.path(), used);
+        wait_ended(&refused);
+        push(&mut refused, 0..2);
+        assert_eq!(refused.dropped(), 0, "an ended recording takes nothing");
+        let texts = texts.lock().unwrap();
+        assert!(texts[0].ends_with("not recording"), "{texts:?}");
     }
 
     #[test]
@@ -705,9 +884,107 @@ mod tests {
         }
         let dropped = recorder.dropped();
         drop(recorder);
-        let written = Dataset::load(&dir.path().join("0001")).unwrap().meta.frames;
+        let d = Dataset::load(&dir.path().join("0001")).unwrap();
         assert!(dropped > 0);
-        assert_eq!(u64::from(written) + dropped, 2000);
+        assert_eq!(u64::from(d.meta.frames) + dropped, 2000);
+        // A frame with motion follows the frame before it: its vectors are
+        // paired with their own interval, never across a dropped frame.
+        let marked = d.motion.iter().filter(|&&m| !m).count();
+        assert!((1..=dropped as usize + 1).contains(&marked), "{marked}");
+        for k in 1..d.frame_times.len() {
+            if d.motion[k] {
+                assert_eq!(d.frame_times[k] - d.frame_times[k - 1], 33_333, "frame {k}");
+                let index = (d.frame_times[k] - 1_000_000) / 33_333;
+                assert_eq!(d.cme_frame(k).unwrap()[0], index as u8, "frame {k}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_frame_without_motion_is_recorded_as_such_in_its_place() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut recorder, _) = start(dir.path(), 1 << 30);
+        push(&mut recorder, 0..3);
+        // An intra frame: the camera's buffer is empty.
+        let (mut video, f) = frame(3);
+        video.mark_no_motion(video.t_us, W, H);
+        recorder.push(&video, &f);
+        push(&mut recorder, 4..6);
+        drop(recorder);
+        let d = Dataset::load(&dir.path().join("0001")).unwrap();
+        assert_eq!(d.meta.frames, 6);
+        assert_eq!(d.motion, [false, true, true, false, true, true]);
+        assert_eq!(d.cme_frame(4).unwrap()[0], 4);
+        assert_eq!(d.frame_times[3], f.t_us);
+    }
+
+    /// A hook on `dir` (none: no directory) whose reports land in the list.
+    fn hook(dir: Option<&Path>) -> (RecordHook, Texts, Arc<RecordStats>) {
+        let (report, texts) = reports();
+        let stats = Arc::new(RecordStats::default());
+        let config = dir.map(|d| config(d, 1 << 30));
+        let camera = CameraModel::camera_v2(W, H);
+        let hook = RecordHook::new(config, 30.0, camera, report, Arc::clone(&stats));
+        (hook, texts, stats)
+    }
+
+    /// Gives frames `range` to `hook` with REC_ENABLE `enabled`.
+    fn feed(hook: &mut RecordHook, enabled: bool, range: std::ops::Range<u64>) {
+        for i in range {
+            let (video, f) = frame(i);
+            hook.frame(enabled, Some(&video), &f);
+            thread::sleep(Duration::from_millis(2));
+        }
+    }
+
+    #[test]
+    fn rec_enable_starts_and_closes_recordings() {
+        let dir = tempfile::tempdir().unwrap();
+        let rec = dir.path().join("rec");
+        let (mut hook, texts, stats) = hook(Some(&rec));
+        feed(&mut hook, false, 0..3);
+        assert!(!rec.exists(), "nothing recorded while off");
+        feed(&mut hook, true, 3..8);
+        feed(&mut hook, false, 8..10);
+        feed(&mut hook, true, 10..14);
+        drop(hook);
+        let first = Dataset::load(&rec.join("0001")).unwrap();
+        let second = Dataset::load(&rec.join("0002")).unwrap();
+        assert_eq!((first.meta.frames, second.meta.frames), (5, 4));
+        assert_eq!(second.cme_frame(1).unwrap()[0], 11);
+        assert_eq!(stats.queued.load(Ordering::Relaxed), 9);
+        let texts = texts.lock().unwrap();
+        assert_eq!(texts.len(), 4, "{texts:?}");
+    }
+
+    #[test]
+    fn without_a_directory_rec_enable_is_refused_once_until_switched_off() {
+        let (mut hook, texts, stats) = hook(None);
+        feed(&mut hook, true, 0..3);
+        feed(&mut hook, false, 3..4);
+        feed(&mut hook, true, 4..5);
+        assert_eq!(stats.queued.load(Ordering::Relaxed), 0);
+        let texts = texts.lock().unwrap();
+        assert_eq!(texts.len(), 2, "{texts:?}");
+        assert!(texts[0].contains("nowhere to record"), "{texts:?}");
+    }
+
+    #[test]
+    fn a_new_frame_size_starts_a_new_recording() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut hook, _, _) = hook(Some(dir.path()));
+        feed(&mut hook, true, 0..3);
+        let mut video = VideoFrame::with_capacity(PayloadKind::Cme, cme::frame_bytes(2 * W, H));
+        for i in 3..5 {
+            let (_, f) = frame(i);
+            video.fill(f.t_us, 2 * W, H, &vec![9; cme::frame_bytes(2 * W, H)]);
+            hook.frame(true, Some(&video), &f);
+        }
+        drop(hook);
+        let first = Dataset::load(&dir.path().join("0001")).unwrap();
+        let second = Dataset::load(&dir.path().join("0002")).unwrap();
+        assert_eq!((first.meta.width, first.meta.frames), (W, 3));
+        assert_eq!((second.meta.width, second.meta.frames), (2 * W, 2));
     }
 
     /// What a power cut leaves: the files of a live recording, each cut

@@ -97,6 +97,8 @@ pub struct OutputSettings {
     pub focal_px: [f32; 2],
     /// Valid range readings (SONAR_MIN/MAX).
     pub range_limits: RangeLimits,
+    /// Record the sensors (REC_ENABLE).
+    pub record: bool,
 }
 
 /// The camera: frame size and rate of sources that take them (the
@@ -213,6 +215,7 @@ impl OutputSettings {
             range_timeout: millis(p, ParamId::SonarTimeout),
             focal_px: [p.f32(ParamId::CamFx), p.f32(ParamId::CamFy)],
             range_limits: range_limits(p),
+            record: p.int(ParamId::RecEnable) != 0,
         }
     }
 

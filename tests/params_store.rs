@@ -75,11 +75,7 @@ fn a_checksum_line_changed_in_white_space_or_case_is_refused() {
     let text = changed().to_store_text();
     let tab_for_newline = format!("{}\t", text.trim_end_matches('\n'));
     let crc_at = text.rfind("crc32 ").unwrap() + "crc32 ".len();
-    let upper = format!(
-        "{}{}",
-        &text[..crc_at],
-        text[crc_at..].to_ascii_uppercase()
-    );
+    let upper = format!("{}{}", &text[..crc_at], text[crc_at..].to_ascii_uppercase());
     let crlf = text.replace('\n', "\r\n");
     for damaged in [tab_for_newline, upper, crlf] {
         assert_ne!(damaged, text);

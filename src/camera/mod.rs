@@ -10,6 +10,7 @@
 
 pub mod mmal;
 pub mod replay;
+pub mod v4l2;
 
 use std::fmt;
 

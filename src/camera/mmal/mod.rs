@@ -10,6 +10,7 @@
 pub mod clock;
 pub mod pairing;
 pub mod ring;
+pub mod sensor;
 pub mod stream;
 
 #[cfg(feature = "mmal")]

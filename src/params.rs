@@ -108,7 +108,14 @@ param_table! {
     FlowMinQual = "FLOW_MIN_QUAL", Int, [0, 255], [], 1, "", RW, Live, "frames below this quality are left out of the integrated flow";
     ImageWidth = "IMAGE_WIDTH", Int, [64, 1920], [], 480, "px", RW, Restart, "camera frame width (recorded datasets keep their own)";
     ImageHeight = "IMAGE_HEIGHT", Int, [64, 1088], [], 480, "px", RW, Restart, "camera frame height (recorded datasets keep their own)";
-    CamFps = "CAM_FPS", Int, [1, 120], [], 30, "Hz", RW, Restart, "camera frame rate (recorded datasets keep their own)";
+    CamFps = "CAM_FPS", Int, [1, 90], [], 30, "Hz", RW, Restart, "camera frame rate (recorded datasets keep their own); the camera found must reach it in CAM_MODE";
+    CamMode = "CAM_MODE", Int, [0, 7], [], 0, "", RW, Restart, "camera sensor mode: 0 the widest field of view that reaches CAM_FPS, 1-7 the camera's own (docs/camera.md); at start: it fixes the field of view the focal length is computed for";
+    CamShutter = "CAM_SHUTTER", Int, [0, 100_000], [], 0, "us", RW, Restart, "fixed exposure time, 0 automatic; at most one frame interval (a longer one is cut to it); at start, with the camera's other settings";
+    CamExposure = "CAM_EXPOSURE", Int, [0, 2], [], 0, "", RW, Restart, "exposure mode: 0 auto, 1 sports (short exposures, less blur), 2 off (frozen where the automatic control left it); at start";
+    CamAwb = "CAM_AWB", Int, [0, 9], [], 1, "", RW, Restart, "white balance: 0 off, 1 auto, 2 sunlight, 3 cloudy, 4 shade, 5 tungsten, 6 fluorescent, 7 incandescent, 8 flash, 9 horizon; at start";
+    CamHflip = "CAM_HFLIP", Int, [0, 1], [], 0, "", RW, Restart, "mirror the image left-right (camera mounting); at start: it turns the image axes the flow and the gyro are measured in";
+    CamVflip = "CAM_VFLIP", Int, [0, 1], [], 0, "", RW, Restart, "mirror the image top-bottom (camera mounting); at start, as CAM_HFLIP";
+    CamRot = "CAM_ROT", Int, [0, 270], [0, 90, 180, 270], 0, "deg", RW, Restart, "rotate the image (camera mounting); at start, as CAM_HFLIP";
     CamFx = "CAM_FX", Real, [1, 10000], [], 531.97, "px", RW, Restart, "focal length along x";
     CamFy = "CAM_FY", Real, [1, 10000], [], 531.90, "px", RW, Restart, "focal length along y";
     CamCx = "CAM_CX", Real, [0, 2000], [], 239.5, "px", RW, Restart, "principal point x";
@@ -533,6 +540,15 @@ impl ParamSources {
         params
     }
 
+    /// True when some source (the config file, the store or the command
+    /// line) gives the parameter a value: it is not left at its default.
+    pub fn is_set(&self, id: ParamId) -> bool {
+        let i = id as usize;
+        [&self.file, &self.stored, &self.cli]
+            .iter()
+            .any(|l| l.get(i).is_some())
+    }
+
     /// The config file's values that a different stored value overrides:
     /// (parameter, file value, stored value).
     pub fn shadowed(&self) -> impl Iterator<Item = (&'static ParamDef, f64, f64)> + '_ {
@@ -852,6 +868,8 @@ mod tests {
             vec![("SYS_ID", 5.0, 6.0)],
             "equal values shadow nothing"
         );
+        assert!(sources.is_set(ParamId::CamFx) && sources.is_set(ParamId::SysId));
+        assert!(!sources.is_set(ParamId::CamFy));
         let configured = ParamSources::configured(&p);
         assert_eq!(configured.resolve(), p);
         assert!(configured.stored.is_empty());

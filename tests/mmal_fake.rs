@@ -8,8 +8,8 @@ use std::path::Path;
 use std::sync::Mutex;
 
 use piflow::app::source::{CameraSource, FrameSource};
-use piflow::camera::mmal::{MmalBackend, MmalConfig};
-use piflow::camera::{PayloadKind, ReplayBackend, VideoBackend, VideoFrame};
+use piflow::camera::mmal::{CameraControls, Exposure, MmalBackend, MmalConfig, Orientation};
+use piflow::camera::{CameraNotice, PayloadKind, ReplayBackend, VideoBackend, VideoFrame};
 use piflow::dataset::{Dataset, DatasetWriter};
 use piflow::estimation::flow::cme::CmeFlow;
 use piflow::estimation::frame::SensorFrame;
@@ -164,4 +164,221 @@ fn no_camera_and_no_videocore_are_clear_errors() {
             assert!(e.to_string().contains(words), "{fault}: {e}");
         });
     }
+}
+
+/// Runs `f` with the fake serving `dir` as camera `camera` with `fault`,
+/// its parameter log in a fresh file; returns `f`'s result and the log.
+fn with_camera<R>(dir: &Path, camera: &str, fault: &str, f: impl FnOnce() -> R) -> (R, String) {
+    let log = dir.join("fake-mmal.log");
+    let _ = std::fs::remove_file(&log);
+    let r = with_fake(dir, fault, || {
+        std::env::set_var("FAKE_MMAL_CAMERA", camera);
+        std::env::set_var("FAKE_MMAL_LOG", &log);
+        let r = f();
+        std::env::remove_var("FAKE_MMAL_CAMERA");
+        std::env::remove_var("FAKE_MMAL_LOG");
+        r
+    });
+    (r, std::fs::read_to_string(&log).unwrap_or_default())
+}
+
+/// A backend for the dataset's frame size at `fps` in sensor `mode`.
+fn backend_at(ds: &Dataset, fps: f32, mode: u32) -> MmalBackend {
+    let m = &ds.meta;
+    let mut c = MmalConfig::new(m.width, m.height, fps).expect("config");
+    c.mode = mode;
+    MmalBackend::new(c)
+}
+
+/// Every notice the backend has.
+fn notices(b: &mut MmalBackend) -> Vec<CameraNotice> {
+    std::iter::from_fn(|| b.take_notice()).collect()
+}
+
+#[test]
+fn the_camera_found_is_reported_with_its_mode() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ds = dataset(dir.path());
+    for (camera, words) in [
+        (
+            "imx219",
+            "camera: IMX219 (v2), 3280x2464, mode 4 (1640x1232",
+        ),
+        ("ov5647", "camera: OV5647 (v1), 2592x1944, mode 4 (1296x972"),
+        (
+            "imx477",
+            "camera: unknown sensor \"imx477\" (at most 30 fps",
+        ),
+    ] {
+        let (got, _) = with_camera(dir.path(), camera, "", || {
+            let mut b = backend(&ds);
+            frames(&mut b, 2);
+            notices(&mut b)
+        });
+        assert_eq!(got.len(), 1, "{camera}: {got:?}");
+        assert!(
+            !got[0].warning && got[0].text.starts_with(words),
+            "{camera}: {got:?}"
+        );
+    }
+    let (e, _) = with_camera(dir.path(), "none", "", || {
+        let mut b = backend(&ds);
+        let mut video = VideoFrame::with_capacity(PayloadKind::Cme, b.max_frame_bytes());
+        b.next(&mut video, &mut SensorFrame::boxed())
+            .expect_err("no camera")
+    });
+    assert!(e.to_string().contains("no camera found"), "{e}");
+}
+
+#[test]
+fn camera_parameters_reach_the_camera() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ds = dataset(dir.path());
+    let ((), log) = with_camera(dir.path(), "ov5647", "", || {
+        let mut c = MmalConfig::new(ds.meta.width, ds.meta.height, 60.0).expect("config");
+        c.mode = 6;
+        c.controls = CameraControls {
+            shutter_us: 2000,
+            exposure: Exposure::Sports,
+            awb: 2,
+        };
+        c.orientation = Orientation {
+            hflip: true,
+            vflip: false,
+            rotation: 180,
+        };
+        let mut b = MmalBackend::new(c);
+        frames(&mut b, 2);
+    });
+    for line in [
+        "sensor_mode 6",
+        "video 480x480 60",
+        "rotation 180",
+        "mirror 2",
+        "exposure 6",
+        "awb 2",
+        "shutter 2000",
+    ] {
+        assert!(log.lines().any(|l| l == line), "{line:?} not in\n{log}");
+    }
+}
+
+#[test]
+fn a_mode_the_camera_cannot_do_is_clamped_and_reported() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ds = dataset(dir.path());
+    // OV5647 mode 7 runs above 60 fps only: 30 fps there is not possible.
+    let (got, log) = with_camera(dir.path(), "ov5647", "", || {
+        let mut b = backend_at(&ds, 30.0, 7);
+        let f = frames(&mut b, 3);
+        (f.len(), notices(&mut b))
+    });
+    assert_eq!(got.0, 3, "frames after the clamp");
+    let warnings: Vec<_> = got.1.iter().filter(|n| n.warning).collect();
+    assert_eq!(warnings.len(), 1, "{:?}", got.1);
+    assert!(
+        warnings[0].text.contains("does not run at 30 fps")
+            && warnings[0].text.contains("CAM_MODE 7 at 61 fps"),
+        "{:?}",
+        warnings[0]
+    );
+    assert!(
+        log.contains("sensor_mode 7\n") && log.contains("video 480x480 61\n"),
+        "{log}"
+    );
+}
+
+#[test]
+fn the_focal_length_comes_from_the_camera_found_unless_set() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ds = dataset(dir.path());
+    for (camera, fx) in [("imx219", 528.76), ("ov5647", 634.92)] {
+        let (model, _) = with_camera(dir.path(), camera, "", || {
+            let mut b = backend(&ds);
+            assert!(b.camera().is_none(), "no camera before the start");
+            frames(&mut b, 1);
+            b.camera().expect("a model")
+        });
+        let i = model.intrinsics;
+        assert!((i.fx - fx).abs() < 0.05 && i.fx == i.fy, "{camera}: {i:?}");
+        assert_eq!((i.cx, i.cy), (239.5, 239.5), "{camera}");
+    }
+    let (model, _) = with_camera(dir.path(), "imx219", "", || {
+        let m = &ds.meta;
+        let mut c = MmalConfig::new(m.width, m.height, m.fps).expect("config");
+        c.lens.intrinsics.fx = 600.0;
+        c.lens.intrinsics.fy = 601.0;
+        c.focal_set = true;
+        let mut b = MmalBackend::new(c);
+        frames(&mut b, 1);
+        b.camera().expect("a model")
+    });
+    assert_eq!((model.intrinsics.fx, model.intrinsics.fy), (600.0, 601.0));
+}
+
+#[test]
+fn error_events_are_reported_with_their_status_and_the_camera_restarts() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ds = dataset(dir.path());
+    for fault in ["event-error:3", "output-error:3"] {
+        let ((e, again, counters), _) = with_camera(dir.path(), "imx219", fault, || {
+            let mut b = backend(&ds);
+            frames(&mut b, 4);
+            let mut video = VideoFrame::with_capacity(PayloadKind::Cme, b.max_frame_bytes());
+            let start = std::time::Instant::now();
+            let e = b
+                .next(&mut video, &mut SensorFrame::boxed())
+                .expect_err(fault);
+            // Reported at once, not after the stall timeout.
+            assert!(
+                start.elapsed() < b_stall(&ds),
+                "{fault}: {:?}",
+                start.elapsed()
+            );
+            let again = frames(&mut b, 2);
+            (e, again, b.counters().expect("counters"))
+        });
+        let e = e.to_string();
+        assert!(
+            e.contains("camera error event: I/O error (7)"),
+            "{fault}: {e}"
+        );
+        assert!(
+            !again[0].1 && again[1].1 && again[1].2 == cme(&ds, 1),
+            "{fault}"
+        );
+        assert_eq!(
+            (counters.errors, counters.restarts, counters.stalls),
+            (1, 1, 0)
+        );
+    }
+}
+
+/// The stall timeout of the dataset's rate.
+fn b_stall(ds: &Dataset) -> std::time::Duration {
+    MmalConfig::new(ds.meta.width, ds.meta.height, ds.meta.fps)
+        .expect("config")
+        .stall_timeout()
+}
+
+#[test]
+fn the_backend_counts_what_it_could_not_pair_and_its_restarts() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ds = dataset(dir.path());
+    let (c, _) = with_camera(dir.path(), "imx219", "missing:2", || {
+        let mut b = backend(&ds);
+        frames(&mut b, 4);
+        b.counters().expect("counters")
+    });
+    assert_eq!((c.missing_vectors, c.intra, c.restarts), (1, 1, 0), "{c:?}");
+    let (c, _) = with_camera(dir.path(), "imx219", "stall:2", || {
+        let mut b = backend(&ds);
+        frames(&mut b, 3);
+        let mut video = VideoFrame::with_capacity(PayloadKind::Cme, b.max_frame_bytes());
+        b.next(&mut video, &mut SensorFrame::boxed())
+            .expect_err("stall");
+        frames(&mut b, 1);
+        b.counters().expect("counters")
+    });
+    assert_eq!((c.stalls, c.restarts, c.intra), (1, 1, 2), "{c:?}");
 }

@@ -39,6 +39,7 @@ use crate::app::output::{FlowOutput, Latencies, LatencySummary, LiveOutput};
 use crate::app::record::RecordHook;
 use crate::app::settings::{OutputPlan, OutputSettings, Settings};
 use crate::app::source::{self, FrameSource, SensorFrame};
+use crate::camera::CameraCounters;
 use crate::estimation::frame::{FrameProcessor, ProcessorConfig};
 use crate::estimation::time::Micros;
 use crate::link::autopilot::AutopilotDetector;
@@ -49,7 +50,7 @@ use crate::link::saver::{Persistence, Saver};
 use crate::link::service::{ExitRequest, Service};
 use crate::link::signing;
 use crate::link::transport::LinkUrl;
-use crate::params::Store;
+use crate::params::{ParamId, Store};
 use crate::platform::rt;
 
 /// Interval between two parameters of a streamed list.
@@ -94,7 +95,11 @@ pub fn run_daemon(
     stop: &AtomicBool,
 ) -> Result<Exit, DaemonError> {
     let mut notices = notices.to_vec();
-    let settings = Settings::from_params(&config.params());
+    let mut settings = Settings::from_params(&config.params());
+    settings.camera.focal_set =
+        config.sources.is_set(ParamId::CamFx) || config.sources.is_set(ParamId::CamFy);
+    settings.camera.centre_set =
+        config.sources.is_set(ParamId::CamCx) || config.sources.is_set(ParamId::CamCy);
     let source = match &config.source {
         Some(spec) => match source::open(spec, &settings.camera) {
             Ok(s) => Some(Box::new(s) as Box<dyn FrameSource>),
@@ -163,6 +168,7 @@ pub fn run_with_source(
     let latencies = Arc::new(Mutex::new(Latencies::default()));
     let frames_stop = Arc::new(AtomicBool::new(false));
     let camera_alive = Arc::new(AtomicBool::new(source.is_some()));
+    let camera_counters = Arc::new(Mutex::new(None));
     // Real sensors report their own state changes; the data watch covers
     // the sensors that come with the frame source.
     let data_watch = (
@@ -201,6 +207,7 @@ pub fn run_with_source(
                 outbox: hub.outbox(),
                 stop: Arc::clone(&frames_stop),
                 alive: Arc::clone(&camera_alive),
+                counters: Arc::clone(&camera_counters),
             };
             let thread = rt::spawn("frame", settings.threads.frame, move || worker.run())
                 .map_err(|e| DaemonError(format!("cannot start the frame thread: {e}")))?;
@@ -224,6 +231,7 @@ pub fn run_with_source(
             .duration
             .map(|d| monotonic_us() + d.as_micros() as Micros),
         camera_alive,
+        camera_counters,
         sensors: sensor_monitor,
         live,
         shared_live,
@@ -263,6 +271,8 @@ struct ServiceLoop {
     start_us: Micros,
     deadline_us: Option<Micros>,
     camera_alive: Arc<AtomicBool>,
+    /// A live camera's counters, as the frame thread last saw them.
+    camera_counters: Arc<Mutex<Option<CameraCounters>>>,
     /// The real sensors: their changes are reported, a missing one makes
     /// HEARTBEAT CRITICAL.
     sensors: SensorMonitor,
@@ -456,7 +466,26 @@ impl ServiceLoop {
         for (name, value) in counters {
             outbox.broadcast(&messages::named_int(ms, name, value));
         }
+        let camera = self.camera_counters.lock().ok().and_then(|c| *c);
+        for (name, value) in camera.iter().flat_map(camera_counters) {
+            outbox.broadcast(&messages::named_int(ms, name, value));
+        }
     }
+}
+
+/// A live camera's counters as NAMED_VALUE_INT names (≤ 10 characters)
+/// and values.
+fn camera_counters(c: &CameraCounters) -> [(&'static str, i64); 8] {
+    [
+        ("CAM_NOVEC", c.missing_vectors.into()),
+        ("CAM_UNPAIR", c.unpaired_vectors.into()),
+        ("CAM_INTRA", c.intra.into()),
+        ("CAM_NOPTS", c.unknown_pts.into()),
+        ("CAM_OVERFL", c.overflows.into()),
+        ("CAM_RESTRT", c.restarts.into()),
+        ("CAM_STALL", c.stalls.into()),
+        ("CAM_ERROR", c.errors.into()),
+    ]
 }
 
 /// The frame thread: source → frame processor → flow output, in real time.
@@ -477,6 +506,8 @@ struct FrameWorker {
     outbox: Outbox,
     stop: Arc<AtomicBool>,
     alive: Arc<AtomicBool>,
+    /// Where the camera's counters go for the service thread.
+    counters: Arc<Mutex<Option<CameraCounters>>>,
 }
 
 /// A source more than this far behind real time is re-anchored.
@@ -495,7 +526,9 @@ impl FrameWorker {
         );
         let mut backoff = source::Backoff::CAMERA;
         while !self.stop.load(Ordering::Relaxed) {
-            match self.source.next_frame(&mut frame) {
+            let next = self.source.next_frame(&mut frame);
+            self.camera_news(&mut processor);
+            match next {
                 Ok(true) => self.back(&mut backoff),
                 Ok(false) => {
                     self.lost("camera: source ended");
@@ -556,6 +589,41 @@ impl FrameWorker {
                 );
                 report(&mut self.outbox, MavSeverity::MAV_SEVERITY_INFO, &text);
             }
+        }
+    }
+
+    /// What a live camera has to say after a frame or a failure: its
+    /// notices (reported), its camera model when that changed (the camera
+    /// found sets the focal length), its counters.
+    fn camera_news(&mut self, processor: &mut Box<FrameProcessor>) {
+        if !self.source.live() {
+            return;
+        }
+        while let Some(n) = self.source.take_notice() {
+            let severity = if n.warning {
+                MavSeverity::MAV_SEVERITY_WARNING
+            } else {
+                MavSeverity::MAV_SEVERITY_INFO
+            };
+            report(&mut self.outbox, severity, &n.text);
+        }
+        if let Some(model) = self.source.camera() {
+            if model != self.processor.pipeline.camera {
+                let i = model.intrinsics;
+                log::info!(
+                    "camera model: fx {} fy {} cx {} cy {} px",
+                    i.fx,
+                    i.fy,
+                    i.cx,
+                    i.cy
+                );
+                self.processor.pipeline.camera = model;
+                **processor = FrameProcessor::new(self.processor);
+                self.output.restart();
+            }
+        }
+        if let (Some(c), Ok(mut shared)) = (self.source.counters(), self.counters.lock()) {
+            *shared = Some(c);
         }
     }
 
@@ -720,6 +788,27 @@ fn sleep_until(t_us: Micros, stop: &AtomicBool) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn camera_counters_have_short_distinct_names_and_their_values() {
+        let c = CameraCounters {
+            missing_vectors: 1,
+            unpaired_vectors: 2,
+            intra: 3,
+            unknown_pts: 4,
+            overflows: 5,
+            restarts: 6,
+            stalls: 7,
+            errors: 8,
+        };
+        let named = camera_counters(&c);
+        let values: Vec<i64> = named.iter().map(|&(_, v)| v).collect();
+        assert_eq!(values, [1, 2, 3, 4, 5, 6, 7, 8]);
+        for (i, (name, _)) in named.iter().enumerate() {
+            assert!(name.len() <= 10, "{name}");
+            assert!(named[..i].iter().all(|(n, _)| n != name), "{name} twice");
+        }
+    }
 
     #[test]
     fn many_start_up_problems_are_summarised() {

@@ -4,6 +4,7 @@
 
 use std::time::Duration;
 
+use crate::camera::mmal::{CameraControls, Exposure, Orientation};
 use crate::drivers::hrlv::{AlphaBetaGains, FilterMode};
 use crate::drivers::l3gd20h::{self, FullScale, Odr};
 use crate::estimation::frame::ProcessorConfig;
@@ -112,6 +113,19 @@ pub struct CameraSettings {
     pub fps: f32,
     /// CME vectors with a larger SAD are dropped (BFLOW_V_THLD).
     pub max_sad: u16,
+    /// Sensor mode of a live camera (CAM_MODE).
+    pub mode: u32,
+    /// Exposure and white balance of a live camera.
+    pub controls: CameraControls,
+    /// Flips and rotation of a live camera.
+    pub orientation: Orientation,
+    /// The lens as the CAM_* parameters give it.
+    pub lens: CameraModel,
+    /// CAM_FX/CAM_FY were set somewhere (else a live camera's own focal
+    /// length is used); the daemon fills this in from the sources.
+    pub focal_set: bool,
+    /// CAM_CX/CAM_CY were set somewhere (else the frame's centre).
+    pub centre_set: bool,
 }
 
 /// Real-time set-up of the daemon's own threads (the sensor threads' is
@@ -162,6 +176,20 @@ impl Settings {
                 height: p.int(ParamId::ImageHeight) as u32,
                 fps: p.f32(ParamId::CamFps),
                 max_sad: processor.pipeline.max_sad,
+                mode: p.int(ParamId::CamMode) as u32,
+                controls: CameraControls {
+                    shutter_us: p.int(ParamId::CamShutter) as u32,
+                    exposure: Exposure::from_param(p.int(ParamId::CamExposure)),
+                    awb: p.int(ParamId::CamAwb) as u32,
+                },
+                orientation: Orientation {
+                    hflip: p.int(ParamId::CamHflip) != 0,
+                    vflip: p.int(ParamId::CamVflip) != 0,
+                    rotation: p.int(ParamId::CamRot) as u32,
+                },
+                lens: processor.pipeline.camera,
+                focal_set: true,
+                centre_set: true,
             },
             processor,
             gyro: (p.int(ParamId::GyroEnable) != 0).then(|| gyro(p)),

@@ -15,7 +15,7 @@ use std::time::Duration;
 use crate::camera::mmal::MmalBackend;
 use crate::camera::mmal::MmalOptions;
 pub use crate::camera::SourceError;
-use crate::camera::{ReplayBackend, VideoBackend, VideoFrame};
+use crate::camera::{CameraCounters, CameraNotice, ReplayBackend, VideoBackend, VideoFrame};
 use crate::estimation::flow::cme::CmeFlow;
 use crate::estimation::flow::FlowEstimator;
 pub use crate::estimation::frame::SensorFrame;
@@ -46,6 +46,17 @@ pub trait FrameSource: Send {
     /// the source may be asked again (it restarts the camera).
     fn live(&self) -> bool {
         false
+    }
+
+    /// A live camera's counters.
+    fn counters(&self) -> Option<CameraCounters> {
+        None
+    }
+
+    /// The next notice the camera has for the operator (the camera found,
+    /// a setting it cannot do), if any.
+    fn take_notice(&mut self) -> Option<CameraNotice> {
+        None
     }
 }
 
@@ -95,6 +106,14 @@ impl FrameSource for CameraSource {
 
     fn live(&self) -> bool {
         self.backend.live()
+    }
+
+    fn counters(&self) -> Option<CameraCounters> {
+        self.backend.counters()
+    }
+
+    fn take_notice(&mut self) -> Option<CameraNotice> {
+        self.backend.take_notice()
     }
 }
 
@@ -235,9 +254,15 @@ pub fn open(spec: &SourceSpec, camera: &CameraSettings) -> Result<CameraSource, 
         SourceSpec::Replay(dir) => Box::new(ReplayBackend::open(dir)?),
         #[cfg(feature = "mmal")]
         SourceSpec::Mmal(options) => {
-            let config = options
+            let mut config = options
                 .resolve(camera.width, camera.height, camera.fps)
                 .map_err(SourceError)?;
+            config.mode = camera.mode;
+            config.controls = camera.controls;
+            config.orientation = camera.orientation;
+            config.lens = camera.lens;
+            config.focal_set = camera.focal_set;
+            config.centre_set = camera.centre_set;
             Box::new(MmalBackend::new(config))
         }
     };

@@ -117,6 +117,38 @@ impl fmt::Display for SourceError {
 
 impl std::error::Error for SourceError {}
 
+/// What a live camera counted since the daemon started (sent as
+/// NAMED_VALUE_INT with the link statistics).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct CameraCounters {
+    /// Non-intra frames whose vector buffer never came.
+    pub missing_vectors: u32,
+    /// Vector buffers with no coded frame before them.
+    pub unpaired_vectors: u32,
+    /// Intra frames (no vectors).
+    pub intra: u32,
+    /// Frames (or their vectors) dropped for an unknown PTS.
+    pub unknown_pts: u32,
+    /// Buffers the callback dropped because its ring was full.
+    pub overflows: u32,
+    /// Times the camera was started again after a failure.
+    pub restarts: u32,
+    /// Stalls: no buffer for the stall timeout.
+    pub stalls: u32,
+    /// MMAL error events.
+    pub errors: u32,
+}
+
+/// Something a camera tells the operator once (logged and sent as
+/// STATUSTEXT by the daemon): the camera found, a setting it cannot do.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct CameraNotice {
+    /// A warning (a setting not used as given) rather than information.
+    pub warning: bool,
+    /// The text.
+    pub text: String,
+}
+
 /// A camera, or a recording or simulation of one.
 pub trait VideoBackend: Send {
     /// What the backend captures.
@@ -144,6 +176,16 @@ pub trait VideoBackend: Send {
     /// error `next` may be called again to restart it.
     fn live(&self) -> bool {
         false
+    }
+
+    /// A live camera's counters.
+    fn counters(&self) -> Option<CameraCounters> {
+        None
+    }
+
+    /// The next notice the camera has for the operator, if any.
+    fn take_notice(&mut self) -> Option<CameraNotice> {
+        None
     }
 }
 

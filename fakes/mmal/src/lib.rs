@@ -9,7 +9,16 @@
 //! vectors (0x84, with a meaningless PTS). `FAKE_MMAL_FAULT` selects a
 //! fault: `no-vchiq`, `no-camera`, `missing:K` (frame K's vectors never
 //! come), `intra:K` (frame K is an intra frame), `unknown-pts:K`,
-//! `stall:K` (nothing after frame K).
+//! `stall:K` (nothing after frame K), `event-error:K` (after frame K an
+//! MMAL_EVENT_ERROR on the camera's control port, then nothing),
+//! `output-error:K` (the same event on the encoder's output port).
+//!
+//! `vc.camera_info` reports the camera `FAKE_MMAL_CAMERA` names: `imx219`
+//! (the default), `ov5647`, `none` (no camera), or any other sensor name.
+//! Every parameter set is checked as the camera checks it (known id, the
+//! parameter's size, its range; a frame rate the sensor mode cannot do
+//! fails the video port's format commit) and, when `FAKE_MMAL_LOG` names
+//! a file, written to it as one line `name value`.
 //!
 //! What it cannot show: the real firmware's timing, buffer sizes and
 //! error paths, the vectors' content, and the struct layout (it shares
@@ -35,6 +44,7 @@ use ffi::*;
 const ENOSYS: MMAL_STATUS_T = 4;
 const ENOENT: MMAL_STATUS_T = 5;
 const EINVAL: MMAL_STATUS_T = 3;
+const EIO: MMAL_STATUS_T = 7;
 const TIME_UNKNOWN: i64 = i64::MIN;
 
 /// A selected fault and the frame it hits.
@@ -47,6 +57,8 @@ enum Fault {
     Intra(u64),
     UnknownPts(u64),
     Stall(u64),
+    EventError(u64),
+    OutputError(u64),
 }
 
 fn fault() -> Fault {
@@ -60,6 +72,8 @@ fn fault() -> Fault {
         "intra" => Fault::Intra(k),
         "unknown-pts" => Fault::UnknownPts(k),
         "stall" => Fault::Stall(k),
+        "event-error" => Fault::EventError(k),
+        "output-error" => Fault::OutputError(k),
         _ => Fault::None,
     }
 }
@@ -96,13 +110,66 @@ struct Component {
     feeder: Option<(Arc<AtomicBool>, JoinHandle<()>)>,
     /// The camera component feeding this encoder (set by the connection).
     source: *mut Component,
+    /// The camera's sensor mode (MMAL_PARAMETER_CAMERA_CUSTOM_SENSOR_CONFIG).
+    mode: u32,
 }
 
 #[derive(Clone, Copy, PartialEq)]
 enum Kind {
     Camera,
+    CameraInfo,
     Encoder,
     Sink,
+}
+
+/// The camera `FAKE_MMAL_CAMERA` names: its name, size and the frame
+/// rates of its modes 1-7 (lowest, exclusive?, highest), from the
+/// camera modules' documented mode tables.
+struct FakeCamera {
+    name: String,
+    size: (u32, u32),
+    modes: &'static [(f64, bool, f64)],
+}
+
+const OV5647_MODES: &[(f64, bool, f64)] = &[
+    (1.0, false, 30.0),
+    (1.0, false, 15.0),
+    (1.0 / 6.0, false, 1.0),
+    (1.0, false, 42.0),
+    (1.0, false, 49.0),
+    (42.0, true, 60.0),
+    (60.0, true, 90.0),
+];
+const IMX219_MODES: &[(f64, bool, f64)] = &[
+    (0.1, false, 30.0),
+    (0.1, false, 15.0),
+    (0.1, false, 15.0),
+    (0.1, false, 40.0),
+    (0.1, false, 40.0),
+    (40.0, true, 90.0),
+    (40.0, true, 90.0),
+];
+
+fn camera() -> Option<FakeCamera> {
+    let name = std::env::var("FAKE_MMAL_CAMERA").unwrap_or_else(|_| "imx219".into());
+    let (size, modes) = match name.as_str() {
+        "none" => return None,
+        "imx219" => ((3280, 2464), IMX219_MODES),
+        "ov5647" => ((2592, 1944), OV5647_MODES),
+        _ => ((4056, 3040), &[][..]),
+    };
+    Some(FakeCamera { name, size, modes })
+}
+
+/// Appends `line` to `FAKE_MMAL_LOG`, if set.
+fn log(line: &str) {
+    use std::io::Write;
+    let Ok(path) = std::env::var("FAKE_MMAL_LOG") else {
+        return;
+    };
+    if let Ok(mut f) = std::fs::OpenOptions::new().create(true).append(true).open(path) {
+        let _ = writeln!(f, "{line}");
+    }
 }
 
 fn new_port(component: *mut MMAL_COMPONENT_T, buffer_size: u32) -> Box<Port> {
@@ -185,6 +252,8 @@ pub unsafe extern "C" fn mmal_component_create(
         (Kind::Encoder, 1, 1)
     } else if name == NULL_SINK {
         (Kind::Sink, 1, 0)
+    } else if name == CAMERA_INFO {
+        (Kind::CameraInfo, 0, 0)
     } else {
         return ENOENT;
     };
@@ -198,11 +267,15 @@ pub unsafe extern "C" fn mmal_component_create(
         output_ptrs: Vec::new(),
         feeder: None,
         source: ptr::null_mut(),
+        mode: 0,
     });
     let cp: *mut MMAL_COMPONENT_T = &mut c.c;
     c.control.port.component = cp;
     c.inputs = (0..inputs).map(|_| new_port(cp, 0)).collect();
     c.outputs = (0..outputs).map(|_| new_port(cp, 65536)).collect();
+    for (i, p) in c.outputs.iter_mut().enumerate() {
+        p.port.index = i as u16;
+    }
     c.input_ptrs = c.inputs.iter_mut().map(|p| &mut p.port as *mut _).collect();
     c.output_ptrs = c
         .outputs
@@ -238,9 +311,35 @@ pub unsafe extern "C" fn mmal_component_disable(c: *mut MMAL_COMPONENT_T) -> MMA
     MMAL_SUCCESS
 }
 
+/// The camera's video port refuses a rate its sensor mode cannot do.
 #[no_mangle]
-pub unsafe extern "C" fn mmal_port_format_commit(_port: *mut MMAL_PORT_T) -> MMAL_STATUS_T {
-    MMAL_SUCCESS
+pub unsafe extern "C" fn mmal_port_format_commit(port: *mut MMAL_PORT_T) -> MMAL_STATUS_T {
+    let c = component_of(port);
+    if c.kind != Kind::Camera || (*port).index != 1 {
+        return MMAL_SUCCESS;
+    }
+    let v = &*(*(*port).format).es;
+    let fps = f64::from(v.frame_rate.num) / f64::from(v.frame_rate.den.max(1));
+    log(&format!(
+        "video {}x{} {fps}",
+        v.crop.width, v.crop.height
+    ));
+    let Some(cam) = camera() else { return ENOENT };
+    let range = match (c.mode, cam.modes) {
+        (0, []) => (0.1, false, 30.0),
+        (0, _) => (0.1, false, 90.0),
+        (m, modes) => match modes.get(m as usize - 1) {
+            Some(r) => *r,
+            None => return EINVAL,
+        },
+    };
+    let (lo, open, hi) = range;
+    let ok = fps <= hi && if open { fps > lo } else { fps >= lo };
+    if ok {
+        MMAL_SUCCESS
+    } else {
+        EINVAL
+    }
 }
 
 #[no_mangle]
@@ -270,7 +369,39 @@ pub unsafe extern "C" fn mmal_port_parameter_set(
 ) -> MMAL_STATUS_T {
     let (id, size) = ((*param).id, (*param).size as usize);
     let boolean = || (*param.cast::<MMAL_PARAMETER_BOOLEAN_T>()).enable != 0;
+    let value = || (*param.cast::<MMAL_PARAMETER_UINT32_T>()).value;
+    let c = component_of(port);
+    let on_control = ptr::eq(port, &c.control.port);
+    let camera_output = c.kind == Kind::Camera && !on_control;
+    let checked = |name: &str, ok: bool| {
+        if size != 12 || !ok {
+            return EINVAL;
+        }
+        log(&format!("{name} {}", value()));
+        MMAL_SUCCESS
+    };
     match id {
+        MMAL_PARAMETER_CAMERA_CUSTOM_SENSOR_CONFIG if c.kind == Kind::Camera && on_control => {
+            let known = camera().is_some_and(|cam| value() as usize <= cam.modes.len());
+            let status = checked("sensor_mode", known);
+            if status == MMAL_SUCCESS {
+                c.mode = value();
+            }
+            return status;
+        }
+        MMAL_PARAMETER_ROTATION if camera_output => {
+            return checked("rotation", [0, 90, 180, 270].contains(&value()))
+        }
+        MMAL_PARAMETER_MIRROR if camera_output => return checked("mirror", value() <= 3),
+        MMAL_PARAMETER_EXPOSURE_MODE if on_control && c.kind == Kind::Camera => {
+            return checked("exposure", value() <= 12)
+        }
+        MMAL_PARAMETER_AWB_MODE if on_control && c.kind == Kind::Camera => {
+            return checked("awb", value() <= 10)
+        }
+        MMAL_PARAMETER_SHUTTER_SPEED if on_control && c.kind == Kind::Camera => {
+            return checked("shutter", true)
+        }
         MMAL_PARAMETER_CAPTURE if size == 12 => {
             port_of(port).capture = boolean();
             let cam = component_of(port);
@@ -285,7 +416,8 @@ pub unsafe extern "C" fn mmal_port_parameter_set(
             port_of(port).vectors = boolean()
         }
         MMAL_PARAMETER_CAMERA_CONFIG if size == size_of::<MMAL_PARAMETER_CAMERA_CONFIG_T>() => {}
-        MMAL_PARAMETER_PROFILE | MMAL_PARAMETER_INTRAPERIOD => {}
+        MMAL_PARAMETER_PROFILE if size == size_of::<MMAL_PARAMETER_VIDEO_PROFILE_T>() => {}
+        MMAL_PARAMETER_INTRAPERIOD if size == 12 => {}
         _ => return EINVAL,
     }
     MMAL_SUCCESS
@@ -295,9 +427,29 @@ use std::mem::size_of;
 
 #[no_mangle]
 pub unsafe extern "C" fn mmal_port_parameter_get(
-    _port: *mut MMAL_PORT_T,
+    port: *mut MMAL_PORT_T,
     param: *mut MMAL_PARAMETER_HEADER_T,
 ) -> MMAL_STATUS_T {
+    if (*param).id == MMAL_PARAMETER_CAMERA_INFO {
+        if component_of(port).kind != Kind::CameraInfo
+            || (*param).size as usize != size_of::<MMAL_PARAMETER_CAMERA_INFO_T>()
+        {
+            return EINVAL;
+        }
+        let info = &mut *param.cast::<MMAL_PARAMETER_CAMERA_INFO_T>();
+        info.num_cameras = 0;
+        if let Some(cam) = camera() {
+            info.num_cameras = 1;
+            let c = &mut info.cameras[0];
+            (c.max_width, c.max_height) = cam.size;
+            c.lens_present = 1;
+            c.camera_name = [0; 16];
+            for (d, b) in c.camera_name.iter_mut().zip(cam.name.bytes().take(15)) {
+                *d = b as c_char;
+            }
+        }
+        return MMAL_SUCCESS;
+    }
     if (*param).id == MMAL_PARAMETER_SYSTEM_TIME
         && (*param).size as usize == size_of::<MMAL_PARAMETER_UINT64_T>()
     {
@@ -458,6 +610,7 @@ pub unsafe extern "C" fn mmal_status_to_string(status: MMAL_STATUS_T) -> *const 
         ENOSYS => c"function not implemented",
         ENOENT => c"no such file or directory",
         EINVAL => c"invalid argument",
+        EIO => c"I/O error",
         _ => c"unknown",
     }
     .as_ptr()
@@ -481,6 +634,8 @@ pub unsafe extern "C" fn bcm_host_init() {}
 /// What the feeder thread needs (raw pointers into the component).
 struct Feed {
     port: *mut MMAL_PORT_T,
+    /// The camera's control port (for error events).
+    control: *mut MMAL_PORT_T,
     width: u32,
     height: u32,
     fps: f64,
@@ -495,7 +650,8 @@ unsafe fn maybe_start(c: &mut Component) {
         return;
     }
     let out = &mut *c.outputs[0];
-    let cam = &*c.source;
+    let cam = &mut *c.source;
+    let control: *mut MMAL_PORT_T = &mut cam.control.port;
     let video = &cam.outputs[1];
     if out.port.is_enabled == 0 || !video.capture {
         return;
@@ -503,6 +659,7 @@ unsafe fn maybe_start(c: &mut Component) {
     let (num, den) = (video.video.frame_rate.num, video.video.frame_rate.den);
     let feed = Feed {
         port: &mut out.port,
+        control,
         width: video.video.crop.width as u32,
         height: video.video.crop.height as u32,
         fps: f64::from(num) / f64::from(den.max(1)),
@@ -546,7 +703,20 @@ fn run_feed(feed: Feed, vectors: bool, stop: &AtomicBool) {
             }
             thread::sleep(Duration::from_millis(1));
         }
-        if stop.load(Ordering::Relaxed) || matches!(fault, Fault::Stall(k) if i > k) {
+        let silent = match fault {
+            Fault::Stall(k) => i > k,
+            Fault::EventError(k) | Fault::OutputError(k) => i > k,
+            _ => false,
+        };
+        if matches!(fault, Fault::EventError(k) if i == k + 1) {
+            // SAFETY: the control port lives while the encoder is connected.
+            unsafe { error_event(feed.control) };
+        }
+        if matches!(fault, Fault::OutputError(k) if i == k + 1) {
+            // SAFETY: as `emit`.
+            unsafe { output_error(feed.port) };
+        }
+        if stop.load(Ordering::Relaxed) || silent {
             if stop.load(Ordering::Relaxed) {
                 return;
             }
@@ -584,10 +754,48 @@ unsafe fn emit(port: *mut MMAL_PORT_T, flags: u32, pts: i64, data: &[u8]) {
     let h = h as *mut MMAL_BUFFER_HEADER_T;
     let len = data.len().min((*h).alloc_size as usize);
     ptr::copy_nonoverlapping(data.as_ptr(), (*h).data, len);
+    (*h).cmd = 0;
     (*h).length = len as u32;
     (*h).offset = 0;
     (*h).flags = flags;
     (*h).pts = pts;
     (*h).dts = pts;
+    cb(port, h);
+}
+
+/// Where event buffers go back to when released.
+static EVENTS: Queue = Queue(Mutex::new(VecDeque::new()));
+
+/// An MMAL_EVENT_ERROR buffer (data: the status EIO) to `port`'s callback,
+/// if the port is enabled.
+unsafe fn error_event(port: *mut MMAL_PORT_T) {
+    let p = port_of(port);
+    let (Some(cb), true) = (p.cb, (*port).is_enabled != 0) else {
+        return;
+    };
+    let data = Box::into_raw(Box::new(EIO.to_le_bytes())).cast::<u8>();
+    let mut h: MMAL_BUFFER_HEADER_T = std::mem::zeroed();
+    h.cmd = MMAL_EVENT_ERROR;
+    h.data = data;
+    h.alloc_size = 4;
+    h.length = 4;
+    h.priv_ = (&EVENTS as *const Queue).cast_mut().cast();
+    cb(port, Box::into_raw(Box::new(h)));
+}
+
+/// An MMAL_EVENT_ERROR in one of the buffers the client sent to the
+/// encoder's output `port`.
+unsafe fn output_error(port: *mut MMAL_PORT_T) {
+    let p = port_of(port);
+    let Some(cb) = p.cb else { return };
+    let Some(h) = p.sent.lock().unwrap().pop_front() else {
+        return;
+    };
+    let h = h as *mut MMAL_BUFFER_HEADER_T;
+    ptr::copy_nonoverlapping(EIO.to_le_bytes().as_ptr(), (*h).data, 4);
+    (*h).cmd = MMAL_EVENT_ERROR;
+    (*h).length = 4;
+    (*h).offset = 0;
+    (*h).flags = 0;
     cb(port, h);
 }

@@ -11,10 +11,13 @@ use std::ptr;
 
 use super::ffi::*;
 use super::pairing::{classify, BufferKind, FLAG_FRAME_END};
-use super::ring::{ring, Producer};
-use super::stream::{CmeStream, Stall};
-use super::{MmalConfig, CLOCK_REFRESH, START_TIMEOUT};
-use crate::camera::{PayloadKind, SourceError, VideoBackend, VideoFrame};
+use super::ring::{ring, Alarm, Producer};
+use super::sensor::{spec_for, CameraSpec, SensorMode};
+use super::stream::{CmeStream, StreamCounts, StreamError};
+use super::{Exposure, MmalConfig, CLOCK_REFRESH, START_TIMEOUT};
+use crate::camera::{
+    CameraCounters, CameraNotice, PayloadKind, SourceError, VideoBackend, VideoFrame,
+};
 use crate::estimation::frame::SensorFrame;
 use crate::estimation::motion::camera::CameraModel;
 use crate::platform::clock::monotonic_us;
@@ -38,6 +41,23 @@ pub struct MmalBackend {
     pipeline: Option<Box<Pipeline>>,
     /// Times the camera was started.
     pub starts: u32,
+    /// The camera found at the last start, as it runs.
+    running: Option<Running>,
+    /// Counts of the pipelines torn down.
+    past: CameraCounters,
+    /// Notices not yet taken by the daemon.
+    notices: Vec<CameraNotice>,
+    /// The camera found at the last start that was reported.
+    reported: Option<String>,
+}
+
+/// The camera found and how it runs.
+#[derive(Clone, Debug)]
+struct Running {
+    spec: &'static CameraSpec,
+    /// The configuration the camera runs (a value it cannot do clamped).
+    config: MmalConfig,
+    mode: Option<SensorMode>,
 }
 
 impl MmalBackend {
@@ -47,8 +67,127 @@ impl MmalBackend {
             config,
             pipeline: None,
             starts: 0,
+            running: None,
+            past: CameraCounters::default(),
+            notices: Vec::new(),
+            reported: None,
         }
     }
+
+    /// The camera found at the last start, if one was.
+    pub fn spec(&self) -> Option<&'static CameraSpec> {
+        self.running.as_ref().map(|r| r.spec)
+    }
+
+    /// Opens the graph, reporting the camera found (once, unless it
+    /// changes) and any setting it cannot do.
+    fn start(&mut self) -> Result<(), SourceError> {
+        self.starts += 1;
+        if self.starts > 1 {
+            self.past.restarts += 1;
+        }
+        let (pipeline, found) = Pipeline::open(&self.config)?;
+        let (running, warnings) = resolve(&self.config, found.spec);
+        let text = describe(&found, &running);
+        if self.reported.as_deref() != Some(text.as_str()) {
+            log::info!("{text}");
+            self.notices.push(CameraNotice {
+                warning: false,
+                text: text.clone(),
+            });
+            self.reported = Some(text);
+        }
+        for w in warnings {
+            self.notices.push(CameraNotice {
+                warning: true,
+                text: w,
+            });
+        }
+        let mut pipeline = pipeline;
+        // SAFETY: the graph was just built; the camera exists.
+        unsafe { pipeline.configure_and_start(&running)? };
+        self.running = Some(running);
+        self.pipeline = Some(pipeline);
+        Ok(())
+    }
+
+    /// Tears the graph down, keeping its counts.
+    fn stop(&mut self) -> StreamCounts {
+        let counts = self
+            .pipeline
+            .as_ref()
+            .map(|p| p.stream.counts())
+            .unwrap_or_default();
+        add(&mut self.past, &counts);
+        self.pipeline = None;
+        counts
+    }
+}
+
+/// Adds a pipeline's counts to `total`.
+fn add(total: &mut CameraCounters, c: &StreamCounts) {
+    total.missing_vectors += c.pairing.missing_vectors;
+    total.unpaired_vectors += c.pairing.unpaired_vectors;
+    total.intra += c.pairing.intra;
+    total.unknown_pts += c.pairing.unknown_pts;
+    total.overflows += c.overflows;
+}
+
+/// The configuration the camera found runs: the rate and mode checked
+/// against its table and, where it cannot do them, clamped to the
+/// nearest it can (each clamp a warning); the exposure time at most one
+/// frame interval.
+fn resolve(config: &MmalConfig, spec: &'static CameraSpec) -> (Running, Vec<String>) {
+    let mut warnings = Vec::new();
+    let mut run = *config;
+    let choice = match spec.check(run.width, run.height, run.fps, run.mode) {
+        Ok(c) => c,
+        Err(e) => {
+            let (fps, mode) = spec.nearest(run.width, run.height, run.fps, run.mode);
+            warnings.push(format!(
+                "camera: {e}: running CAM_MODE {mode} at {fps} fps instead"
+            ));
+            run.fps = fps;
+            run.mode = mode;
+            // `nearest` returns what `check` accepts.
+            spec.check(run.width, run.height, fps, mode)
+                .unwrap_or(super::sensor::ModeChoice { mode: None, fps })
+        }
+    };
+    let frame_us = (1e6 / run.fps) as u32;
+    if run.controls.shutter_us > frame_us {
+        warnings.push(format!(
+            "camera: CAM_SHUTTER {} us is longer than a frame at {} fps: {frame_us} us",
+            run.controls.shutter_us, run.fps
+        ));
+        run.controls.shutter_us = frame_us;
+    }
+    let running = Running {
+        spec,
+        config: run,
+        mode: choice.mode,
+    };
+    (running, warnings)
+}
+
+/// "camera: IMX219 (v2), 3280x2464, mode 4 (…), 480x480 at 30 fps".
+fn describe(found: &Found, run: &Running) -> String {
+    let c = &run.config;
+    let mode = match &run.mode {
+        Some(m) => m.to_string(),
+        None => "mode chosen by the firmware".into(),
+    };
+    let name = match run.spec.sensor {
+        super::sensor::Sensor::Unknown => format!(
+            "unknown sensor {:?} (at most {} fps, no mode table, focal length from CAM_FX/CAM_FY)",
+            found.name, run.spec.max_fps
+        ),
+        _ => run.spec.label.to_string(),
+    };
+    format!(
+        "camera: {name}, {}x{}, {mode}, {}x{} at {} fps",
+        found.max_width, found.max_height, c.width, c.height, c.fps
+    )
 }
 
 impl VideoBackend for MmalBackend {
@@ -69,43 +208,93 @@ impl VideoBackend for MmalBackend {
         samples.range.clear();
         samples.gyro_present = false;
         samples.temperature_c = None;
-        let pipeline = match &mut self.pipeline {
-            Some(p) => p,
-            None => {
-                self.starts += 1;
-                self.pipeline.insert(Pipeline::open(&self.config)?)
-            }
+        if self.pipeline.is_none() {
+            self.start()?;
+        }
+        let stall = match &self.running {
+            Some(r) => r.config.stall_timeout(),
+            None => self.config.stall_timeout(),
+        };
+        let Some(pipeline) = self.pipeline.as_mut() else {
+            return Err(SourceError("mmal: camera not started".into()));
         };
         pipeline.refresh_clock();
         let timeout = if pipeline.delivered == 0 {
             START_TIMEOUT
         } else {
-            self.config.stall_timeout()
+            stall
         };
-        match pipeline.stream.next(video, timeout) {
+        let error = match pipeline.stream.next(video, timeout) {
             Ok(()) => {
                 pipeline.delivered += 1;
-                Ok(true)
+                return Ok(true);
             }
-            Err(Stall(d)) => {
-                let counts = pipeline.stream.counts();
-                self.pipeline = None;
-                Err(SourceError(format!(
+            Err(e) => e,
+        };
+        let counts = self.stop();
+        Err(SourceError(match error {
+            StreamError::Stall(d) => {
+                self.past.stalls += 1;
+                format!(
                     "mmal: no buffer from the encoder for {} ms; camera stopped \
                      for a restart ({counts:?})",
                     d.as_millis()
-                )))
+                )
             }
-        }
+            StreamError::Event(status) => {
+                self.past.errors += 1;
+                format!(
+                    "mmal: camera error event: {} ({status}); camera stopped for a restart",
+                    status_text(status)
+                )
+            }
+        }))
     }
 
     fn camera(&self) -> Option<CameraModel> {
-        None
+        let run = self.running.as_ref()?;
+        let c = &run.config;
+        let mut model = c.lens;
+        if !c.centre_set {
+            model.intrinsics.cx = (c.width as f32 - 1.0) * 0.5;
+            model.intrinsics.cy = (c.height as f32 - 1.0) * 0.5;
+        }
+        if !c.focal_set {
+            let f = run.spec.focal_px(run.mode.as_ref()?, c.width, c.height)?;
+            model.intrinsics.fx = f;
+            model.intrinsics.fy = f;
+        }
+        Some(model)
     }
 
     fn live(&self) -> bool {
         true
     }
+
+    fn counters(&self) -> Option<CameraCounters> {
+        let mut total = self.past;
+        if let Some(p) = &self.pipeline {
+            add(&mut total, &p.stream.counts());
+        }
+        Some(total)
+    }
+
+    fn take_notice(&mut self) -> Option<CameraNotice> {
+        if self.notices.is_empty() {
+            None
+        } else {
+            Some(self.notices.remove(0))
+        }
+    }
+}
+
+/// The camera `vc.camera_info` reports.
+#[derive(Clone, Debug)]
+struct Found {
+    name: String,
+    max_width: u32,
+    max_height: u32,
+    spec: &'static CameraSpec,
 }
 
 /// What the encoder's buffer callback works with (reached through the
@@ -114,6 +303,7 @@ impl VideoBackend for MmalBackend {
 struct Callback {
     tx: Producer,
     pool: *mut MMAL_POOL_T,
+    alarm: Alarm,
 }
 
 /// The running component graph. Fields are null until created; `Drop`
@@ -127,8 +317,11 @@ struct Pipeline {
     video: *mut MMAL_CONNECTION_T,
     pool: *mut MMAL_POOL_T,
     output_enabled: bool,
+    control_enabled: bool,
     capturing: bool,
     callback: Box<Callback>,
+    /// The camera control port's callback state (its `userdata`).
+    control_alarm: Box<Alarm>,
     stream: CmeStream,
     /// Frames delivered since the start.
     delivered: u64,
@@ -154,6 +347,19 @@ fn check(status: MMAL_STATUS_T, what: &str) -> Result<(), SourceError> {
         }
     };
     Err(SourceError(format!("mmal: {what}: {text} ({status})")))
+}
+
+/// MMAL's text for `status`.
+fn status_text(status: MMAL_STATUS_T) -> String {
+    // SAFETY: mmal_status_to_string returns a static string or null.
+    unsafe {
+        let s = mmal_status_to_string(status);
+        if s.is_null() {
+            "unknown status".into()
+        } else {
+            CStr::from_ptr(s).to_string_lossy().into_owned()
+        }
+    }
 }
 
 /// Output port `i` of `c`, if it has one.
@@ -200,10 +406,115 @@ unsafe fn set_bool(
     set(port, &p, what)
 }
 
+/// Sets a `MMAL_PARAMETER_UINT32_T` parameter.
+///
+/// # Safety
+/// `port` is a live port.
+unsafe fn set_u32(
+    port: *mut MMAL_PORT_T,
+    id: u32,
+    value: u32,
+    what: &str,
+) -> Result<(), SourceError> {
+    let p = MMAL_PARAMETER_UINT32_T {
+        hdr: MMAL_PARAMETER_HEADER_T::of::<MMAL_PARAMETER_UINT32_T>(id),
+        value,
+    };
+    set(port, &p, what)
+}
+
+/// Sets a parameter of the `MMAL_PARAMETER_INT32_T` layout (also the
+/// one-enum parameters: exposure mode, AWB mode, mirror).
+///
+/// # Safety
+/// `port` is a live port.
+unsafe fn set_u32_as_i32(
+    port: *mut MMAL_PORT_T,
+    id: u32,
+    value: u32,
+    what: &str,
+) -> Result<(), SourceError> {
+    let p = MMAL_PARAMETER_INT32_T {
+        hdr: MMAL_PARAMETER_HEADER_T::of::<MMAL_PARAMETER_INT32_T>(id),
+        value: value as i32,
+    };
+    set(port, &p, what)
+}
+
+/// Asks `vc.camera_info` which camera is connected.
+///
+/// # Safety
+/// The VideoCore service is up.
+unsafe fn detect() -> Result<Found, SourceError> {
+    let mut info_c: *mut MMAL_COMPONENT_T = ptr::null_mut();
+    check(
+        mmal_component_create(CAMERA_INFO.as_ptr(), &mut info_c),
+        "vc.camera_info (a firmware without the camera stack: start_x.elf)",
+    )?;
+    let mut info: MMAL_PARAMETER_CAMERA_INFO_T = std::mem::zeroed();
+    info.hdr =
+        MMAL_PARAMETER_HEADER_T::of::<MMAL_PARAMETER_CAMERA_INFO_T>(MMAL_PARAMETER_CAMERA_INFO);
+    let status = mmal_port_parameter_get((*info_c).control, &mut info.hdr);
+    mmal_component_destroy(info_c);
+    check(status, "reading the camera information")?;
+    if info.num_cameras == 0 {
+        return Err(SourceError(
+            "mmal: no camera found (vc.camera_info reports none: check the ribbon cable \
+             and start_x=1)"
+                .into(),
+        ));
+    }
+    let cam = &info.cameras[0];
+    let bytes: Vec<u8> = cam
+        .camera_name
+        .iter()
+        .take_while(|&&c| c != 0)
+        .map(|&c| c as u8)
+        .collect();
+    let name = String::from_utf8_lossy(&bytes).into_owned();
+    Ok(Found {
+        spec: spec_for(&name),
+        name,
+        max_width: cam.max_width,
+        max_height: cam.max_height,
+    })
+}
+
+/// The camera control port's callback (a VideoCore thread): an error
+/// event raises the ring's alarm with its status. Every event buffer
+/// goes back to MMAL.
+unsafe extern "C" fn control_event(port: *mut MMAL_PORT_T, buffer: *mut MMAL_BUFFER_HEADER_T) {
+    let alarm = (*port).userdata.cast::<Alarm>();
+    if !alarm.is_null() {
+        raise_if_error(&*alarm, buffer);
+    }
+    mmal_buffer_header_release(buffer);
+}
+
+/// Raises `alarm` when `buffer` is an MMAL_EVENT_ERROR (its data the
+/// status).
+///
+/// # Safety
+/// `buffer` is a live buffer header.
+unsafe fn raise_if_error(alarm: &Alarm, buffer: *mut MMAL_BUFFER_HEADER_T) {
+    let b = &*buffer;
+    if b.cmd != MMAL_EVENT_ERROR {
+        return;
+    }
+    let status = if !b.data.is_null() && b.length as usize >= 4 {
+        ptr::read_unaligned(b.data.add(b.offset as usize).cast::<u32>())
+    } else {
+        0
+    };
+    alarm.raise(status);
+}
+
 impl Pipeline {
-    /// Builds and starts the graph.
-    fn open(config: &MmalConfig) -> Result<Box<Self>, SourceError> {
+    /// Starts the VideoCore service and finds the camera; the graph is
+    /// built by [`Pipeline::configure_and_start`].
+    fn open(config: &MmalConfig) -> Result<(Box<Self>, Found), SourceError> {
         let (tx, rx) = ring(RING_SLOTS, config.frame_bytes());
+        let alarm = rx.alarm();
         let mut p = Box::new(Self {
             vc: false,
             camera: ptr::null_mut(),
@@ -213,29 +524,40 @@ impl Pipeline {
             video: ptr::null_mut(),
             pool: ptr::null_mut(),
             output_enabled: false,
+            control_enabled: false,
             capturing: false,
             callback: Box::new(Callback {
                 tx,
                 pool: ptr::null_mut(),
+                alarm: alarm.clone(),
             }),
+            control_alarm: Box::new(alarm),
             stream: CmeStream::new(rx, config.width, config.height),
             delivered: 0,
         });
-        // SAFETY: every pointer used below was returned by MMAL for the
-        // component or port it belongs to and is checked before use;
-        // `Drop` releases what was created if a step fails.
-        unsafe {
+        // SAFETY: MMAL's own initialisation and a short-lived component.
+        let found = unsafe {
             p.start_videocore()?;
-            p.create_camera(config)?;
-            p.create_sink()?;
-            p.create_encoder()?;
-            p.connect_encoder()?;
-            p.start_output()?;
-        }
-        p.refresh_clock();
-        // SAFETY: the camera exists (created above).
-        unsafe { p.start_capture()? };
-        Ok(p)
+            detect()?
+        };
+        Ok((p, found))
+    }
+
+    /// Builds the graph for `run` and starts the capture.
+    ///
+    /// # Safety
+    /// The VideoCore service is up ([`Pipeline::open`]).
+    unsafe fn configure_and_start(&mut self, run: &Running) -> Result<(), SourceError> {
+        // Every pointer used below was returned by MMAL for the component
+        // or port it belongs to and is checked before use; `Drop` releases
+        // what was created if a step fails.
+        self.create_camera(run)?;
+        self.create_sink()?;
+        self.create_encoder()?;
+        self.connect_encoder()?;
+        self.start_output()?;
+        self.refresh_clock();
+        self.start_capture()
     }
 
     unsafe fn start_videocore(&mut self) -> Result<(), SourceError> {
@@ -249,13 +571,27 @@ impl Pipeline {
         Ok(())
     }
 
-    unsafe fn create_camera(&mut self, config: &MmalConfig) -> Result<(), SourceError> {
+    unsafe fn create_camera(&mut self, run: &Running) -> Result<(), SourceError> {
+        let config = &run.config;
         check(
             mmal_component_create(CAMERA.as_ptr(), &mut self.camera),
             "vc.ril.camera (no camera found, the camera not enabled (start_x=1) \
              or too little GPU memory)",
         )?;
         let cam = self.camera;
+        let mode = run.mode.map_or(0, |m| m.number);
+        set_u32(
+            (*cam).control,
+            MMAL_PARAMETER_CAMERA_CUSTOM_SENSOR_CONFIG,
+            mode,
+            "sensor mode",
+        )?;
+        (*(*cam).control).userdata = (&*self.control_alarm as *const Alarm).cast_mut().cast();
+        check(
+            mmal_port_enable((*cam).control, Some(control_event)),
+            "enabling the camera control port",
+        )?;
+        self.control_enabled = true;
         let preview = output(cam, CAMERA_PREVIEW_PORT);
         let video = output(cam, CAMERA_VIDEO_PORT);
         let (Some(preview), Some(video)) = (preview, video) else {
@@ -286,7 +622,48 @@ impl Pipeline {
             check(mmal_port_format_commit(port), what)?;
         }
         (*video).buffer_num = (*video).buffer_num.max(CAMERA_FRAMES);
-        check(mmal_component_enable(cam), "enabling the camera")
+        check(mmal_component_enable(cam), "enabling the camera")?;
+        self.set_orientation(run)?;
+        self.set_controls(run)
+    }
+
+    /// Flips and rotation, on every camera output (as raspicam does).
+    unsafe fn set_orientation(&mut self, run: &Running) -> Result<(), SourceError> {
+        let o = run.config.orientation;
+        let mirror = u32::from(o.hflip) * MMAL_PARAM_MIRROR_HORIZONTAL
+            + u32::from(o.vflip) * MMAL_PARAM_MIRROR_VERTICAL;
+        for i in 0..(*self.camera).output_num as usize {
+            let Some(port) = output(self.camera, i) else {
+                continue;
+            };
+            set_u32_as_i32(port, MMAL_PARAMETER_ROTATION, o.rotation, "rotation")?;
+            set_u32_as_i32(port, MMAL_PARAMETER_MIRROR, mirror, "flip")?;
+        }
+        Ok(())
+    }
+
+    /// Exposure and white balance on the camera's control port.
+    unsafe fn set_controls(&mut self, run: &Running) -> Result<(), SourceError> {
+        let c = run.config.controls;
+        let control = (*self.camera).control;
+        let exposure = match c.exposure {
+            Exposure::Auto => MMAL_PARAM_EXPOSUREMODE_AUTO,
+            Exposure::Sports => MMAL_PARAM_EXPOSUREMODE_SPORTS,
+            Exposure::Off => MMAL_PARAM_EXPOSUREMODE_OFF,
+        };
+        set_u32_as_i32(
+            control,
+            MMAL_PARAMETER_EXPOSURE_MODE,
+            exposure,
+            "exposure mode",
+        )?;
+        set_u32_as_i32(control, MMAL_PARAMETER_AWB_MODE, c.awb, "white balance")?;
+        set_u32(
+            control,
+            MMAL_PARAMETER_SHUTTER_SPEED,
+            c.shutter_us,
+            "shutter speed",
+        )
     }
 
     unsafe fn create_sink(&mut self) -> Result<(), SourceError> {
@@ -463,6 +840,13 @@ unsafe extern "C" fn encoder_output(port: *mut MMAL_PORT_T, buffer: *mut MMAL_BU
     }
     let ctx = &mut *ctx;
     let b = &*buffer;
+    if b.cmd != 0 {
+        // An event, not data: an error ends the stream; others are
+        // returned unread.
+        raise_if_error(&ctx.alarm, buffer);
+        mmal_buffer_header_release(buffer);
+        return;
+    }
     let vectors = classify(b.flags) == BufferKind::Vectors;
     if vectors && !b.data.is_null() && mmal_buffer_header_mem_lock(buffer) == MMAL_SUCCESS {
         let data = std::slice::from_raw_parts(b.data.add(b.offset as usize), b.length as usize);
@@ -500,6 +884,11 @@ impl Drop for Pipeline {
             };
             if let (true, Some(out)) = (self.output_enabled, out) {
                 mmal_port_disable(out);
+            }
+            if self.control_enabled {
+                let control = (*self.camera).control;
+                mmal_port_disable(control);
+                (*control).userdata = ptr::null_mut();
             }
             for conn in [self.video, self.preview] {
                 if !conn.is_null() {

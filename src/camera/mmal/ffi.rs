@@ -35,6 +35,24 @@ pub const MMAL_PARAMETER_GROUP_CAMERA: u32 = 1 << 16;
 pub const MMAL_PARAMETER_GROUP_VIDEO: u32 = 2 << 16;
 /// Common group, 13th: takes `MMAL_PARAMETER_UINT64_T` (STC µs).
 pub const MMAL_PARAMETER_SYSTEM_TIME: u32 = 13;
+/// Camera group: `MMAL_PARAMETER_ROTATION` (`MMAL_PARAMETER_INT32_T`, per
+/// output port).
+pub const MMAL_PARAMETER_ROTATION: u32 = MMAL_PARAMETER_GROUP_CAMERA + 0x02;
+/// Camera group: `MMAL_PARAMETER_AWB_MODE` (`MMAL_PARAMETER_AWBMODE_T`).
+pub const MMAL_PARAMETER_AWB_MODE: u32 = MMAL_PARAMETER_GROUP_CAMERA + 0x05;
+/// Camera group: `MMAL_PARAMETER_MIRROR` (`MMAL_PARAMETER_MIRROR_T`, per
+/// output port).
+pub const MMAL_PARAMETER_MIRROR: u32 = MMAL_PARAMETER_GROUP_CAMERA + 0x0f;
+/// Camera group: `MMAL_PARAMETER_EXPOSURE_MODE` (`MMAL_PARAMETER_EXPOSUREMODE_T`).
+pub const MMAL_PARAMETER_EXPOSURE_MODE: u32 = MMAL_PARAMETER_GROUP_CAMERA + 0x12;
+/// Camera group: `MMAL_PARAMETER_CAMERA_INFO` (`MMAL_PARAMETER_CAMERA_INFO_T`,
+/// on `vc.camera_info`'s control port).
+pub const MMAL_PARAMETER_CAMERA_INFO: u32 = MMAL_PARAMETER_GROUP_CAMERA + 0x1c;
+/// Camera group: `MMAL_PARAMETER_CAMERA_CUSTOM_SENSOR_CONFIG` (uint32: the
+/// sensor mode, 0 = automatic).
+pub const MMAL_PARAMETER_CAMERA_CUSTOM_SENSOR_CONFIG: u32 = MMAL_PARAMETER_GROUP_CAMERA + 0x37;
+/// Camera group: `MMAL_PARAMETER_SHUTTER_SPEED` (uint32, µs; 0 = auto).
+pub const MMAL_PARAMETER_SHUTTER_SPEED: u32 = MMAL_PARAMETER_GROUP_CAMERA + 0x43;
 /// Camera group: `MMAL_PARAMETER_CAPTURE` (boolean, on the video port).
 pub const MMAL_PARAMETER_CAPTURE: u32 = MMAL_PARAMETER_GROUP_CAMERA + 0x11;
 /// Camera group: `MMAL_PARAMETER_CAMERA_CONFIG`.
@@ -45,6 +63,25 @@ pub const MMAL_PARAMETER_PROFILE: u32 = MMAL_PARAMETER_GROUP_VIDEO + 0x02;
 pub const MMAL_PARAMETER_INTRAPERIOD: u32 = MMAL_PARAMETER_GROUP_VIDEO + 0x03;
 /// Video group: `MMAL_PARAMETER_VIDEO_ENCODE_INLINE_VECTORS` (boolean).
 pub const MMAL_PARAMETER_VIDEO_ENCODE_INLINE_VECTORS: u32 = MMAL_PARAMETER_GROUP_VIDEO + 0x2c;
+
+/// `MMAL_EVENT_ERROR`: an event buffer whose data is a `MMAL_STATUS_T`.
+pub const MMAL_EVENT_ERROR: u32 = fourcc(*b"ERRO");
+
+/// `MMAL_PARAM_EXPOSUREMODE_T` values used.
+pub const MMAL_PARAM_EXPOSUREMODE_OFF: u32 = 0;
+pub const MMAL_PARAM_EXPOSUREMODE_AUTO: u32 = 1;
+pub const MMAL_PARAM_EXPOSUREMODE_SPORTS: u32 = 6;
+/// `MMAL_PARAM_AWBMODE_HORIZON`, the last AWB mode piflow offers
+/// (0 off, 1 auto, 2 sunlight … 9 horizon: the enum's order).
+pub const MMAL_PARAM_AWBMODE_HORIZON: u32 = 9;
+/// `MMAL_PARAM_MIRROR_T`: 0 none, 1 vertical, 2 horizontal, 3 both.
+pub const MMAL_PARAM_MIRROR_VERTICAL: u32 = 1;
+pub const MMAL_PARAM_MIRROR_HORIZONTAL: u32 = 2;
+
+/// `MMAL_PARAMETER_CAMERA_INFO_MAX_CAMERAS`, `_MAX_FLASHES`, `_MAX_STR_LEN`.
+pub const MMAL_PARAMETER_CAMERA_INFO_MAX_CAMERAS: usize = 4;
+pub const MMAL_PARAMETER_CAMERA_INFO_MAX_FLASHES: usize = 2;
+pub const MMAL_PARAMETER_CAMERA_INFO_MAX_STR_LEN: usize = 16;
 
 /// `MMAL_PARAM_TIMESTAMP_MODE_RAW_STC`.
 pub const MMAL_PARAM_TIMESTAMP_MODE_RAW_STC: u32 = 1;
@@ -245,6 +282,36 @@ pub struct MMAL_PARAMETER_BOOLEAN_T {
     pub enable: MMAL_BOOL_T,
 }
 
+/// `MMAL_PARAMETER_INT32_T` (also the layout of the one-enum parameters:
+/// `MMAL_PARAMETER_EXPOSUREMODE_T`, `_AWBMODE_T`, `_MIRROR_T`).
+#[repr(C)]
+pub struct MMAL_PARAMETER_INT32_T {
+    pub hdr: MMAL_PARAMETER_HEADER_T,
+    pub value: i32,
+}
+
+/// `MMAL_PARAMETER_CAMERA_INFO_CAMERA_T`.
+#[repr(C)]
+#[derive(Clone, Copy)]
+pub struct MMAL_PARAMETER_CAMERA_INFO_CAMERA_T {
+    pub port_id: u32,
+    pub max_width: u32,
+    pub max_height: u32,
+    pub lens_present: MMAL_BOOL_T,
+    pub camera_name: [c_char; MMAL_PARAMETER_CAMERA_INFO_MAX_STR_LEN],
+}
+
+/// `MMAL_PARAMETER_CAMERA_INFO_T`.
+#[repr(C)]
+pub struct MMAL_PARAMETER_CAMERA_INFO_T {
+    pub hdr: MMAL_PARAMETER_HEADER_T,
+    pub num_cameras: u32,
+    pub num_flashes: u32,
+    pub cameras: [MMAL_PARAMETER_CAMERA_INFO_CAMERA_T; MMAL_PARAMETER_CAMERA_INFO_MAX_CAMERAS],
+    /// `MMAL_PARAMETER_CAMERA_INFO_FLASH_T` (one enum each).
+    pub flashes: [u32; MMAL_PARAMETER_CAMERA_INFO_MAX_FLASHES],
+}
+
 /// `MMAL_PARAMETER_VIDEO_PROFILE_T` with its one-element `profile` array.
 #[repr(C)]
 pub struct MMAL_PARAMETER_VIDEO_PROFILE_T {
@@ -257,6 +324,8 @@ pub struct MMAL_PARAMETER_VIDEO_PROFILE_T {
 pub const CAMERA: &std::ffi::CStr = c"vc.ril.camera";
 pub const VIDEO_ENCODER: &std::ffi::CStr = c"vc.ril.video_encode";
 pub const NULL_SINK: &std::ffi::CStr = c"vc.null_sink";
+/// `MMAL_COMPONENT_DEFAULT_CAMERA_INFO`.
+pub const CAMERA_INFO: &std::ffi::CStr = c"vc.camera_info";
 
 /// The camera's output ports.
 pub const CAMERA_PREVIEW_PORT: usize = 0;
@@ -347,6 +416,9 @@ mod layout {
     layout!(MMAL_PARAMETER_UINT32_T, 12, 4, value @ 8);
     layout!(MMAL_PARAMETER_BOOLEAN_T, 12, 4, enable @ 8);
     layout!(MMAL_PARAMETER_VIDEO_PROFILE_T, 16, 4, profile @ 8, level @ 12);
+    layout!(MMAL_PARAMETER_INT32_T, 12, 4, value @ 8);
+    layout!(MMAL_PARAMETER_CAMERA_INFO_CAMERA_T, 32, 4, max_width @ 4, max_height @ 8, lens_present @ 12, camera_name @ 16);
+    layout!(MMAL_PARAMETER_CAMERA_INFO_T, 152, 4, num_cameras @ 8, num_flashes @ 12, cameras @ 16, flashes @ 144);
 }
 
 #[cfg(test)]
@@ -364,5 +436,13 @@ mod tests {
         assert_eq!(MMAL_PARAMETER_PROFILE, 0x20002);
         assert_eq!(MMAL_PARAMETER_INTRAPERIOD, 0x20003);
         assert_eq!(MMAL_PARAMETER_VIDEO_ENCODE_INLINE_VECTORS, 0x2002c);
+        assert_eq!(MMAL_PARAMETER_ROTATION, 0x10002);
+        assert_eq!(MMAL_PARAMETER_AWB_MODE, 0x10005);
+        assert_eq!(MMAL_PARAMETER_MIRROR, 0x1000f);
+        assert_eq!(MMAL_PARAMETER_EXPOSURE_MODE, 0x10012);
+        assert_eq!(MMAL_PARAMETER_CAMERA_INFO, 0x1001c);
+        assert_eq!(MMAL_PARAMETER_CAMERA_CUSTOM_SENSOR_CONFIG, 0x10037);
+        assert_eq!(MMAL_PARAMETER_SHUTTER_SPEED, 0x10043);
+        assert_eq!(MMAL_EVENT_ERROR, 0x4f52_5245);
     }
 }

@@ -24,6 +24,7 @@ pub use backend::MmalBackend;
 use std::time::Duration;
 
 use crate::estimation::flow::cme;
+use crate::estimation::motion::camera::CameraModel;
 
 /// Frame-size and rate options of `--source mmal:…`; unset ones come from
 /// the camera settings (IMAGE_WIDTH/HEIGHT, CAM_FPS).
@@ -81,6 +82,52 @@ pub const START_TIMEOUT: Duration = Duration::from_secs(3);
 /// How often the STC mapping is refreshed.
 pub const CLOCK_REFRESH: Duration = Duration::from_secs(1);
 
+/// Exposure mode (CAM_EXPOSURE).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Exposure {
+    /// The firmware's automatic exposure.
+    #[default]
+    Auto,
+    /// Automatic, preferring short exposures (less motion blur).
+    Sports,
+    /// Exposure and gains frozen where the automatic control left them.
+    Off,
+}
+
+impl Exposure {
+    /// CAM_EXPOSURE's value: 0 auto, 1 sports, 2 off (anything else: auto).
+    pub fn from_param(v: i64) -> Self {
+        match v {
+            1 => Self::Sports,
+            2 => Self::Off,
+            _ => Self::Auto,
+        }
+    }
+}
+
+/// Exposure and white balance: what may change while the camera runs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct CameraControls {
+    /// Fixed exposure time, µs; 0: automatic (CAM_SHUTTER).
+    pub shutter_us: u32,
+    /// Exposure mode (CAM_EXPOSURE).
+    pub exposure: Exposure,
+    /// AWB mode, MMAL_PARAM_AWBMODE_T's order: 0 off, 1 auto … 9 horizon
+    /// (CAM_AWB).
+    pub awb: u32,
+}
+
+/// How the image is turned: set once, for the way the camera is mounted.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Orientation {
+    /// Mirror left-right (CAM_HFLIP).
+    pub hflip: bool,
+    /// Mirror top-bottom (CAM_VFLIP).
+    pub vflip: bool,
+    /// Rotation, degrees: 0, 90, 180 or 270 (CAM_ROT).
+    pub rotation: u32,
+}
+
 /// A validated camera configuration.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct MmalConfig {
@@ -90,6 +137,20 @@ pub struct MmalConfig {
     pub height: u32,
     /// Frames per second.
     pub fps: f32,
+    /// Sensor mode (CAM_MODE): 0 piflow picks, 1–7 the camera's.
+    pub mode: u32,
+    /// Exposure and white balance.
+    pub controls: CameraControls,
+    /// Flips and rotation.
+    pub orientation: Orientation,
+    /// The lens as the CAM_* parameters give it.
+    pub lens: CameraModel,
+    /// CAM_FX/CAM_FY were set (config file, MAVLink or command line):
+    /// otherwise the focal length comes from the camera's mode table.
+    pub focal_set: bool,
+    /// CAM_CX/CAM_CY were set: otherwise the principal point is the
+    /// frame's centre.
+    pub centre_set: bool,
 }
 
 impl MmalConfig {
@@ -106,7 +167,20 @@ impl MmalConfig {
         if !(1.0..=MAX_FPS).contains(&fps) {
             return Err(format!("mmal: fps {fps}: must be 1 to {MAX_FPS}"));
         }
-        Ok(Self { width, height, fps })
+        Ok(Self {
+            width,
+            height,
+            fps,
+            mode: 0,
+            controls: CameraControls {
+                awb: 1,
+                ..CameraControls::default()
+            },
+            orientation: Orientation::default(),
+            lens: CameraModel::default(),
+            focal_set: false,
+            centre_set: false,
+        })
     }
 
     /// Bytes of one CME vector buffer.

@@ -1,10 +1,11 @@
 //! The preallocated ring between the encoder's buffer callback (a
 //! VideoCore thread, which must neither block nor allocate) and the frame
 //! thread. Single producer, single consumer, lock-free; the producer wakes
-//! the consumer with `Thread::unpark`.
+//! the consumer with `Thread::unpark`. Any callback may also raise the
+//! ring's [`Alarm`] (an MMAL error event), which ends the consumer's wait.
 
 use std::cell::UnsafeCell;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU32, AtomicUsize, Ordering};
 use std::sync::{Arc, OnceLock};
 use std::thread::{self, Thread};
 use std::time::{Duration, Instant};
@@ -29,6 +30,18 @@ struct Inner {
     /// Slots read (consumer side).
     tail: AtomicUsize,
     consumer: OnceLock<Thread>,
+    /// Buffers dropped because the ring was full.
+    overflows: AtomicU32,
+    /// The status of the first error event raised (0: none).
+    alarm: AtomicU32,
+}
+
+impl Inner {
+    fn wake(&self) {
+        if let Some(t) = self.consumer.get() {
+            t.unpark();
+        }
+    }
 }
 
 // SAFETY: a slot is written only by the one producer while it is outside
@@ -82,6 +95,8 @@ pub fn ring(slots: usize, bytes: usize) -> (Producer, Consumer) {
         head: AtomicUsize::new(0),
         tail: AtomicUsize::new(0),
         consumer: OnceLock::new(),
+        overflows: AtomicU32::new(0),
+        alarm: AtomicU32::new(0),
     });
     (
         Producer {
@@ -102,6 +117,7 @@ impl Producer {
         let tail = inner.tail.load(Ordering::Acquire);
         if head.wrapping_sub(tail) >= inner.slots.len() {
             self.lost = true;
+            inner.overflows.fetch_add(1, Ordering::Relaxed);
             return false;
         }
         // SAFETY: slot `head` is outside [tail, head): the consumer does not
@@ -115,16 +131,55 @@ impl Producer {
         slot.pts_us = pts_us;
         slot.after_loss = std::mem::take(&mut self.lost);
         inner.head.store(head.wrapping_add(1), Ordering::Release);
-        if let Some(t) = inner.consumer.get() {
-            t.unpark();
-        }
+        inner.wake();
         true
     }
 }
 
+/// Raises an error on the ring from any thread (an MMAL callback): the
+/// consumer's wait ends at once. Never blocks or allocates.
+#[derive(Clone)]
+pub struct Alarm {
+    inner: Arc<Inner>,
+}
+
+impl Alarm {
+    /// Records `status` (the first one raised is kept; 0 counts as 1) and
+    /// wakes the consumer.
+    pub fn raise(&self, status: u32) {
+        let _ = self.inner.alarm.compare_exchange(
+            0,
+            status.max(1),
+            Ordering::AcqRel,
+            Ordering::Acquire,
+        );
+        self.inner.wake();
+    }
+}
+
 impl Consumer {
+    /// The handle callbacks raise errors with.
+    pub fn alarm(&self) -> Alarm {
+        Alarm {
+            inner: self.inner.clone(),
+        }
+    }
+
+    /// The status of the error raised, if one was.
+    pub fn alarmed(&self) -> Option<u32> {
+        match self.inner.alarm.load(Ordering::Acquire) {
+            0 => None,
+            s => Some(s),
+        }
+    }
+
+    /// Buffers dropped so far because the ring was full.
+    pub fn overflows(&self) -> u32 {
+        self.inner.overflows.load(Ordering::Relaxed)
+    }
+
     /// Hands the oldest buffer to `read`, waiting up to `timeout` for one.
-    /// `None` when none came in time.
+    /// `None` when none came in time, or at once when an error was raised.
     pub fn pop_wait<R>(
         &mut self,
         timeout: Duration,
@@ -135,6 +190,9 @@ impl Consumer {
         let deadline = Instant::now() + timeout;
         let tail = inner.tail.load(Ordering::Relaxed);
         while inner.head.load(Ordering::Acquire) == tail {
+            if self.alarmed().is_some() {
+                return None;
+            }
             let left = deadline.saturating_duration_since(Instant::now());
             if left.is_zero() {
                 return None;
@@ -192,6 +250,24 @@ mod tests {
             rx.pop_wait(NOW, |r| (r.flags, r.after_loss)),
             Some((4, true))
         );
+        assert_eq!(rx.overflows(), 1);
+    }
+
+    #[test]
+    fn an_alarm_from_another_thread_ends_the_wait_with_its_status() {
+        let (_tx, mut rx) = ring(2, 1);
+        let alarm = rx.alarm();
+        assert_eq!(rx.alarmed(), None);
+        let raiser = thread::spawn(move || {
+            thread::sleep(Duration::from_millis(20));
+            alarm.raise(7);
+            alarm.raise(9);
+        });
+        let start = Instant::now();
+        assert_eq!(rx.pop_wait(Duration::from_secs(5), |_| ()), None);
+        assert!(start.elapsed() < Duration::from_secs(4));
+        raiser.join().expect("raiser");
+        assert_eq!(rx.alarmed(), Some(7), "the first status is kept");
     }
 
     #[test]

@@ -11,9 +11,14 @@ use super::ring::{Consumer, Record};
 use crate::camera::VideoFrame;
 use crate::estimation::flow::cme;
 
-/// No buffer came for the stall timeout.
+/// Why no frame came.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct Stall(pub Duration);
+pub enum StreamError {
+    /// No buffer came for the stall timeout.
+    Stall(Duration),
+    /// A callback raised an MMAL error event with this status.
+    Event(u32),
+}
 
 /// Counts of what the stream dropped, beside the pairing's.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -24,6 +29,8 @@ pub struct StreamCounts {
     pub bad_size: u32,
     /// Frames dropped because no STC mapping existed yet.
     pub untimed: u32,
+    /// Buffers the callback dropped because the ring was full.
+    pub overflows: u32,
 }
 
 /// Ring → pairing → clock mapping → frame.
@@ -58,18 +65,21 @@ impl CmeStream {
             pairing: self.pairer.counts(),
             bad_size: self.bad_size,
             untimed: self.untimed,
+            overflows: self.rx.overflows(),
         }
     }
 
     /// Fills `video` with the next frame: its CME vectors, or no motion
     /// (intra frame, lost vectors, resynchronisation). `Err` when no buffer
-    /// at all came within `stall` of the last one.
-    pub fn next(&mut self, video: &mut VideoFrame, stall: Duration) -> Result<(), Stall> {
+    /// at all came within `stall` of the last one, or when an error event
+    /// was raised.
+    pub fn next(&mut self, video: &mut VideoFrame, stall: Duration) -> Result<(), StreamError> {
         loop {
-            let seen = self
-                .rx
-                .pop_wait(stall, |r| Self::copy_out(r, video))
-                .ok_or(Stall(stall))?;
+            let popped = self.rx.pop_wait(stall, |r| Self::copy_out(r, video));
+            if let Some(status) = self.rx.alarmed() {
+                return Err(StreamError::Event(status));
+            }
+            let seen = popped.ok_or(StreamError::Stall(stall))?;
             if self.take(seen, video) {
                 return Ok(());
             }
@@ -179,7 +189,15 @@ mod tests {
         assert_eq!((video.t_us, video.motion), (1_033_333, true));
         assert_eq!((video.width, video.height), (W, H));
         assert_eq!(video.data, vectors(2));
-        assert_eq!(s.next(&mut video, WAIT), Err(Stall(WAIT)));
+        assert_eq!(s.next(&mut video, WAIT), Err(StreamError::Stall(WAIT)));
+    }
+
+    #[test]
+    fn an_error_event_ends_the_stream_with_its_status() {
+        let (mut tx, mut s, mut video) = setup();
+        tx.push(DATA, 10, &[]);
+        s.rx.alarm().raise(3);
+        assert_eq!(s.next(&mut video, WAIT), Err(StreamError::Event(3)));
     }
 
     #[test]
@@ -202,7 +220,7 @@ mod tests {
         let mut video = VideoFrame::with_capacity(PayloadKind::Cme, bytes);
         tx.push(DATA, 10, &[]);
         tx.push(SIDE, 0, &vectors(1));
-        assert_eq!(s.next(&mut video, WAIT), Err(Stall(WAIT)));
+        assert_eq!(s.next(&mut video, WAIT), Err(StreamError::Stall(WAIT)));
         s.clock.update(0, 500, 500);
         tx.push(DATA, 20, &[]);
         tx.push(SIDE, 0, &vectors(1));

@@ -1,0 +1,109 @@
+//! What a live camera tells the daemon reaches the flight controller: its
+//! notices (the camera found) as STATUSTEXT, its counters as
+//! NAMED_VALUE_INT with the link statistics.
+
+#[path = "common/udp.rs"]
+mod udp;
+use std::sync::atomic::AtomicBool;
+use std::time::{Duration, Instant};
+
+use mavlink::dialects::common::MavMessage;
+use mavlink::MavlinkReader;
+use piflow::app::source::{FrameSource, SensorFrame, SourceError};
+use piflow::app::{config, run_with_source, Overrides};
+use piflow::camera::{CameraCounters, CameraNotice};
+use piflow::estimation::motion::camera::CameraModel;
+use piflow::platform::clock::monotonic_us;
+
+/// Frames without motion at 30 fps with one notice and fixed counters.
+struct Talking {
+    notice: Option<CameraNotice>,
+}
+
+impl FrameSource for Talking {
+    fn next_frame(&mut self, frame: &mut SensorFrame) -> Result<bool, SourceError> {
+        std::thread::sleep(Duration::from_millis(33));
+        frame.t_us = monotonic_us();
+        frame.field.clear();
+        Ok(true)
+    }
+
+    fn camera(&self) -> Option<CameraModel> {
+        None
+    }
+
+    fn live(&self) -> bool {
+        true
+    }
+
+    fn counters(&self) -> Option<CameraCounters> {
+        Some(CameraCounters {
+            missing_vectors: 3,
+            stalls: 2,
+            ..CameraCounters::default()
+        })
+    }
+
+    fn take_notice(&mut self) -> Option<CameraNotice> {
+        self.notice.take()
+    }
+}
+
+/// Receives from a UDP socket as a byte stream.
+struct Datagrams(std::net::UdpSocket);
+
+impl std::io::Read for Datagrams {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        self.0.recv(buf)
+    }
+}
+
+#[test]
+fn camera_notices_and_counters_reach_the_link() {
+    let (watch, port) = udp::listener(Duration::from_millis(200));
+    let overrides = Overrides {
+        links: vec![format!("udpout:127.0.0.1:{port}")],
+        duration: Some(Duration::from_secs(3)),
+        params: vec!["LINK_STAT_PER=1".into()],
+        ..Overrides::default()
+    };
+    let (daemon_config, warnings) = config::resolve(None, &overrides);
+    assert!(warnings.is_empty(), "{warnings:?}");
+    let source = Talking {
+        notice: Some(CameraNotice {
+            warning: false,
+            text: "camera: TEST (v9), 64x64".into(),
+        }),
+    };
+    let daemon = std::thread::spawn(move || {
+        let stop = AtomicBool::new(false);
+        run_with_source(&daemon_config, Some(Box::new(source)), None, &[], &stop)
+    });
+    let mut reader = MavlinkReader::new(Datagrams(watch));
+    let (mut texts, mut named) = (Vec::new(), Vec::new());
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_millis(2800) {
+        match reader.read_any_message::<MavMessage>() {
+            Ok((_, MavMessage::STATUSTEXT(m))) => {
+                let text: Vec<u8> = m.text.iter().copied().take_while(|&b| b != 0).collect();
+                texts.push(String::from_utf8_lossy(&text).into_owned());
+            }
+            Ok((_, MavMessage::NAMED_VALUE_INT(m))) => {
+                let name: Vec<u8> = m.name.iter().copied().take_while(|&b| b != 0).collect();
+                named.push((String::from_utf8_lossy(&name).into_owned(), m.value));
+            }
+            _ => {}
+        }
+    }
+    daemon.join().expect("daemon").expect("daemon result");
+    let found = texts
+        .iter()
+        .filter(|t| t.as_str() == "camera: TEST (v9), 64x64");
+    assert_eq!(found.count(), 1, "{texts:?}");
+    for (name, value) in [("CAM_NOVEC", 3), ("CAM_STALL", 2), ("CAM_ERROR", 0)] {
+        assert!(
+            named.iter().any(|(n, v)| n == name && *v == value),
+            "{name} = {value} not in {named:?}"
+        );
+    }
+}

@@ -62,8 +62,8 @@ sitl-test: build venv
 	$(PYTHON) -m pytest -q -s $(SITL_TESTS)
 
 ## make mmal-test: the MMAL camera backend linked against the fake libmmal
-## (fakes/mmal) on the host; part of `make test` (about 50 s: the crate is
-## rebuilt with the feature, the tests run 6 s).
+## (fakes/mmal) on the host; part of `make test` (about 60 s: the crate is
+## rebuilt with the feature, the 12 tests run about 8 s).
 FAKE_MMAL := $(CURDIR)/fakes/mmal/target/release
 mmal-test:
 	cd fakes/mmal && $(CARGO) build --release

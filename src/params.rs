@@ -219,6 +219,14 @@ pub enum ParamError {
     },
     /// A value given as text could not be parsed.
     Parse(String),
+    /// The value is valid for the table but not for the hardware found
+    /// (a frame rate the camera's mode does not reach).
+    Refused {
+        /// Parameter name.
+        name: &'static str,
+        /// Why.
+        why: String,
+    },
 }
 
 impl fmt::Display for ParamError {
@@ -247,6 +255,7 @@ impl fmt::Display for ParamError {
                 write!(f, "{name}: wrong type, expects {t}")
             }
             Self::Parse(s) => write!(f, "{s}"),
+            Self::Refused { name, why } => write!(f, "{name}: {why}"),
         }
     }
 }

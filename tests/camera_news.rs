@@ -1,17 +1,19 @@
 //! What a live camera tells the daemon reaches the flight controller: its
 //! notices (the camera found) as STATUSTEXT, its counters as
-//! NAMED_VALUE_INT with the link statistics.
+//! NAMED_VALUE_INT with the link statistics; a PARAM_SET the camera
+//! found cannot do is refused.
 
 #[path = "common/udp.rs"]
 mod udp;
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
-use mavlink::dialects::common::MavMessage;
-use mavlink::MavlinkReader;
+use mavlink::dialects::common::{MavMessage, MavParamType, PARAM_SET_DATA};
+use mavlink::{MavHeader, MavlinkReader};
 use piflow::app::source::{FrameSource, SensorFrame, SourceError};
 use piflow::app::{config, run_with_source, Overrides};
-use piflow::camera::{CameraCounters, CameraNotice};
+use piflow::camera::mmal::sensor::OV5647;
+use piflow::camera::{CameraCounters, CameraNotice, CameraSpec};
 use piflow::estimation::motion::camera::CameraModel;
 use piflow::platform::clock::monotonic_us;
 
@@ -47,6 +49,29 @@ impl FrameSource for Talking {
     fn take_notice(&mut self) -> Option<CameraNotice> {
         self.notice.take()
     }
+
+    fn spec(&self) -> Option<&'static CameraSpec> {
+        Some(&OV5647)
+    }
+}
+
+/// A PARAM_SET of the INT32 parameter `name` to `value`.
+fn set(socket: &std::net::UdpSocket, to: std::net::SocketAddr, name: &str, value: f32) {
+    let set = MavMessage::PARAM_SET(PARAM_SET_DATA {
+        param_value: value,
+        target_system: 81,
+        target_component: 50,
+        param_id: name.into(),
+        param_type: MavParamType::MAV_PARAM_TYPE_INT32,
+    });
+    let header = MavHeader {
+        system_id: 255,
+        component_id: 190,
+        sequence: 0,
+    };
+    let mut frame = Vec::new();
+    mavlink::write_v2_msg(&mut frame, header, &set).expect("frame");
+    socket.send_to(&frame, to).expect("send");
 }
 
 /// Receives from a UDP socket as a byte stream.
@@ -79,11 +104,25 @@ fn camera_notices_and_counters_reach_the_link() {
         let stop = AtomicBool::new(false);
         run_with_source(&daemon_config, Some(Box::new(source)), None, &[], &stop)
     });
+    let mut first = [0u8; 2048];
+    let (_, daemon_at) = watch.recv_from(&mut first).expect("daemon is up");
+    let sender = watch.try_clone().expect("socket");
     let mut reader = MavlinkReader::new(Datagrams(watch));
-    let (mut texts, mut named) = (Vec::new(), Vec::new());
+    let (mut texts, mut named, mut values) = (Vec::new(), Vec::new(), Vec::new());
     let start = Instant::now();
+    let mut sent = false;
     while start.elapsed() < Duration::from_millis(2800) {
+        if !sent && start.elapsed() > Duration::from_millis(1000) {
+            // OV5647's mode 7 runs above 60 fps only; CAM_FPS is 30.
+            set(&sender, daemon_at, "CAM_MODE", 7.0);
+            set(&sender, daemon_at, "CAM_MODE", 4.0);
+            sent = true;
+        }
         match reader.read_any_message::<MavMessage>() {
+            Ok((_, MavMessage::PARAM_VALUE(m))) => {
+                let name = m.param_id.to_str().unwrap_or("").to_string();
+                values.push((name, m.param_value));
+            }
             Ok((_, MavMessage::STATUSTEXT(m))) => {
                 let text: Vec<u8> = m.text.iter().copied().take_while(|&b| b != 0).collect();
                 texts.push(String::from_utf8_lossy(&text).into_owned());

@@ -39,7 +39,7 @@ use crate::app::output::{FlowOutput, Latencies, LatencySummary, LiveOutput};
 use crate::app::record::RecordHook;
 use crate::app::settings::{OutputPlan, OutputSettings, Settings};
 use crate::app::source::{self, FrameSource, SensorFrame};
-use crate::camera::CameraCounters;
+use crate::camera::{CameraCounters, CameraSpec};
 use crate::estimation::frame::{FrameProcessor, ProcessorConfig};
 use crate::estimation::time::Micros;
 use crate::link::autopilot::AutopilotDetector;
@@ -159,6 +159,14 @@ pub fn run_with_source(
         Persistence::Async(Saver::start(Store::new(dir), report_failure, hub.outbox()))
     });
     let mut service = Service::from_sources(config.sources.clone(), persistence, identity);
+    let camera_found: Arc<Mutex<Option<&'static CameraSpec>>> = Arc::new(Mutex::new(None));
+    let found = Arc::clone(&camera_found);
+    service.set_check(Box::new(move |index, p| {
+        match found.lock().ok().and_then(|f| *f) {
+            Some(spec) => source::camera_check(spec, index, p),
+            None => Ok(()),
+        }
+    }));
     let heard = vec![AutopilotDetector::default(); config.links.len()];
     let live = LiveOutput {
         settings: settings.output,
@@ -208,6 +216,7 @@ pub fn run_with_source(
                 stop: Arc::clone(&frames_stop),
                 alive: Arc::clone(&camera_alive),
                 counters: Arc::clone(&camera_counters),
+                found: Arc::clone(&camera_found),
             };
             let thread = rt::spawn("frame", settings.threads.frame, move || worker.run())
                 .map_err(|e| DaemonError(format!("cannot start the frame thread: {e}")))?;
@@ -508,6 +517,8 @@ struct FrameWorker {
     alive: Arc<AtomicBool>,
     /// Where the camera's counters go for the service thread.
     counters: Arc<Mutex<Option<CameraCounters>>>,
+    /// The camera found, for the service thread's PARAM_SET check.
+    found: Arc<Mutex<Option<&'static CameraSpec>>>,
 }
 
 /// A source more than this far behind real time is re-anchored.
@@ -624,6 +635,9 @@ impl FrameWorker {
         }
         if let (Some(c), Ok(mut shared)) = (self.source.counters(), self.counters.lock()) {
             *shared = Some(c);
+        }
+        if let (Some(spec), Ok(mut found)) = (self.source.spec(), self.found.lock()) {
+            *found = Some(spec);
         }
     }
 

@@ -15,11 +15,14 @@ use std::time::Duration;
 use crate::camera::mmal::MmalBackend;
 use crate::camera::mmal::MmalOptions;
 pub use crate::camera::SourceError;
-use crate::camera::{CameraCounters, CameraNotice, ReplayBackend, VideoBackend, VideoFrame};
+use crate::camera::{
+    CameraCounters, CameraNotice, CameraSpec, ReplayBackend, VideoBackend, VideoFrame,
+};
 use crate::estimation::flow::cme::CmeFlow;
 use crate::estimation::flow::FlowEstimator;
 pub use crate::estimation::frame::SensorFrame;
 use crate::estimation::motion::camera::CameraModel;
+use crate::params::{ParamId, Params};
 #[cfg(feature = "sim")]
 use crate::sim::source::SimBackend;
 #[cfg(feature = "sim")]
@@ -56,6 +59,11 @@ pub trait FrameSource: Send {
     /// The next notice the camera has for the operator (the camera found,
     /// a setting it cannot do), if any.
     fn take_notice(&mut self) -> Option<CameraNotice> {
+        None
+    }
+
+    /// What the camera found can do, once it was found.
+    fn spec(&self) -> Option<&'static CameraSpec> {
         None
     }
 }
@@ -115,6 +123,42 @@ impl FrameSource for CameraSource {
     fn take_notice(&mut self) -> Option<CameraNotice> {
         self.backend.take_notice()
     }
+
+    fn spec(&self) -> Option<&'static CameraSpec> {
+        self.backend.spec()
+    }
+}
+
+/// The camera parameters a PARAM_SET of which is checked against the
+/// camera found.
+const CAMERA_CHECKED: [ParamId; 5] = [
+    ParamId::CamFps,
+    ParamId::CamMode,
+    ParamId::ImageWidth,
+    ParamId::ImageHeight,
+    ParamId::CamShutter,
+];
+
+/// Checks a set of the parameter at `index`, giving `p`, against the
+/// camera `spec` describes: the frame size and rate in CAM_MODE, an
+/// exposure time within a frame. Other parameters pass (a value an
+/// earlier source gave that the camera cannot do is clamped at the
+/// camera's start, not held against unrelated sets).
+pub fn camera_check(spec: &CameraSpec, index: usize, p: &Params) -> Result<(), String> {
+    if !CAMERA_CHECKED.iter().any(|&id| id as usize == index) {
+        return Ok(());
+    }
+    let (w, h) = (p.int(ParamId::ImageWidth), p.int(ParamId::ImageHeight));
+    let fps = p.f32(ParamId::CamFps);
+    spec.check(w as u32, h as u32, fps, p.int(ParamId::CamMode) as u32)?;
+    let shutter = p.int(ParamId::CamShutter);
+    let frame_us = (1e6 / f64::from(fps)) as i64;
+    if shutter > frame_us {
+        return Err(format!(
+            "an exposure of {shutter} us is longer than a frame at {fps} fps ({frame_us} us)"
+        ));
+    }
+    Ok(())
 }
 
 /// Which frame source the daemon runs, as given by `--source`.
@@ -354,6 +398,33 @@ mod tests {
             let e = spec.parse::<SourceSpec>().unwrap_err();
             assert!(e.contains("`mmal` feature"), "{e}");
         }
+    }
+
+    #[test]
+    fn camera_sets_are_checked_against_the_camera_found() {
+        use crate::camera::mmal::sensor::{IMX219, OV5647};
+        let idx = |id: ParamId| id as usize;
+        let mut p = Params::default();
+        assert_eq!(camera_check(&OV5647, idx(ParamId::CamFps), &p), Ok(()));
+        p.set(idx(ParamId::CamMode), 7.0).unwrap();
+        let e = camera_check(&OV5647, idx(ParamId::CamMode), &p).unwrap_err();
+        assert!(
+            e.contains("OV5647") && e.contains("mode 7") && e.contains("30 fps"),
+            "{e}"
+        );
+        assert!(
+            camera_check(&OV5647, idx(ParamId::SysId), &p).is_ok(),
+            "unrelated sets pass"
+        );
+        p.set(idx(ParamId::CamFps), 90.0).unwrap();
+        assert_eq!(camera_check(&OV5647, idx(ParamId::CamFps), &p), Ok(()));
+        assert_eq!(camera_check(&IMX219, idx(ParamId::CamFps), &p), Ok(()));
+        p.set(idx(ParamId::CamShutter), 20_000.0).unwrap();
+        let e = camera_check(&IMX219, idx(ParamId::CamShutter), &p).unwrap_err();
+        assert!(
+            e.contains("longer than a frame at 90 fps (11111 us)"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -19,6 +19,7 @@ use crate::estimation::motion::camera::{CameraModel, Intrinsics};
 use crate::estimation::time::Micros;
 use crate::estimation::{GyroSample, RangeSample};
 
+pub use mmal::sensor::CameraSpec;
 pub use replay::ReplayBackend;
 
 /// The kind of data a backend captures.
@@ -185,6 +186,11 @@ pub trait VideoBackend: Send {
 
     /// The next notice the camera has for the operator, if any.
     fn take_notice(&mut self) -> Option<CameraNotice> {
+        None
+    }
+
+    /// What the camera found can do, once it was found.
+    fn spec(&self) -> Option<&'static CameraSpec> {
         None
     }
 }

@@ -40,6 +40,11 @@ pub enum ExitRequest {
     Shutdown,
 }
 
+/// A check of a set beyond the table's ranges, against the hardware
+/// found: given the index set and the values it would give, `Err(why)`
+/// refuses the set.
+pub type ParamCheck = Box<dyn Fn(usize, &Params) -> Result<(), String> + Send>;
+
 /// One link's pending PARAM_REQUEST_LIST.
 #[derive(Clone, Copy, Debug)]
 struct ListStream {
@@ -57,6 +62,7 @@ pub struct Service {
     streams: Vec<ListStream>,
     exit: Option<ExitRequest>,
     ignored: u64,
+    check: Option<ParamCheck>,
 }
 
 impl Service {
@@ -80,9 +86,15 @@ impl Service {
             streams: Vec::new(),
             exit: None,
             ignored: 0,
+            check: None,
         };
         service.publish_identity();
         service
+    }
+
+    /// Checks every later PARAM_SET with `check` too.
+    pub fn set_check(&mut self, check: ParamCheck) {
+        self.check = Some(check);
     }
 
     /// The current parameters.
@@ -232,7 +244,7 @@ impl Service {
                 expected: def.kind,
             })
         } else {
-            self.params.set(index, value as f64)
+            self.try_set(index, value as f64)
         };
         if result.is_ok() {
             // Valid: `Params::set` just took it.
@@ -245,6 +257,21 @@ impl Service {
         if let Err(e) = result {
             warn(sink, link, &format!("rejected: {e}"));
         }
+    }
+
+    /// Takes `value` for the parameter at `index` if the table and the
+    /// check accept it.
+    fn try_set(&mut self, index: usize, value: f64) -> Result<(), ParamError> {
+        let mut candidate = self.params.clone();
+        candidate.set(index, value)?;
+        if let Some(check) = &self.check {
+            check(index, &candidate).map_err(|why| ParamError::Refused {
+                name: TABLE[index].name,
+                why,
+            })?;
+        }
+        self.params = candidate;
+        Ok(())
     }
 
     /// Answers a set of the parameter at `index` with its current value:
@@ -596,6 +623,49 @@ mod tests {
             stored.get(ParamId::BflowRate as usize),
             Some(40.0),
             "accepted set autosaved"
+        );
+    }
+
+    #[test]
+    fn a_check_refuses_what_the_hardware_cannot_do_with_the_current_value() {
+        let mut s = service(None);
+        s.set_check(Box::new(|index, p: &Params| {
+            let fps = ParamId::CamFps as usize;
+            match (index == fps, p.int(ParamId::CamFps)) {
+                (true, f) if f > 60 => Err(format!("{f} fps: the camera stops at 60")),
+                _ => Ok(()),
+            }
+        }));
+        let mut r = Recorder::default();
+        let int = MavParamType::MAV_PARAM_TYPE_INT32;
+        s.handle(&inbound(0, set_msg("CAM_FPS", 50.0, int, 50)), &mut r);
+        s.handle(&inbound(0, set_msg("CAM_FPS", 90.0, int, 50)), &mut r);
+        s.handle(&inbound(0, set_msg("SYS_ID", 12.0, int, 50)), &mut r);
+        assert_eq!(
+            values(&r),
+            vec![
+                ("CAM_FPS".to_string(), 50.0),
+                ("CAM_FPS".to_string(), 50.0),
+                ("SYS_ID".to_string(), 12.0),
+            ]
+        );
+        assert_eq!(
+            s.params().int(ParamId::CamFps),
+            50,
+            "refused set changed it"
+        );
+        let texts: Vec<String> = r
+            .sent
+            .iter()
+            .filter_map(|(_, m)| match m {
+                MavMessage::STATUSTEXT(t) => Some(t.text.to_str().unwrap_or("").to_string()),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(
+            texts,
+            ["rejected: CAM_FPS: 90 fps: the camera stops at 60"],
+            "one refusal, saying why"
         );
     }
 

@@ -74,11 +74,6 @@ impl MmalBackend {
         }
     }
 
-    /// The camera found at the last start, if one was.
-    pub fn spec(&self) -> Option<&'static CameraSpec> {
-        self.running.as_ref().map(|r| r.spec)
-    }
-
     /// Opens the graph, reporting the camera found (once, unless it
     /// changes) and any setting it cannot do.
     fn start(&mut self) -> Result<(), SourceError> {
@@ -277,6 +272,10 @@ impl VideoBackend for MmalBackend {
             add(&mut total, &p.stream.counts());
         }
         Some(total)
+    }
+
+    fn spec(&self) -> Option<&'static CameraSpec> {
+        self.running.as_ref().map(|r| r.spec)
     }
 
     fn take_notice(&mut self) -> Option<CameraNotice> {

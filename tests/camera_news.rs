@@ -14,6 +14,7 @@ use piflow::app::source::{FrameSource, SensorFrame, SourceError};
 use piflow::app::{config, run_with_source, Overrides};
 use piflow::camera::mmal::sensor::OV5647;
 use piflow::camera::{CameraCounters, CameraNotice, CameraSpec};
+use piflow::estimation::flow::FlowVector;
 use piflow::estimation::motion::camera::CameraModel;
 use piflow::platform::clock::monotonic_us;
 
@@ -145,4 +146,78 @@ fn camera_notices_and_counters_reach_the_link() {
             "{name} = {value} not in {named:?}"
         );
     }
+}
+
+/// Frames at 30 fps whose blocks all moved 2 px along x, from a camera
+/// whose own focal length is 1000 px.
+struct Moving;
+
+impl FrameSource for Moving {
+    fn next_frame(&mut self, frame: &mut SensorFrame) -> Result<bool, SourceError> {
+        std::thread::sleep(Duration::from_millis(33));
+        frame.t_us = monotonic_us();
+        frame.field.clear();
+        frame.field.width = 640;
+        frame.field.height = 480;
+        for i in 0..100 {
+            let cur = [32.0 + 64.0 * (i % 10) as f32, 24.0 + 48.0 * (i / 10) as f32];
+            let v = FlowVector {
+                cur,
+                prev: [cur[0] + 2.0, cur[1]],
+                cost: 100,
+            };
+            let _ = frame.field.vectors.push(v);
+        }
+        Ok(true)
+    }
+
+    fn camera(&self) -> Option<CameraModel> {
+        let mut m = CameraModel::camera_v2(640, 480);
+        m.intrinsics.fx = 1000.0;
+        m.intrinsics.fy = 1000.0;
+        Some(m)
+    }
+
+    fn live(&self) -> bool {
+        true
+    }
+}
+
+#[test]
+fn deci_pixels_use_a_live_cameras_own_focal_length() {
+    let (watch, port) = udp::listener(Duration::from_millis(200));
+    let overrides = Overrides {
+        links: vec![format!("udpout:127.0.0.1:{port}")],
+        duration: Some(Duration::from_secs(2)),
+        params: vec![
+            "LINK_AUTOPILOT=3".into(),
+            "LINK_MSG_MASK=2".into(),
+            "BFLOW_RATE=30".into(),
+            "GYRO_ENABLE=0".into(),
+        ],
+        ..Overrides::default()
+    };
+    let (daemon_config, warnings) = config::resolve(None, &overrides);
+    assert!(warnings.is_empty(), "{warnings:?}");
+    let daemon = std::thread::spawn(move || {
+        let stop = AtomicBool::new(false);
+        run_with_source(&daemon_config, Some(Box::new(Moving)), None, &[], &stop)
+    });
+    let mut reader = MavlinkReader::new(Datagrams(watch));
+    let mut flows = Vec::new();
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_millis(1900) {
+        if let Ok((_, MavMessage::OPTICAL_FLOW(m))) = reader.read_any_message::<MavMessage>() {
+            if m.quality > 0 {
+                flows.push(m.flow_x.abs().max(m.flow_y.abs()));
+            }
+        }
+    }
+    daemon.join().expect("daemon").expect("daemon result");
+    // 2 px a frame, one frame a message: 20 deci-pixels at the camera's
+    // 1000 px; CAM_FX's 531.97 would give 11.
+    flows.sort_unstable();
+    assert!(flows.len() > 10, "{flows:?}");
+    let median = flows[flows.len() / 2];
+    assert!((19..=21).contains(&median), "{flows:?}");
 }

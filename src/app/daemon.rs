@@ -217,6 +217,7 @@ pub fn run_with_source(
                 alive: Arc::clone(&camera_alive),
                 counters: Arc::clone(&camera_counters),
                 found: Arc::clone(&camera_found),
+                camera_focal: None,
             };
             let thread = rt::spawn("frame", settings.threads.frame, move || worker.run())
                 .map_err(|e| DaemonError(format!("cannot start the frame thread: {e}")))?;
@@ -519,6 +520,9 @@ struct FrameWorker {
     counters: Arc<Mutex<Option<CameraCounters>>>,
     /// The camera found, for the service thread's PARAM_SET check.
     found: Arc<Mutex<Option<&'static CameraSpec>>>,
+    /// A live camera's own focal lengths (px), which OPTICAL_FLOW's
+    /// deci-pixels then use instead of CAM_FX/CAM_FY.
+    camera_focal: Option<[f32; 2]>,
 }
 
 /// A source more than this far behind real time is re-anchored.
@@ -583,6 +587,9 @@ impl FrameWorker {
             if let Ok(live) = self.live.lock() {
                 self.current.clone_from(&live);
             }
+            if let Some(f) = self.camera_focal {
+                self.current.settings.focal_px = f;
+            }
             let change = self.output.frame(
                 frame.t_us,
                 estimate.as_ref(),
@@ -604,8 +611,9 @@ impl FrameWorker {
     }
 
     /// What a live camera has to say after a frame or a failure: its
-    /// notices (reported), its camera model when that changed (the camera
-    /// found sets the focal length), its counters.
+    /// notices (reported), its camera model (the camera found sets the
+    /// focal length, also of OPTICAL_FLOW's deci-pixels), its counters and
+    /// what it can do.
     fn camera_news(&mut self, processor: &mut Box<FrameProcessor>) {
         if !self.source.live() {
             return;
@@ -619,8 +627,9 @@ impl FrameWorker {
             report(&mut self.outbox, severity, &n.text);
         }
         if let Some(model) = self.source.camera() {
+            let i = model.intrinsics;
+            self.camera_focal = Some([i.fx, i.fy]);
             if model != self.processor.pipeline.camera {
-                let i = model.intrinsics;
                 log::info!(
                     "camera model: fx {} fy {} cx {} cy {} px",
                     i.fx,

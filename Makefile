@@ -63,7 +63,7 @@ sitl-test: build venv
 
 ## make mmal-test: the MMAL camera backend linked against the fake libmmal
 ## (fakes/mmal) on the host; part of `make test` (about 60 s: the crate is
-## rebuilt with the feature, the 12 tests run about 8 s).
+## rebuilt with the feature, the 13 tests run about 11 s).
 FAKE_MMAL := $(CURDIR)/fakes/mmal/target/release
 mmal-test:
 	cd fakes/mmal && $(CARGO) build --release

@@ -110,9 +110,9 @@ param_table! {
     ImageHeight = "IMAGE_HEIGHT", Int, [64, 1088], [], 480, "px", RW, Restart, "camera frame height (recorded datasets keep their own)";
     CamFps = "CAM_FPS", Int, [1, 90], [], 30, "Hz", RW, Restart, "camera frame rate (recorded datasets keep their own); the camera found must reach it in CAM_MODE";
     CamMode = "CAM_MODE", Int, [0, 7], [], 0, "", RW, Restart, "camera sensor mode: 0 the widest field of view that reaches CAM_FPS, 1-7 the camera's own (docs/camera.md); at start: it fixes the field of view the focal length is computed for";
-    CamShutter = "CAM_SHUTTER", Int, [0, 100_000], [], 0, "us", RW, Restart, "fixed exposure time, 0 automatic; at most one frame interval (a longer one is cut to it); at start, with the camera's other settings";
-    CamExposure = "CAM_EXPOSURE", Int, [0, 2], [], 0, "", RW, Restart, "exposure mode: 0 auto, 1 sports (short exposures, less blur), 2 off (frozen where the automatic control left it); at start";
-    CamAwb = "CAM_AWB", Int, [0, 9], [], 1, "", RW, Restart, "white balance: 0 off, 1 auto, 2 sunlight, 3 cloudy, 4 shade, 5 tungsten, 6 fluorescent, 7 incandescent, 8 flash, 9 horizon; at start";
+    CamShutter = "CAM_SHUTTER", Int, [0, 100_000], [], 0, "us", RW, Live, "fixed exposure time, 0 automatic; at most one frame interval (a longer one is cut to it); set on the running camera";
+    CamExposure = "CAM_EXPOSURE", Int, [0, 2], [], 0, "", RW, Live, "exposure mode: 0 auto, 1 sports (short exposures, less blur), 2 off (frozen where the automatic control left it); set on the running camera";
+    CamAwb = "CAM_AWB", Int, [0, 9], [], 1, "", RW, Live, "white balance: 0 off, 1 auto, 2 sunlight, 3 cloudy, 4 shade, 5 tungsten, 6 fluorescent, 7 incandescent, 8 flash, 9 horizon; set on the running camera";
     CamHflip = "CAM_HFLIP", Int, [0, 1], [], 0, "", RW, Restart, "mirror the image left-right (camera mounting); at start: it turns the image axes the flow and the gyro are measured in";
     CamVflip = "CAM_VFLIP", Int, [0, 1], [], 0, "", RW, Restart, "mirror the image top-bottom (camera mounting); at start, as CAM_HFLIP";
     CamRot = "CAM_ROT", Int, [0, 270], [0, 90, 180, 270], 0, "deg", RW, Restart, "rotate the image (camera mounting); at start, as CAM_HFLIP";

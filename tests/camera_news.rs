@@ -13,14 +13,17 @@ use mavlink::{MavHeader, MavlinkReader};
 use piflow::app::source::{FrameSource, SensorFrame, SourceError};
 use piflow::app::{config, run_with_source, Overrides};
 use piflow::camera::mmal::sensor::OV5647;
-use piflow::camera::{CameraCounters, CameraNotice, CameraSpec};
+use piflow::camera::{CameraControls, CameraCounters, CameraNotice, CameraSpec};
 use piflow::estimation::flow::FlowVector;
 use piflow::estimation::motion::camera::CameraModel;
 use piflow::platform::clock::monotonic_us;
+use std::sync::{Arc, Mutex};
 
-/// Frames without motion at 30 fps with one notice and fixed counters.
+/// Frames without motion at 30 fps with one notice and fixed counters;
+/// keeps the camera controls it is given.
 struct Talking {
     notice: Option<CameraNotice>,
+    controls: Arc<Mutex<Vec<CameraControls>>>,
 }
 
 impl FrameSource for Talking {
@@ -53,6 +56,11 @@ impl FrameSource for Talking {
 
     fn spec(&self) -> Option<&'static CameraSpec> {
         Some(&OV5647)
+    }
+
+    fn set_controls(&mut self, controls: &CameraControls) -> Result<(), SourceError> {
+        self.controls.lock().expect("controls").push(*controls);
+        Ok(())
     }
 }
 
@@ -100,7 +108,9 @@ fn camera_notices_and_counters_reach_the_link() {
             warning: false,
             text: "camera: TEST (v9), 64x64".into(),
         }),
+        controls: Arc::new(Mutex::new(Vec::new())),
     };
+    let controls = Arc::clone(&source.controls);
     let daemon = std::thread::spawn(move || {
         let stop = AtomicBool::new(false);
         run_with_source(&daemon_config, Some(Box::new(source)), None, &[], &stop)
@@ -117,6 +127,7 @@ fn camera_notices_and_counters_reach_the_link() {
             // OV5647's mode 7 runs above 60 fps only; CAM_FPS is 30.
             set(&sender, daemon_at, "CAM_MODE", 7.0);
             set(&sender, daemon_at, "CAM_MODE", 4.0);
+            set(&sender, daemon_at, "CAM_AWB", 5.0);
             sent = true;
         }
         match reader.read_any_message::<MavMessage>() {
@@ -136,6 +147,31 @@ fn camera_notices_and_counters_reach_the_link() {
         }
     }
     daemon.join().expect("daemon").expect("daemon result");
+    let expected = [("CAM_MODE", 0.0), ("CAM_MODE", 4.0), ("CAM_AWB", 5.0)];
+    let values: Vec<(&str, f32)> = values.iter().map(|(n, v)| (n.as_str(), *v)).collect();
+    assert_eq!(
+        values, expected,
+        "mode 7 refused with the current value, mode 4 and AWB 5 taken"
+    );
+    let refused: String = texts
+        .iter()
+        .skip_while(|t| !t.starts_with("rejected: CAM_MODE"))
+        .take(3)
+        .cloned()
+        .collect();
+    assert!(
+        refused.starts_with(
+            "rejected: CAM_MODE: OV5647 (v1): mode 7 (640x480, >60-90 fps) does not run at 30 fps"
+        ),
+        "{texts:?}"
+    );
+    let awb: Vec<u32> = controls
+        .lock()
+        .expect("controls")
+        .iter()
+        .map(|c| c.awb)
+        .collect();
+    assert_eq!(awb, [5], "the new AWB mode reached the camera, once");
     let found = texts
         .iter()
         .filter(|t| t.as_str() == "camera: TEST (v9), 64x64");

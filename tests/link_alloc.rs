@@ -92,6 +92,7 @@ fn accumulating_building_and_queueing_do_not_allocate() {
         settings,
         // Nothing heard: every message, OPTICAL_FLOW for ArduPilot.
         plans: vec![settings.plan(&AutopilotDetector::default())],
+        camera: piflow::camera::CameraControls::default(),
     };
     let latencies = Mutex::new(Latencies::default());
     let mut output = FlowOutput::new(1, 1);

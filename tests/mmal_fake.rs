@@ -382,3 +382,30 @@ fn the_backend_counts_what_it_could_not_pair_and_its_restarts() {
     });
     assert_eq!((c.stalls, c.restarts, c.intra), (1, 1, 2), "{c:?}");
 }
+
+#[test]
+fn exposure_and_white_balance_are_set_on_the_running_camera() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let ds = dataset(dir.path());
+    let ((before, more, warned), log) = with_camera(dir.path(), "imx219", "", || {
+        let mut b = backend(&ds);
+        frames(&mut b, 2);
+        notices(&mut b);
+        let before = std::fs::read_to_string(dir.path().join("fake-mmal.log")).unwrap_or_default();
+        let c = CameraControls {
+            shutter_us: 50_000,
+            exposure: Exposure::Off,
+            awb: 5,
+        };
+        b.set_controls(&c).expect("set");
+        let more = frames(&mut b, 2);
+        (before, more.len(), notices(&mut b))
+    });
+    assert_eq!(more, 2, "frames go on");
+    assert!(log.starts_with(&before), "{log}");
+    let after: Vec<&str> = log[before.len()..].lines().collect();
+    // One frame at 30 fps is 33333 us: the longer exposure is cut to it.
+    assert_eq!(after, ["exposure 0", "awb 5", "shutter 33333"], "{log}");
+    assert_eq!(warned.len(), 1, "{warned:?}");
+    assert!(warned[0].warning && warned[0].text.contains("CAM_SHUTTER 50000 us"));
+}

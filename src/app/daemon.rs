@@ -37,9 +37,9 @@ use super::config::DaemonConfig;
 use crate::app::inputs::{GyroDevice, SensorInputs, SensorMonitor};
 use crate::app::output::{FlowOutput, Latencies, LatencySummary, LiveOutput};
 use crate::app::record::RecordHook;
-use crate::app::settings::{OutputPlan, OutputSettings, Settings};
+use crate::app::settings::{camera_controls, OutputPlan, OutputSettings, Settings};
 use crate::app::source::{self, FrameSource, SensorFrame};
-use crate::camera::{CameraCounters, CameraSpec};
+use crate::camera::{CameraControls, CameraCounters, CameraSpec};
 use crate::estimation::frame::{FrameProcessor, ProcessorConfig};
 use crate::estimation::time::Micros;
 use crate::link::autopilot::AutopilotDetector;
@@ -171,6 +171,7 @@ pub fn run_with_source(
     let live = LiveOutput {
         settings: settings.output,
         plans: heard.iter().map(|h| settings.output.plan(h)).collect(),
+        camera: settings.camera.controls,
     };
     let shared_live = Arc::new(Mutex::new(live.clone()));
     let latencies = Arc::new(Mutex::new(Latencies::default()));
@@ -218,6 +219,7 @@ pub fn run_with_source(
                 counters: Arc::clone(&camera_counters),
                 found: Arc::clone(&camera_found),
                 camera_focal: None,
+                applied: live.camera,
             };
             let thread = rt::spawn("frame", settings.threads.frame, move || worker.run())
                 .map_err(|e| DaemonError(format!("cannot start the frame thread: {e}")))?;
@@ -333,7 +335,7 @@ impl ServiceLoop {
                 report(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
             });
             let output = OutputSettings::from_params(service.params());
-            self.publish(output, hub.urls());
+            self.publish(output, camera_controls(service.params()), hub.urls());
             if now >= next_heartbeat {
                 let healthy = self.camera_alive.load(Ordering::Relaxed) && self.sensors.healthy();
                 outbox.broadcast(&messages::heartbeat(healthy));
@@ -374,8 +376,9 @@ impl ServiceLoop {
 
     /// Hands changed output settings (or a changed plan) to the frame
     /// thread; logs each link's plan when it changes.
-    fn publish(&mut self, settings: OutputSettings, urls: &[LinkUrl]) {
-        let mut changed = settings != self.live.settings;
+    fn publish(&mut self, settings: OutputSettings, camera: CameraControls, urls: &[LinkUrl]) {
+        let mut changed = settings != self.live.settings || camera != self.live.camera;
+        self.live.camera = camera;
         for (link, heard) in self.heard.iter().enumerate() {
             let plan = settings.plan(heard);
             if self.live.plans.get(link) == Some(&plan) {
@@ -523,6 +526,8 @@ struct FrameWorker {
     /// A live camera's own focal lengths (px), which OPTICAL_FLOW's
     /// deci-pixels then use instead of CAM_FX/CAM_FY.
     camera_focal: Option<[f32; 2]>,
+    /// The camera controls last handed to the source.
+    applied: CameraControls,
 }
 
 /// A source more than this far behind real time is re-anchored.
@@ -590,6 +595,7 @@ impl FrameWorker {
             if let Some(f) = self.camera_focal {
                 self.current.settings.focal_px = f;
             }
+            self.apply_controls();
             let change = self.output.frame(
                 frame.t_us,
                 estimate.as_ref(),
@@ -647,6 +653,23 @@ impl FrameWorker {
         }
         if let (Some(spec), Ok(mut found)) = (self.source.spec(), self.found.lock()) {
             *found = Some(spec);
+        }
+    }
+
+    /// Sets changed camera controls on the camera (one set of MMAL calls
+    /// per change, like a state change's report).
+    fn apply_controls(&mut self) {
+        let wanted = self.current.camera;
+        if wanted == self.applied {
+            return;
+        }
+        self.applied = wanted;
+        if let Err(e) = self.source.set_controls(&wanted) {
+            report(
+                &mut self.outbox,
+                MavSeverity::MAV_SEVERITY_WARNING,
+                &format!("camera: controls not set: {e}"),
+            );
         }
     }
 

@@ -13,6 +13,7 @@
 use std::sync::Mutex;
 
 use crate::app::settings::{OutputPlan, OutputSettings};
+use crate::camera::mmal::CameraControls;
 use crate::estimation::odometry::Estimate;
 use crate::estimation::time::Micros;
 use crate::estimation::RangeSample;
@@ -30,6 +31,9 @@ pub struct LiveOutput {
     pub settings: OutputSettings,
     /// The messages and encodings of each link.
     pub plans: Vec<OutputPlan>,
+    /// The camera controls (CAM_SHUTTER, CAM_EXPOSURE, CAM_AWB) a live
+    /// camera is to run with.
+    pub camera: CameraControls,
 }
 
 /// Intervals the frame period is the median of.

@@ -177,11 +177,7 @@ impl Settings {
                 fps: p.f32(ParamId::CamFps),
                 max_sad: processor.pipeline.max_sad,
                 mode: p.int(ParamId::CamMode) as u32,
-                controls: CameraControls {
-                    shutter_us: p.int(ParamId::CamShutter) as u32,
-                    exposure: Exposure::from_param(p.int(ParamId::CamExposure)),
-                    awb: p.int(ParamId::CamAwb) as u32,
-                },
+                controls: camera_controls(p),
                 orientation: Orientation {
                     hflip: p.int(ParamId::CamHflip) != 0,
                     vflip: p.int(ParamId::CamVflip) != 0,
@@ -216,6 +212,16 @@ impl Settings {
 /// run, equal to the daemon's with default parameters (checked by a test).
 pub fn default_processor(camera: CameraModel) -> ProcessorConfig {
     Settings::from_params(&Params::default()).processor_for(Some(camera))
+}
+
+/// The camera controls that may change while the camera runs
+/// (CAM_SHUTTER, CAM_EXPOSURE, CAM_AWB).
+pub fn camera_controls(p: &Params) -> CameraControls {
+    CameraControls {
+        shutter_us: p.int(ParamId::CamShutter) as u32,
+        exposure: Exposure::from_param(p.int(ParamId::CamExposure)),
+        awb: p.int(ParamId::CamAwb) as u32,
+    }
 }
 
 fn int_u8(p: &Params, id: ParamId) -> u8 {

@@ -16,7 +16,8 @@ use crate::camera::mmal::MmalBackend;
 use crate::camera::mmal::MmalOptions;
 pub use crate::camera::SourceError;
 use crate::camera::{
-    CameraCounters, CameraNotice, CameraSpec, ReplayBackend, VideoBackend, VideoFrame,
+    CameraControls, CameraCounters, CameraNotice, CameraSpec, ReplayBackend, VideoBackend,
+    VideoFrame,
 };
 use crate::estimation::flow::cme::CmeFlow;
 use crate::estimation::flow::FlowEstimator;
@@ -65,6 +66,12 @@ pub trait FrameSource: Send {
     /// What the camera found can do, once it was found.
     fn spec(&self) -> Option<&'static CameraSpec> {
         None
+    }
+
+    /// Sets exposure and white balance on a running camera (and for its
+    /// later starts); other sources ignore them.
+    fn set_controls(&mut self, _controls: &CameraControls) -> Result<(), SourceError> {
+        Ok(())
     }
 }
 
@@ -126,6 +133,10 @@ impl FrameSource for CameraSource {
 
     fn spec(&self) -> Option<&'static CameraSpec> {
         self.backend.spec()
+    }
+
+    fn set_controls(&mut self, controls: &CameraControls) -> Result<(), SourceError> {
+        self.backend.set_controls(controls)
     }
 }
 

@@ -20,6 +20,7 @@ use crate::estimation::time::Micros;
 use crate::estimation::{GyroSample, RangeSample};
 
 pub use mmal::sensor::CameraSpec;
+pub use mmal::CameraControls;
 pub use replay::ReplayBackend;
 
 /// The kind of data a backend captures.
@@ -192,6 +193,12 @@ pub trait VideoBackend: Send {
     /// What the camera found can do, once it was found.
     fn spec(&self) -> Option<&'static CameraSpec> {
         None
+    }
+
+    /// Sets exposure and white balance on the running camera (and for
+    /// its later starts); backends without a camera ignore them.
+    fn set_controls(&mut self, _controls: &CameraControls) -> Result<(), SourceError> {
+        Ok(())
     }
 }
 

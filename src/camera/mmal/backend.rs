@@ -14,7 +14,7 @@ use super::pairing::{classify, BufferKind, FLAG_FRAME_END};
 use super::ring::{ring, Alarm, Producer};
 use super::sensor::{spec_for, CameraSpec, SensorMode};
 use super::stream::{CmeStream, StreamCounts, StreamError};
-use super::{Exposure, MmalConfig, CLOCK_REFRESH, START_TIMEOUT};
+use super::{CameraControls, Exposure, MmalConfig, CLOCK_REFRESH, START_TIMEOUT};
 use crate::camera::{
     CameraCounters, CameraNotice, PayloadKind, SourceError, VideoBackend, VideoFrame,
 };
@@ -149,20 +149,28 @@ fn resolve(config: &MmalConfig, spec: &'static CameraSpec) -> (Running, Vec<Stri
                 .unwrap_or(super::sensor::ModeChoice { mode: None, fps })
         }
     };
-    let frame_us = (1e6 / run.fps) as u32;
-    if run.controls.shutter_us > frame_us {
-        warnings.push(format!(
-            "camera: CAM_SHUTTER {} us is longer than a frame at {} fps: {frame_us} us",
-            run.controls.shutter_us, run.fps
-        ));
-        run.controls.shutter_us = frame_us;
-    }
+    warnings.extend(clamp_shutter(&mut run));
     let running = Running {
         spec,
         config: run,
         mode: choice.mode,
     };
     (running, warnings)
+}
+
+/// Cuts an exposure time longer than a frame to one frame; the warning
+/// saying so.
+fn clamp_shutter(run: &mut MmalConfig) -> Option<String> {
+    let frame_us = (1e6 / run.fps) as u32;
+    if run.controls.shutter_us <= frame_us {
+        return None;
+    }
+    let text = format!(
+        "camera: CAM_SHUTTER {} us is longer than a frame at {} fps: {frame_us} us",
+        run.controls.shutter_us, run.fps
+    );
+    run.controls.shutter_us = frame_us;
+    Some(text)
 }
 
 /// "camera: IMX219 (v2), 3280x2464, mode 4 (…), 480x480 at 30 fps".
@@ -276,6 +284,28 @@ impl VideoBackend for MmalBackend {
 
     fn spec(&self) -> Option<&'static CameraSpec> {
         self.running.as_ref().map(|r| r.spec)
+    }
+
+    fn set_controls(&mut self, controls: &CameraControls) -> Result<(), SourceError> {
+        self.config.controls = *controls;
+        let Some(running) = &self.running else {
+            return Ok(());
+        };
+        let mut run = running.clone();
+        run.config.controls = *controls;
+        if let Some(text) = clamp_shutter(&mut run.config) {
+            self.notices.push(CameraNotice {
+                warning: true,
+                text,
+            });
+        }
+        let Some(pipeline) = self.pipeline.as_mut() else {
+            return Ok(());
+        };
+        // SAFETY: the pipeline's camera is live while the pipeline exists.
+        unsafe { pipeline.set_controls(&run) }?;
+        self.running = Some(run);
+        Ok(())
     }
 
     fn take_notice(&mut self) -> Option<CameraNotice> {

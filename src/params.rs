@@ -108,7 +108,14 @@ param_table! {
     FlowMinQual = "FLOW_MIN_QUAL", Int, [0, 255], [], 1, "", RW, Live, "frames below this quality are left out of the integrated flow";
     ImageWidth = "IMAGE_WIDTH", Int, [64, 1920], [], 480, "px", RW, Restart, "camera frame width (recorded datasets keep their own)";
     ImageHeight = "IMAGE_HEIGHT", Int, [64, 1088], [], 480, "px", RW, Restart, "camera frame height (recorded datasets keep their own)";
-    CamFps = "CAM_FPS", Int, [1, 120], [], 30, "Hz", RW, Restart, "camera frame rate (recorded datasets keep their own)";
+    CamFps = "CAM_FPS", Int, [1, 90], [], 30, "Hz", RW, Restart, "camera frame rate (recorded datasets keep their own); the camera found must reach it in CAM_MODE";
+    CamMode = "CAM_MODE", Int, [0, 7], [], 0, "", RW, Restart, "camera sensor mode: 0 the widest field of view that reaches CAM_FPS, 1-7 the camera's own (docs/camera.md); at start: it fixes the field of view the focal length is computed for";
+    CamShutter = "CAM_SHUTTER", Int, [0, 100_000], [], 0, "us", RW, Live, "fixed exposure time, 0 automatic; at most one frame interval (a longer one is cut to it); set on the running camera";
+    CamExposure = "CAM_EXPOSURE", Int, [0, 2], [], 0, "", RW, Live, "exposure mode: 0 auto, 1 sports (short exposures, less blur), 2 off (frozen where the automatic control left it); set on the running camera";
+    CamAwb = "CAM_AWB", Int, [0, 9], [], 1, "", RW, Live, "white balance: 0 off, 1 auto, 2 sunlight, 3 cloudy, 4 shade, 5 tungsten, 6 fluorescent, 7 incandescent, 8 flash, 9 horizon; set on the running camera";
+    CamHflip = "CAM_HFLIP", Int, [0, 1], [], 0, "", RW, Restart, "mirror the image left-right (camera mounting); at start: it turns the image axes the flow and the gyro are measured in";
+    CamVflip = "CAM_VFLIP", Int, [0, 1], [], 0, "", RW, Restart, "mirror the image top-bottom (camera mounting); at start, as CAM_HFLIP";
+    CamRot = "CAM_ROT", Int, [0, 270], [0, 90, 180, 270], 0, "deg", RW, Restart, "rotate the image (camera mounting); at start, as CAM_HFLIP";
     CamFx = "CAM_FX", Real, [1, 10000], [], 531.97, "px", RW, Restart, "focal length along x";
     CamFy = "CAM_FY", Real, [1, 10000], [], 531.90, "px", RW, Restart, "focal length along y";
     CamCx = "CAM_CX", Real, [0, 2000], [], 239.5, "px", RW, Restart, "principal point x";
@@ -213,6 +220,14 @@ pub enum ParamError {
     },
     /// A value given as text could not be parsed.
     Parse(String),
+    /// The value is valid for the table but not for the hardware found
+    /// (a frame rate the camera's mode does not reach).
+    Refused {
+        /// Parameter name.
+        name: &'static str,
+        /// Why.
+        why: String,
+    },
 }
 
 impl fmt::Display for ParamError {
@@ -241,6 +256,7 @@ impl fmt::Display for ParamError {
                 write!(f, "{name}: wrong type, expects {t}")
             }
             Self::Parse(s) => write!(f, "{s}"),
+            Self::Refused { name, why } => write!(f, "{name}: {why}"),
         }
     }
 }
@@ -530,6 +546,15 @@ impl ParamSources {
             layer.apply_to(&mut params);
         }
         params
+    }
+
+    /// True when some source (the config file, the store or the command
+    /// line) gives the parameter a value: it is not left at its default.
+    pub fn is_set(&self, id: ParamId) -> bool {
+        let i = id as usize;
+        [&self.file, &self.stored, &self.cli]
+            .iter()
+            .any(|l| l.get(i).is_some())
     }
 
     /// The config file's values that a different stored value overrides:
@@ -851,6 +876,8 @@ mod tests {
             vec![("SYS_ID", 5.0, 6.0)],
             "equal values shadow nothing"
         );
+        assert!(sources.is_set(ParamId::CamFx) && sources.is_set(ParamId::SysId));
+        assert!(!sources.is_set(ParamId::CamFy));
         let configured = ParamSources::configured(&p);
         assert_eq!(configured.resolve(), p);
         assert!(configured.stored.is_empty());

@@ -37,8 +37,9 @@ use super::config::DaemonConfig;
 use crate::app::inputs::{GyroDevice, SensorInputs, SensorMonitor};
 use crate::app::output::{FlowOutput, Latencies, LatencySummary, LiveOutput};
 use crate::app::record::{RecordHook, RecordStats};
-use crate::app::settings::{OutputPlan, OutputSettings, Settings};
+use crate::app::settings::{camera_controls, OutputPlan, OutputSettings, Settings};
 use crate::app::source::{self, FrameSource, SensorFrame};
+use crate::camera::{CameraControls, CameraCounters, CameraSpec};
 use crate::estimation::frame::{FrameProcessor, ProcessorConfig};
 use crate::estimation::time::Micros;
 use crate::link::autopilot::AutopilotDetector;
@@ -49,7 +50,7 @@ use crate::link::saver::{Persistence, Saver};
 use crate::link::service::{ExitRequest, Service};
 use crate::link::signing;
 use crate::link::transport::LinkUrl;
-use crate::params::Store;
+use crate::params::{ParamId, Store};
 use crate::platform::rt;
 
 /// Interval between two parameters of a streamed list.
@@ -94,7 +95,11 @@ pub fn run_daemon(
     stop: &AtomicBool,
 ) -> Result<Exit, DaemonError> {
     let mut notices = notices.to_vec();
-    let settings = Settings::from_params(&config.params());
+    let mut settings = Settings::from_params(&config.params());
+    settings.camera.focal_set =
+        config.sources.is_set(ParamId::CamFx) || config.sources.is_set(ParamId::CamFy);
+    settings.camera.centre_set =
+        config.sources.is_set(ParamId::CamCx) || config.sources.is_set(ParamId::CamCy);
     let source = match &config.source {
         Some(spec) => match source::open(spec, &settings.camera) {
             Ok(s) => Some(Box::new(s) as Box<dyn FrameSource>),
@@ -154,16 +159,26 @@ pub fn run_with_source(
         Persistence::Async(Saver::start(Store::new(dir), report_failure, hub.outbox()))
     });
     let mut service = Service::from_sources(config.sources.clone(), persistence, identity);
+    let camera_found: Arc<Mutex<Option<&'static CameraSpec>>> = Arc::new(Mutex::new(None));
+    let found = Arc::clone(&camera_found);
+    service.set_check(Box::new(move |index, p| {
+        match found.lock().ok().and_then(|f| *f) {
+            Some(spec) => source::camera_check(spec, index, p),
+            None => Ok(()),
+        }
+    }));
     let heard = vec![AutopilotDetector::default(); config.links.len()];
     let live = LiveOutput {
         settings: settings.output,
         plans: heard.iter().map(|h| settings.output.plan(h)).collect(),
+        camera: settings.camera.controls,
     };
     let shared_live = Arc::new(Mutex::new(live.clone()));
     let latencies = Arc::new(Mutex::new(Latencies::default()));
     let record_stats = Arc::new(RecordStats::default());
     let frames_stop = Arc::new(AtomicBool::new(false));
     let camera_alive = Arc::new(AtomicBool::new(source.is_some()));
+    let camera_counters = Arc::new(Mutex::new(None));
     // Real sensors report their own state changes; the data watch covers
     // the sensors that come with the frame source.
     let data_watch = (
@@ -207,6 +222,10 @@ pub fn run_with_source(
                 outbox: hub.outbox(),
                 stop: Arc::clone(&frames_stop),
                 alive: Arc::clone(&camera_alive),
+                counters: Arc::clone(&camera_counters),
+                found: Arc::clone(&camera_found),
+                camera_focal: None,
+                applied: live.camera,
             };
             let thread = rt::spawn("frame", settings.threads.frame, move || worker.run())
                 .map_err(|e| DaemonError(format!("cannot start the frame thread: {e}")))?;
@@ -230,6 +249,7 @@ pub fn run_with_source(
             .duration
             .map(|d| monotonic_us() + d.as_micros() as Micros),
         camera_alive,
+        camera_counters,
         sensors: sensor_monitor,
         live,
         shared_live,
@@ -270,6 +290,8 @@ struct ServiceLoop {
     start_us: Micros,
     deadline_us: Option<Micros>,
     camera_alive: Arc<AtomicBool>,
+    /// A live camera's counters, as the frame thread last saw them.
+    camera_counters: Arc<Mutex<Option<CameraCounters>>>,
     /// The real sensors: their changes are reported, a missing one makes
     /// HEARTBEAT CRITICAL.
     sensors: SensorMonitor,
@@ -322,7 +344,7 @@ impl ServiceLoop {
                 report(outbox, MavSeverity::MAV_SEVERITY_WARNING, text);
             });
             let output = OutputSettings::from_params(service.params());
-            self.publish(output, hub.urls());
+            self.publish(output, camera_controls(service.params()), hub.urls());
             if now >= next_heartbeat {
                 let healthy = self.camera_alive.load(Ordering::Relaxed) && self.sensors.healthy();
                 outbox.broadcast(&messages::heartbeat(healthy));
@@ -363,8 +385,9 @@ impl ServiceLoop {
 
     /// Hands changed output settings (or a changed plan) to the frame
     /// thread; logs each link's plan when it changes.
-    fn publish(&mut self, settings: OutputSettings, urls: &[LinkUrl]) {
-        let mut changed = settings != self.live.settings;
+    fn publish(&mut self, settings: OutputSettings, camera: CameraControls, urls: &[LinkUrl]) {
+        let mut changed = settings != self.live.settings || camera != self.live.camera;
+        self.live.camera = camera;
         for (link, heard) in self.heard.iter().enumerate() {
             let plan = settings.plan(heard);
             if self.live.plans.get(link) == Some(&plan) {
@@ -468,7 +491,26 @@ impl ServiceLoop {
         for (name, value) in counters {
             outbox.broadcast(&messages::named_int(ms, name, value));
         }
+        let camera = self.camera_counters.lock().ok().and_then(|c| *c);
+        for (name, value) in camera.iter().flat_map(camera_counters) {
+            outbox.broadcast(&messages::named_int(ms, name, value));
+        }
     }
+}
+
+/// A live camera's counters as NAMED_VALUE_INT names (≤ 10 characters)
+/// and values.
+fn camera_counters(c: &CameraCounters) -> [(&'static str, i64); 8] {
+    [
+        ("CAM_NOVEC", c.missing_vectors.into()),
+        ("CAM_UNPAIR", c.unpaired_vectors.into()),
+        ("CAM_INTRA", c.intra.into()),
+        ("CAM_NOPTS", c.unknown_pts.into()),
+        ("CAM_OVERFL", c.overflows.into()),
+        ("CAM_RESTRT", c.restarts.into()),
+        ("CAM_STALL", c.stalls.into()),
+        ("CAM_ERROR", c.errors.into()),
+    ]
 }
 
 /// The frame thread: source → frame processor → flow output, in real time.
@@ -489,6 +531,15 @@ struct FrameWorker {
     outbox: Outbox,
     stop: Arc<AtomicBool>,
     alive: Arc<AtomicBool>,
+    /// Where the camera's counters go for the service thread.
+    counters: Arc<Mutex<Option<CameraCounters>>>,
+    /// The camera found, for the service thread's PARAM_SET check.
+    found: Arc<Mutex<Option<&'static CameraSpec>>>,
+    /// A live camera's own focal lengths (px), which OPTICAL_FLOW's
+    /// deci-pixels then use instead of CAM_FX/CAM_FY.
+    camera_focal: Option<[f32; 2]>,
+    /// The camera controls last handed to the source.
+    applied: CameraControls,
 }
 
 /// A source more than this far behind real time is re-anchored.
@@ -507,7 +558,9 @@ impl FrameWorker {
         );
         let mut backoff = source::Backoff::CAMERA;
         while !self.stop.load(Ordering::Relaxed) {
-            match self.source.next_frame(&mut frame) {
+            let next = self.source.next_frame(&mut frame);
+            self.camera_news(&mut processor);
+            match next {
                 Ok(true) => self.back(&mut backoff),
                 Ok(false) => {
                     self.lost("camera: source ended");
@@ -545,6 +598,10 @@ impl FrameWorker {
             if let Ok(live) = self.live.lock() {
                 self.current.clone_from(&live);
             }
+            if let Some(f) = self.camera_focal {
+                self.current.settings.focal_px = f;
+            }
+            self.apply_controls();
             let recording = self.current.settings.record;
             self.record.frame(recording, self.source.video(), &frame);
             let estimate = processor.process(&frame);
@@ -567,6 +624,64 @@ impl FrameWorker {
                 );
                 report(&mut self.outbox, MavSeverity::MAV_SEVERITY_INFO, &text);
             }
+        }
+    }
+
+    /// What a live camera has to say after a frame or a failure: its
+    /// notices (reported), its camera model (the camera found sets the
+    /// focal length, also of OPTICAL_FLOW's deci-pixels), its counters and
+    /// what it can do.
+    fn camera_news(&mut self, processor: &mut Box<FrameProcessor>) {
+        if !self.source.live() {
+            return;
+        }
+        while let Some(n) = self.source.take_notice() {
+            let severity = if n.warning {
+                MavSeverity::MAV_SEVERITY_WARNING
+            } else {
+                MavSeverity::MAV_SEVERITY_INFO
+            };
+            report(&mut self.outbox, severity, &n.text);
+        }
+        if let Some(model) = self.source.camera() {
+            let i = model.intrinsics;
+            self.camera_focal = Some([i.fx, i.fy]);
+            if model != self.processor.pipeline.camera {
+                log::info!(
+                    "camera model: fx {} fy {} cx {} cy {} px",
+                    i.fx,
+                    i.fy,
+                    i.cx,
+                    i.cy
+                );
+                self.processor.pipeline.camera = model;
+                self.record.set_camera(model);
+                **processor = FrameProcessor::new(self.processor);
+                self.output.restart();
+            }
+        }
+        if let (Some(c), Ok(mut shared)) = (self.source.counters(), self.counters.lock()) {
+            *shared = Some(c);
+        }
+        if let (Some(spec), Ok(mut found)) = (self.source.spec(), self.found.lock()) {
+            *found = Some(spec);
+        }
+    }
+
+    /// Sets changed camera controls on the camera (one set of MMAL calls
+    /// per change, like a state change's report).
+    fn apply_controls(&mut self) {
+        let wanted = self.current.camera;
+        if wanted == self.applied {
+            return;
+        }
+        self.applied = wanted;
+        if let Err(e) = self.source.set_controls(&wanted) {
+            report(
+                &mut self.outbox,
+                MavSeverity::MAV_SEVERITY_WARNING,
+                &format!("camera: controls not set: {e}"),
+            );
         }
     }
 
@@ -731,6 +846,27 @@ fn sleep_until(t_us: Micros, stop: &AtomicBool) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn camera_counters_have_short_distinct_names_and_their_values() {
+        let c = CameraCounters {
+            missing_vectors: 1,
+            unpaired_vectors: 2,
+            intra: 3,
+            unknown_pts: 4,
+            overflows: 5,
+            restarts: 6,
+            stalls: 7,
+            errors: 8,
+        };
+        let named = camera_counters(&c);
+        let values: Vec<i64> = named.iter().map(|&(_, v)| v).collect();
+        assert_eq!(values, [1, 2, 3, 4, 5, 6, 7, 8]);
+        for (i, (name, _)) in named.iter().enumerate() {
+            assert!(name.len() <= 10, "{name}");
+            assert!(named[..i].iter().all(|(n, _)| n != name), "{name} twice");
+        }
+    }
 
     #[test]
     fn many_start_up_problems_are_summarised() {

@@ -208,6 +208,20 @@ impl RecordHook {
         }
     }
 
+    /// The camera model the frames are processed with from now on (a live
+    /// camera's own, known once it started): a recording made with another
+    /// is closed, and the next one starts with this model in its meta.
+    pub fn set_camera(&mut self, camera: CameraModel) {
+        if camera == self.camera {
+            return;
+        }
+        self.camera = camera;
+        if self.recorder.is_some() {
+            (self.report)("record: the camera model changed: a new recording");
+            self.finish();
+        }
+    }
+
     /// Starts a recording of frames like `video`, or says why not.
     fn start(&mut self, video: &VideoFrame) {
         self.reap();
@@ -967,6 +981,31 @@ mod tests {
         let texts = texts.lock().unwrap();
         assert_eq!(texts.len(), 2, "{texts:?}");
         assert!(texts[0].contains("nowhere to record"), "{texts:?}");
+    }
+
+    #[test]
+    fn a_recording_carries_the_camera_model_the_frames_are_processed_with() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut hook, _, _) = hook(Some(dir.path()));
+        let mut v1 = CameraModel::camera_v2(W, H);
+        v1.intrinsics.fx = 634.9;
+        v1.intrinsics.fy = 634.9;
+        hook.set_camera(v1);
+        feed(&mut hook, true, 0..3);
+        hook.set_camera(CameraModel::camera_v2(W, H));
+        feed(&mut hook, true, 3..5);
+        drop(hook);
+        let first = Dataset::load(&dir.path().join("0001")).unwrap();
+        let second = Dataset::load(&dir.path().join("0002")).unwrap();
+        assert_eq!(
+            (first.meta.intrinsics.fx as f32, first.meta.frames),
+            (634.9, 3)
+        );
+        let v2 = CameraModel::camera_v2(W, H).intrinsics.fx;
+        assert_eq!(
+            (second.meta.intrinsics.fx as f32, second.meta.frames),
+            (v2, 2)
+        );
     }
 
     #[test]

@@ -7,6 +7,8 @@
 //! does not care which.
 
 pub mod cme;
+#[cfg(feature = "std")]
+pub mod h264;
 
 /// Largest number of vectors a field can hold (1280×720 in 16×16 blocks,
 /// including the CME padding column, is 81×45 = 3645).
@@ -101,6 +103,9 @@ pub enum FlowError {
     },
     /// A CME buffer does not fit the frame size.
     Cme(cme::CmeError),
+    /// An H.264 access unit could not be read.
+    #[cfg(feature = "std")]
+    H264(h264::H264Error),
 }
 
 impl core::fmt::Display for FlowError {
@@ -110,6 +115,8 @@ impl core::fmt::Display for FlowError {
                 write!(f, "the {estimator} flow estimator cannot read a {payload}")
             }
             Self::Cme(e) => write!(f, "CME buffer: {e}"),
+            #[cfg(feature = "std")]
+            Self::H264(e) => write!(f, "H.264: {e}"),
         }
     }
 }

@@ -126,6 +126,8 @@ fn the_fixtures_exercise_every_part_of_the_parser() {
     assert_eq!(slices.max_slices, 4);
     let (_, refresh) = compare_with_coverage("intra_refresh");
     assert!(refresh.intra_in_p > 100, "{refresh:?}");
+    let (_, two_refs) = compare_with_coverage("rotate");
+    assert!(two_refs.ref_above_0 > 10, "{two_refs:?}");
     let (_, multi) = compare_with_coverage("multiref_p4x4");
     assert!(multi.ref_above_0 > 100, "{multi:?}");
     assert!(multi.split_8x8 > 20, "{multi:?}");

@@ -1,6 +1,7 @@
-//! Frame sources for the daemon: a video backend (dataset replay, the
-//! simulated rig with the `sim` feature, the Raspberry Pi camera with the
-//! `mmal` feature) combined with a flow estimator.
+//! Frame sources for the daemon: a video backend (dataset replay, a
+//! recorded H.264 stream, the simulated rig with the `sim` feature, the
+//! Raspberry Pi camera with the `mmal` feature) combined with the flow
+//! estimator of what it captures (CME buffers or H.264 access units).
 //!
 //! A [`FrameSource`] delivers one [`SensorFrame`] per camera frame: the
 //! motion field, and the gyro samples and range readings recorded with it
@@ -15,8 +16,9 @@ use std::time::Duration;
 use crate::camera::mmal::MmalBackend;
 use crate::camera::mmal::MmalOptions;
 pub use crate::camera::SourceError;
-use crate::camera::{ReplayBackend, VideoBackend, VideoFrame};
+use crate::camera::{H264FileBackend, PayloadKind, ReplayBackend, VideoBackend, VideoFrame};
 use crate::estimation::flow::cme::CmeFlow;
+use crate::estimation::flow::h264::H264Flow;
 use crate::estimation::flow::FlowEstimator;
 pub use crate::estimation::frame::SensorFrame;
 use crate::estimation::motion::camera::CameraModel;
@@ -115,6 +117,9 @@ pub enum SourceSpec {
     },
     /// `replay:DIR` — a dataset played in a loop.
     Replay(PathBuf),
+    /// `h264:FILE` — a recorded H.264 stream with its timestamps in
+    /// `FILE.pts`, played once (see [`crate::camera::h264file`]).
+    H264(PathBuf),
     /// `mmal[:width=W,height=H,fps=F]` — the Raspberry Pi camera; unset
     /// options come from the camera settings. Only in builds with the
     /// `mmal` feature.
@@ -124,9 +129,9 @@ pub enum SourceSpec {
 
 /// What `--source` accepts, for error messages.
 const SOURCES: &str = if cfg!(feature = "sim") {
-    "sim:TRAJECTORY[,key=value...], replay:DIR or mmal[:width=W,height=H,fps=F]"
+    "sim:TRAJECTORY[,key=value...], replay:DIR, h264:FILE or mmal[:width=W,height=H,fps=F]"
 } else {
-    "replay:DIR or mmal[:width=W,height=H,fps=F]"
+    "replay:DIR, h264:FILE or mmal[:width=W,height=H,fps=F]"
 };
 
 /// Parses the options of an `mmal` source (after `mmal:`).
@@ -150,6 +155,12 @@ impl std::str::FromStr for SourceSpec {
                 return Err("replay: needs a dataset directory".into());
             }
             return Ok(Self::Replay(PathBuf::from(dir)));
+        }
+        if let Some(file) = s.strip_prefix("h264:") {
+            if file.is_empty() {
+                return Err("h264: needs a stream file (FILE, with FILE.pts beside it)".into());
+            }
+            return Ok(Self::H264(PathBuf::from(file)));
         }
         if s == "mmal" {
             return parse_mmal("");
@@ -213,8 +224,9 @@ fn parse_sim(rest: &str) -> Result<SourceSpec, String> {
     })
 }
 
-/// Opens the source described by `spec`, its frames read by the CME flow
-/// estimator (the video backends deliver CME buffers).
+/// Opens the source described by `spec`, its frames read by the flow
+/// estimator of what the backend captures: CME buffers by the CME
+/// estimator, H.264 access units by the bitstream-vector one.
 pub fn open(spec: &SourceSpec, camera: &CameraSettings) -> Result<CameraSource, SourceError> {
     let backend: Box<dyn VideoBackend> = match spec {
         #[cfg(feature = "sim")]
@@ -233,6 +245,7 @@ pub fn open(spec: &SourceSpec, camera: &CameraSettings) -> Result<CameraSource, 
             Box::new(SimBackend::new(&scenario)?)
         }
         SourceSpec::Replay(dir) => Box::new(ReplayBackend::open(dir)?),
+        SourceSpec::H264(file) => Box::new(H264FileBackend::open(file)?),
         #[cfg(feature = "mmal")]
         SourceSpec::Mmal(options) => {
             let config = options
@@ -241,10 +254,11 @@ pub fn open(spec: &SourceSpec, camera: &CameraSettings) -> Result<CameraSource, 
             Box::new(MmalBackend::new(config))
         }
     };
-    Ok(CameraSource::new(
-        backend,
-        Box::new(CmeFlow::new(camera.max_sad)),
-    ))
+    let flow: Box<dyn FlowEstimator> = match backend.kind() {
+        PayloadKind::H264 => Box::new(H264Flow::new()),
+        PayloadKind::Cme | PayloadKind::Luma => Box::new(CmeFlow::new(camera.max_sad)),
+    };
+    Ok(CameraSource::new(backend, flow))
 }
 
 /// Delays between attempts to restart a live camera: doubling from `min`
@@ -292,7 +306,11 @@ mod tests {
             "replay:/data/set".parse::<SourceSpec>(),
             Ok(SourceSpec::Replay("/data/set".into()))
         );
-        for bad in ["replay:", "cam"] {
+        assert_eq!(
+            "h264:/rec/flight.h264".parse::<SourceSpec>(),
+            Ok(SourceSpec::H264("/rec/flight.h264".into()))
+        );
+        for bad in ["replay:", "h264:", "cam"] {
             assert!(bad.parse::<SourceSpec>().is_err(), "{bad} accepted");
         }
     }

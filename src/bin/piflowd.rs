@@ -29,6 +29,9 @@ struct Cli {
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
     /// Frame source: `replay:DIR` plays a recorded dataset in a loop;
+    /// `h264:FILE` plays a recorded H.264 stream (CAVLC) once, its vectors
+    /// as flow, with the capture times in `FILE.pts` (timecode format v2,
+    /// as `raspivid --save-pts` writes);
     /// `sim:TRAJECTORY[,texture=X,noise=L,seed=N,altitude=M,fps=F,size=WxH,duration=S,rest=S]`
     /// (squares, circles, hover-yaw, flight) runs the simulated rig in real
     /// time (builds with the `sim` feature, the default; not the card's);

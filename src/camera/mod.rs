@@ -8,6 +8,7 @@
 //! simulate a whole rig (dataset replay, the simulator) also deliver the
 //! gyro samples and range readings recorded with each frame.
 
+pub mod h264file;
 pub mod mmal;
 pub mod replay;
 
@@ -19,6 +20,7 @@ use crate::estimation::motion::camera::{CameraModel, Intrinsics};
 use crate::estimation::time::Micros;
 use crate::estimation::{GyroSample, RangeSample};
 
+pub use h264file::H264FileBackend;
 pub use replay::ReplayBackend;
 
 /// The kind of data a backend captures.

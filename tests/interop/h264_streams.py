@@ -86,10 +86,12 @@ def frames(scene, n, w, h):
 
 
 # name: scene, x264 options. Baseline unless stated; threads=1 (one slice
-# per picture unless `slices`).
+# per picture unless `slices`); x264's 3 reference frames unless `ref`
+# (one, as the Raspberry Pi's encoder, for `translate`; two, whose ref_idx
+# is a single bit, for `rotate`).
 STREAMS = {
-    "translate": ({"motion": "translate"}, {}),
-    "rotate": ({"motion": "rotate"}, {}),
+    "translate": ({"motion": "translate"}, {"x264-params": "ref=1"}),
+    "rotate": ({"motion": "rotate"}, {"x264-params": "ref=2"}),
     "zoom": ({"motion": "zoom"}, {}),
     "flat": ({"motion": "translate", "flat": True}, {}),
     "fast": ({"motion": "translate", "speed": (13.5, 9.25)}, {}),

@@ -267,6 +267,7 @@ impl Decoder {
         let Some(info) = slice_info(&self.ctx, &self.rbsp[..data_len], header)? else {
             return Ok(()); // redundant slice
         };
+        self.set_geometry(info.geometry);
         match info.family {
             SliceFamily::I => {
                 if self.kind == PictureKind::None {
@@ -280,7 +281,6 @@ impl Decoder {
                 return Err(H264Error::Unsupported("SP/SI slices"))
             }
         }
-        self.set_geometry(info.geometry);
         let end = bits::stop_bit(&self.rbsp[..data_len]).ok_or(H264Error::Truncated)?;
         let slice = self.new_slice_id();
         let params = SliceParams {

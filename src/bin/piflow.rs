@@ -20,6 +20,8 @@ enum Command {
     Eval(piflow::tool::eval::EvalArgs),
     /// Benchmark the per-frame estimation on synthetic fields.
     Bench(piflow::tool::bench::BenchArgs),
+    /// Read (and time) the motion vectors of an H.264 stream.
+    H264(piflow::tool::h264::H264Args),
     /// Describe, list, get or set the sensor's parameters.
     Param(piflow::tool::param::ParamArgs),
 }
@@ -31,6 +33,7 @@ fn main() -> ExitCode {
         Command::Replay(args) => piflow::tool::replay::run(&args).map_err(Into::into),
         Command::Eval(args) => piflow::tool::eval::run(&args).map_err(Into::into),
         Command::Bench(args) => piflow::tool::bench::run(&args).map_err(Into::into),
+        Command::H264(args) => piflow::tool::h264::run(&args).map_err(Into::into),
         Command::Param(args) => piflow::tool::param::run(&args).map_err(Into::into),
     };
     match result {

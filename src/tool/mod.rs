@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod eval;
+pub mod h264;
 pub mod param;
 pub mod replay;
 #[cfg(feature = "sim")]

@@ -4,7 +4,7 @@
 use super::bits::Bits;
 use super::residual::{self, Nc};
 use super::vlc::CavlcTables;
-use super::H264Error;
+use super::Element;
 
 /// `refIdx` of a neighbour that is not available (outside the picture or
 /// the slice, or not yet decoded).
@@ -219,31 +219,31 @@ pub(super) fn macroblock(
     p: &SliceParams<'_>,
     nb: &Neighbours<'_>,
     mb: &mut MbInfo,
-) -> Result<(), H264Error> {
-    let mb_type = bits.ue().ok_or(H264Error::BadCode("mb_type"))?;
+) -> Result<(), Element> {
+    let mb_type = bits.ue().ok_or(Element::MbType)?;
     mb.nz = [0; 24];
     match mb_type {
         0..=4 => inter(bits, p, nb, mb, mb_type),
         5..=30 => intra(bits, p, nb, mb, mb_type - 5),
-        _ => Err(H264Error::BadCode("mb_type")),
+        _ => Err(Element::MbType),
     }
 }
 
 /// Reads one `ref_idx_l0`.
-fn ref_idx(bits: &mut Bits<'_>, p: &SliceParams<'_>) -> Result<i8, H264Error> {
+fn ref_idx(bits: &mut Bits<'_>, p: &SliceParams<'_>) -> Result<i8, Element> {
     if p.max_ref == 0 {
         return Ok(0);
     }
     match bits.te(p.max_ref) {
         Some(r) if r <= p.max_ref => Ok(r as i8),
-        _ => Err(H264Error::BadCode("ref_idx_l0")),
+        _ => Err(Element::RefIdx),
     }
 }
 
 /// Reads one `mvd_l0` and adds it to `pred`.
-fn mvd(bits: &mut Bits<'_>, pred: [i16; 2]) -> Result<[i16; 2], H264Error> {
-    let x = bits.se().ok_or(H264Error::BadCode("mvd_l0"))?;
-    let y = bits.se().ok_or(H264Error::BadCode("mvd_l0"))?;
+fn mvd(bits: &mut Bits<'_>, pred: [i16; 2]) -> Result<[i16; 2], Element> {
+    let x = bits.se().ok_or(Element::Mvd)?;
+    let y = bits.se().ok_or(Element::Mvd)?;
     Ok([
         (i32::from(pred[0]).wrapping_add(x)) as i16,
         (i32::from(pred[1]).wrapping_add(y)) as i16,
@@ -257,7 +257,7 @@ fn inter(
     nb: &Neighbours<'_>,
     mb: &mut MbInfo,
     mb_type: u32,
-) -> Result<(), H264Error> {
+) -> Result<(), Element> {
     let mut c = Cache::new(nb);
     let mut no_sub_8x8 = true;
     match mb_type {
@@ -281,10 +281,10 @@ fn inter(
         }
     }
     c.store(mb);
-    let code = bits.ue().ok_or(H264Error::BadCode("coded_block_pattern"))?;
+    let code = bits.ue().ok_or(Element::CodedBlockPattern)?;
     let cbp = *CBP_INTER
         .get(code as usize)
-        .ok_or(H264Error::BadCode("coded_block_pattern"))?;
+        .ok_or(Element::CodedBlockPattern)?;
     if cbp & 15 != 0 && p.transform_8x8 && no_sub_8x8 {
         bits.skip(1); // transform_size_8x8_flag: CAVLC parses 8×8 as 4×4s
     }
@@ -302,7 +302,7 @@ fn two_partitions(
     p: &SliceParams<'_>,
     c: &mut Cache,
     horizontal: bool,
-) -> Result<(), H264Error> {
+) -> Result<(), Element> {
     let r = [ref_idx(bits, p)?, ref_idx(bits, p)?];
     for (part, &r) in r.iter().enumerate() {
         let k = part as i32 * 2;
@@ -335,13 +335,10 @@ fn eight_by_eight(
     p: &SliceParams<'_>,
     c: &mut Cache,
     ref0: bool,
-) -> Result<bool, H264Error> {
+) -> Result<bool, Element> {
     let mut sub = [0u32; 4];
     for s in &mut sub {
-        *s = bits
-            .ue()
-            .filter(|&t| t <= 3)
-            .ok_or(H264Error::BadCode("sub_mb_type"))?;
+        *s = bits.ue().filter(|&t| t <= 3).ok_or(Element::SubMbType)?;
     }
     let mut r = [0i8; 4];
     if !ref0 {
@@ -378,7 +375,7 @@ fn intra(
     nb: &Neighbours<'_>,
     mb: &mut MbInfo,
     t: u32,
-) -> Result<(), H264Error> {
+) -> Result<(), Element> {
     mb.shape = Shape::Intra;
     mb.mv = [[0; 2]; 16];
     mb.ref_idx = [INTRA; 4];
@@ -398,12 +395,12 @@ fn intra(
     }
     bits.ue()
         .filter(|&m| m <= 3)
-        .ok_or(H264Error::BadCode("intra_chroma_pred_mode"))?;
+        .ok_or(Element::IntraChromaPredMode)?;
     if t == 0 {
-        let code = bits.ue().ok_or(H264Error::BadCode("coded_block_pattern"))?;
+        let code = bits.ue().ok_or(Element::CodedBlockPattern)?;
         let cbp = *CBP_INTRA
             .get(code as usize)
-            .ok_or(H264Error::BadCode("coded_block_pattern"))?;
+            .ok_or(Element::CodedBlockPattern)?;
         if cbp != 0 {
             qp_delta(bits)?;
             residual(bits, p, nb, mb, cbp & 15, cbp >> 4, false)?;
@@ -417,10 +414,10 @@ fn intra(
 }
 
 /// Reads `mb_qp_delta`.
-fn qp_delta(bits: &mut Bits<'_>) -> Result<(), H264Error> {
+fn qp_delta(bits: &mut Bits<'_>) -> Result<(), Element> {
     match bits.se() {
         Some(d) if (-26..=25).contains(&d) => Ok(()),
-        _ => Err(H264Error::BadCode("mb_qp_delta")),
+        _ => Err(Element::MbQpDelta),
     }
 }
 
@@ -477,7 +474,7 @@ fn residual(
     cbp_luma: u8,
     cbp_chroma: u8,
     i16: bool,
-) -> Result<(), H264Error> {
+) -> Result<(), Element> {
     let t = p.tables;
     if i16 {
         residual::block(bits, t, Nc::Luma(nc_luma(nb, mb, 0, 0)), 16)?;

@@ -54,8 +54,8 @@ pub enum H264Error {
     ParameterSet(&'static str),
     /// A slice header could not be parsed (or names a missing PPS/SPS).
     SliceHeader,
-    /// A syntax element of the slice data is malformed (named).
-    BadCode(&'static str),
+    /// A syntax element of the slice data is malformed.
+    BadCode(Element),
     /// The slice data ended inside a macroblock.
     Truncated,
     /// A slice reaches past the last macroblock of the picture.
@@ -72,9 +72,58 @@ impl fmt::Display for H264Error {
             Self::Unsupported(what) => write!(f, "unsupported H.264 stream: {what}"),
             Self::ParameterSet(which) => write!(f, "malformed {which}"),
             Self::SliceHeader => f.write_str("malformed slice header or missing SPS/PPS"),
-            Self::BadCode(element) => write!(f, "malformed {element} in slice data"),
+            Self::BadCode(element) => write!(f, "malformed {} in slice data", element.name()),
             Self::Truncated => f.write_str("slice data ends inside a macroblock"),
             Self::OutsidePicture => f.write_str("slice reaches past the end of the picture"),
+        }
+    }
+}
+
+/// A syntax element of the slice data (for errors).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Element {
+    /// `mb_skip_run`.
+    MbSkipRun,
+    /// `mb_type`.
+    MbType,
+    /// `sub_mb_type`.
+    SubMbType,
+    /// `ref_idx_l0`.
+    RefIdx,
+    /// `mvd_l0`.
+    Mvd,
+    /// `coded_block_pattern`.
+    CodedBlockPattern,
+    /// `mb_qp_delta`.
+    MbQpDelta,
+    /// `intra_chroma_pred_mode`.
+    IntraChromaPredMode,
+    /// `coeff_token`.
+    CoeffToken,
+    /// `level_prefix`.
+    LevelPrefix,
+    /// `total_zeros`.
+    TotalZeros,
+    /// `run_before`.
+    RunBefore,
+}
+
+impl Element {
+    /// The element's name in the standard.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::MbSkipRun => "mb_skip_run",
+            Self::MbType => "mb_type",
+            Self::SubMbType => "sub_mb_type",
+            Self::RefIdx => "ref_idx_l0",
+            Self::Mvd => "mvd_l0",
+            Self::CodedBlockPattern => "coded_block_pattern",
+            Self::MbQpDelta => "mb_qp_delta",
+            Self::IntraChromaPredMode => "intra_chroma_pred_mode",
+            Self::CoeffToken => "coeff_token",
+            Self::LevelPrefix => "level_prefix",
+            Self::TotalZeros => "total_zeros",
+            Self::RunBefore => "run_before",
         }
     }
 }
@@ -373,71 +422,64 @@ impl Decoder {
         field.clear();
         field.width = self.geometry.width;
         field.height = self.geometry.height;
+        if self.kind != PictureKind::Inter {
+            return;
+        }
         let per_partition = self.mbs.len() * 4 <= MAX_VECTORS;
-        for (x, y, m) in self.macroblocks() {
-            if m.shape == Shape::Intra {
+        let w = self.geometry.mb_width.max(1);
+        let size = [field.width as f32, field.height as f32];
+        for (i, m) in self.mbs.iter().enumerate() {
+            if m.shape == Shape::Intra || m.slice < self.picture_slice {
                 continue;
             }
-            let origin = [16.0 * x as f32, 16.0 * y as f32];
-            if per_partition {
-                partitions(&m, |x0, y0, w, h| {
-                    push_mean(field, &m, origin, x0, y0, w, h)
-                });
-            } else {
-                push_mean(field, &m, origin, 0, 0, 4, 4);
+            let origin = [16.0 * (i % w) as f32, 16.0 * (i / w) as f32];
+            let mut push = |centre: [f32; 2], blocks: &[usize]| {
+                let cur = [origin[0] + centre[0], origin[1] + centre[1]];
+                if cur[0] < size[0] && cur[1] < size[1] {
+                    if let Some(mv) = mean_mv(m, blocks) {
+                        let prev = [cur[0] + mv[0], cur[1] + mv[1]];
+                        let _ = field.vectors.push(FlowVector { cur, prev, cost: 0 });
+                    }
+                }
+            };
+            match (per_partition, m.shape) {
+                (_, Shape::Intra) => {}
+                (_, Shape::Skip | Shape::P16x16) => push([7.5, 7.5], &[0]),
+                (true, Shape::P16x8) => {
+                    (0..2).for_each(|k| push([7.5, 3.5 + 8.0 * k as f32], &[8 * k]))
+                }
+                (true, Shape::P8x16) => {
+                    (0..2).for_each(|k| push([3.5 + 8.0 * k as f32, 7.5], &[2 * k]))
+                }
+                (true, Shape::P8x8) => (0..4).for_each(|k| {
+                    let b = 2 * (k & 1) + 8 * (k >> 1);
+                    let centre = [3.5 + 8.0 * (k & 1) as f32, 3.5 + 8.0 * (k >> 1) as f32];
+                    push(centre, &[b, b + 1, b + 4, b + 5]);
+                }),
+                (false, Shape::P16x8 | Shape::P8x16) => push([7.5, 7.5], &[0, 2, 8, 10]),
+                (false, Shape::P8x8) => push([7.5, 7.5], &ALL_BLOCKS),
             }
         }
     }
 }
 
-/// Calls `f(x, y, w, h)` (4×4 block units) for each partition of `m`.
-fn partitions(m: &MbInfo, mut f: impl FnMut(usize, usize, usize, usize)) {
-    match m.shape {
-        Shape::Intra => {}
-        Shape::Skip | Shape::P16x16 => f(0, 0, 4, 4),
-        Shape::P16x8 => (0..2).for_each(|i| f(0, 2 * i, 4, 2)),
-        Shape::P8x16 => (0..2).for_each(|i| f(2 * i, 0, 2, 4)),
-        Shape::P8x8 => (0..4).for_each(|i| f(2 * (i & 1), 2 * (i >> 1), 2, 2)),
-    }
-}
+/// The 4×4 blocks of a macroblock.
+const ALL_BLOCKS: [usize; 16] = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15];
 
-/// Pushes the mean vector of the 4×4 blocks of reference 0 in the `w`×`h`
-/// block region at (x0, y0) of a macroblock, if its centre is in the frame.
-fn push_mean(
-    field: &mut MotionField,
-    m: &MbInfo,
-    origin: [f32; 2],
-    x0: usize,
-    y0: usize,
-    w: usize,
-    h: usize,
-) {
+/// Mean vector in pixels of the 4×4 blocks `blocks` of `m` that refer to
+/// the previous frame (reference index 0); `None` when none does.
+#[inline]
+fn mean_mv(m: &MbInfo, blocks: &[usize]) -> Option<[f32; 2]> {
     let (mut sum, mut n) = ([0i32; 2], 0i32);
-    for y in y0..y0 + h {
-        for x in x0..x0 + w {
-            if m.ref_idx[x / 2 + 2 * (y / 2)] == 0 {
-                let v = m.mv[x + 4 * y];
-                sum = [sum[0] + i32::from(v[0]), sum[1] + i32::from(v[1])];
-                n += 1;
-            }
+    for &b in blocks {
+        if m.ref_idx[(b & 3) / 2 + 2 * (b / 8)] == 0 {
+            let v = m.mv[b];
+            sum = [sum[0] + i32::from(v[0]), sum[1] + i32::from(v[1])];
+            n += 1;
         }
     }
-    let cur = [
-        origin[0] + 4.0 * x0 as f32 + 2.0 * w as f32 - 0.5,
-        origin[1] + 4.0 * y0 as f32 + 2.0 * h as f32 - 0.5,
-    ];
-    if n == 0 || cur[0] >= field.width as f32 || cur[1] >= field.height as f32 {
-        return;
-    }
-    let mean = [
-        sum[0] as f32 / (4 * n) as f32,
-        sum[1] as f32 / (4 * n) as f32,
-    ];
-    let _ = field.vectors.push(FlowVector {
-        cur,
-        prev: [cur[0] + mean[0], cur[1] + mean[1]],
-        cost: 0,
-    });
+    let scale = 0.25 / n as f32;
+    (n > 0).then(|| [sum[0] as f32 * scale, sum[1] as f32 * scale])
 }
 
 /// Reads the slice header with h264-reader and checks what the slice data
@@ -541,7 +583,7 @@ fn slice_data(
     let total = mbs.len();
     let mut addr = first_mb;
     loop {
-        let run = bits.ue().ok_or(H264Error::BadCode("mb_skip_run"))? as usize;
+        let run = bits.ue().ok_or(H264Error::BadCode(Element::MbSkipRun))? as usize;
         if run > total - addr {
             return Err(H264Error::OutsidePicture);
         }
@@ -580,20 +622,19 @@ fn decode_mb(
     addr: usize,
     skipped: bool,
 ) -> Result<(), H264Error> {
-    let mut cur = MbInfo {
-        slice,
-        ..MbInfo::default()
+    // Every neighbour precedes the macroblock in raster order.
+    let (before, rest) = mbs.split_at_mut(addr);
+    let Some(cur) = rest.first_mut() else {
+        return Err(H264Error::OutsidePicture);
     };
-    {
-        let nb = neighbours(mbs, g, slice, addr);
-        if skipped {
-            mb::skip(&nb, &mut cur);
-        } else {
-            mb::macroblock(bits, p, &nb, &mut cur)?;
-        }
+    let nb = neighbours(before, g, slice, addr);
+    cur.slice = slice;
+    if skipped {
+        mb::skip(&nb, cur);
+        Ok(())
+    } else {
+        mb::macroblock(bits, p, &nb, cur).map_err(H264Error::BadCode)
     }
-    mbs[addr] = cur;
-    Ok(())
 }
 
 /// The available neighbours of macroblock `addr` (same slice, inside the

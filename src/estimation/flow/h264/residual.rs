@@ -2,8 +2,8 @@
 //! needed to reach the next syntax element; the levels are not kept.
 
 use super::bits::Bits;
-use super::vlc::CavlcTables;
-use super::H264Error;
+use super::vlc::{CavlcTables, Vlc};
+use super::Element;
 
 /// Largest `level_prefix` accepted (a 25-bit suffix).
 const MAX_LEVEL_PREFIX: u32 = 28;
@@ -19,24 +19,25 @@ pub(super) enum Nc {
 
 /// Parses one `residual_block_cavlc` of at most `max_coeff` coefficients;
 /// returns its TotalCoeff.
+#[inline]
 pub(super) fn block(
     bits: &mut Bits<'_>,
     t: &CavlcTables,
     nc: Nc,
     max_coeff: u32,
-) -> Result<u8, H264Error> {
+) -> Result<u8, Element> {
     let vlc = match nc {
         Nc::Luma(n) => t.coeff_token_for(n),
         Nc::ChromaDc => &t.coeff_token_chroma_dc,
     };
-    let token = vlc.read(bits).ok_or(H264Error::BadCode("coeff_token"))?;
+    let token = vlc.read(bits).ok_or(Element::CoeffToken)?;
     let total = u32::from(token >> 2);
     let ones = u32::from(token & 3);
     if total == 0 {
         return Ok(0);
     }
     if total > max_coeff {
-        return Err(H264Error::BadCode("coeff_token"));
+        return Err(Element::CoeffToken);
     }
     bits.skip(ones);
     levels(bits, total, ones)?;
@@ -47,31 +48,24 @@ pub(super) fn block(
 }
 
 /// Reads the levels after the trailing ones (`level_prefix`, `level_suffix`).
-fn levels(bits: &mut Bits<'_>, total: u32, ones: u32) -> Result<(), H264Error> {
+#[inline]
+fn levels(bits: &mut Bits<'_>, total: u32, ones: u32) -> Result<(), Element> {
     let mut suffix_len: u32 = u32::from(total > 10 && ones < 3);
     for i in ones..total {
-        let prefix = bits.peek32().leading_zeros();
-        if prefix > MAX_LEVEL_PREFIX {
-            return Err(H264Error::BadCode("level_prefix"));
-        }
-        bits.skip(prefix + 1);
-        let mut code = i64::from(prefix.min(15)) << suffix_len;
-        let suffix_size = if prefix == 14 && suffix_len == 0 {
-            4
-        } else if prefix >= 15 {
-            prefix - 3
+        let word = bits.peek32();
+        let prefix = word.leading_zeros();
+        let mut code = if prefix < 14 {
+            // The common case: a prefix and suffix_len bits, in one word.
+            let suffix = if suffix_len > 0 {
+                (word << (prefix + 1)) >> (32 - suffix_len)
+            } else {
+                0
+            };
+            bits.skip(prefix + 1 + suffix_len);
+            i64::from((prefix << suffix_len) + suffix)
         } else {
-            suffix_len
+            long_level(bits, prefix, suffix_len)?
         };
-        if suffix_len > 0 || prefix >= 14 {
-            code += i64::from(bits.read(suffix_size));
-        }
-        if prefix >= 15 && suffix_len == 0 {
-            code += 15;
-        }
-        if prefix >= 16 {
-            code += (1i64 << (prefix - 3)) - 4096;
-        }
         if i == ones && ones < 3 {
             code += 2;
         }
@@ -86,6 +80,31 @@ fn levels(bits: &mut Bits<'_>, total: u32, ones: u32) -> Result<(), H264Error> {
     Ok(())
 }
 
+/// levelCode of a level whose `level_prefix` is 14 or more (9.2.2.1).
+#[cold]
+fn long_level(bits: &mut Bits<'_>, prefix: u32, suffix_len: u32) -> Result<i64, Element> {
+    if prefix > MAX_LEVEL_PREFIX {
+        return Err(Element::LevelPrefix);
+    }
+    bits.skip(prefix + 1);
+    let mut code = i64::from(prefix.min(15)) << suffix_len;
+    let suffix_size = if prefix == 14 && suffix_len == 0 {
+        4
+    } else if prefix >= 15 {
+        prefix - 3
+    } else {
+        suffix_len
+    };
+    code += i64::from(bits.read(suffix_size));
+    if prefix >= 15 && suffix_len == 0 {
+        code += 15;
+    }
+    if prefix >= 16 {
+        code += (1i64 << (prefix - 3)) - 4096;
+    }
+    Ok(code)
+}
+
 /// Reads `total_zeros` and the `run_before`s.
 fn runs(
     bits: &mut Bits<'_>,
@@ -93,26 +112,24 @@ fn runs(
     nc: Nc,
     total: u32,
     max_coeff: u32,
-) -> Result<(), H264Error> {
-    let tables = match nc {
+) -> Result<(), Element> {
+    let tables: &[Vlc] = match nc {
         Nc::ChromaDc => &t.total_zeros_chroma_dc,
         Nc::Luma(_) => &t.total_zeros,
     };
-    let vlc = tables
-        .get(total as usize - 1)
-        .ok_or(H264Error::BadCode("total_zeros"))?;
-    let mut zeros = u32::from(vlc.read(bits).ok_or(H264Error::BadCode("total_zeros"))?);
+    let vlc = tables.get(total as usize - 1).ok_or(Element::TotalZeros)?;
+    let mut zeros = u32::from(vlc.read(bits).ok_or(Element::TotalZeros)?);
     if zeros + total > max_coeff {
-        return Err(H264Error::BadCode("total_zeros"));
+        return Err(Element::TotalZeros);
     }
     for _ in 1..total {
         if zeros == 0 {
             break;
         }
         let vlc = &t.run_before[zeros.min(7) as usize - 1];
-        let run = u32::from(vlc.read(bits).ok_or(H264Error::BadCode("run_before"))?);
+        let run = u32::from(vlc.read(bits).ok_or(Element::RunBefore)?);
         if run > zeros {
-            return Err(H264Error::BadCode("run_before"));
+            return Err(Element::RunBefore);
         }
         zeros -= run;
     }
@@ -156,7 +173,7 @@ mod tests {
         let mut bits = Bits::new(&b, 0, 16);
         assert_eq!(
             block(&mut bits, &t, Nc::Luma(0), 15),
-            Err(H264Error::BadCode("coeff_token"))
+            Err(Element::CoeffToken)
         );
     }
 }

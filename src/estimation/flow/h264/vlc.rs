@@ -83,11 +83,11 @@ pub(super) struct CavlcTables {
     /// `coeff_token` for 4:2:0 chroma DC (nC = −1).
     pub coeff_token_chroma_dc: Vlc,
     /// `total_zeros` by TotalCoeff − 1.
-    pub total_zeros: Vec<Vlc>,
+    pub total_zeros: [Vlc; 15],
     /// `total_zeros` for 4:2:0 chroma DC, by TotalCoeff − 1.
-    pub total_zeros_chroma_dc: Vec<Vlc>,
+    pub total_zeros_chroma_dc: [Vlc; 3],
     /// `run_before` by min(zerosLeft, 7) − 1.
-    pub run_before: Vec<Vlc>,
+    pub run_before: [Vlc; 7],
 }
 
 impl CavlcTables {
@@ -108,12 +108,9 @@ impl CavlcTables {
                 build(tables::COEFF_TOKEN_8),
             ],
             coeff_token_chroma_dc: build(tables::COEFF_TOKEN_CHROMA_DC),
-            total_zeros: tables::TOTAL_ZEROS.iter().map(|t| build(t)).collect(),
-            total_zeros_chroma_dc: tables::TOTAL_ZEROS_CHROMA_DC
-                .iter()
-                .map(|t| build(t))
-                .collect(),
-            run_before: tables::RUN_BEFORE.iter().map(|t| build(t)).collect(),
+            total_zeros: tables::TOTAL_ZEROS.map(build),
+            total_zeros_chroma_dc: tables::TOTAL_ZEROS_CHROMA_DC.map(build),
+            run_before: tables::RUN_BEFORE.map(build),
         }
     }
 

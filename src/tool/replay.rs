@@ -1,5 +1,8 @@
 //! `piflow replay DIR [--out FILE.csv]`: runs the estimation pipeline on a
-//! recorded dataset and writes one row per frame.
+//! recorded dataset and writes one row per frame. `piflow replay
+//! h264:FILE` does the same with the vectors of a recorded H.264 stream
+//! (timestamps in `FILE.pts`; no gyro, no range; the camera model of the
+//! Camera v2 scaled to the stream's frame size).
 
 use std::fmt;
 use std::fs::File;
@@ -8,9 +11,10 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use crate::app::settings::default_processor;
-use crate::camera::fill_samples;
+use crate::camera::{fill_samples, H264FileBackend, PayloadKind, VideoBackend, VideoFrame};
 use crate::dataset::{Dataset, DatasetError};
 use crate::estimation::flow::cme::{self, CmeError, CmeFlow, ImvFile, Selection};
+use crate::estimation::flow::h264::H264Flow;
 use crate::estimation::flow::{FlowError, FlowEstimator, Payload};
 use crate::estimation::frame::{FrameProcessor, ProcessorConfig, SensorFrame};
 use crate::estimation::motion::{CameraModel, Intrinsics};
@@ -21,7 +25,9 @@ use crate::estimation::{GyroSample, RangeSample};
 /// Command-line options of `piflow replay`.
 #[derive(clap::Args, Debug)]
 pub struct ReplayArgs {
-    /// Dataset directory (vectors.imv, meta.json, frames.csv, gyro.csv, range.csv).
+    /// Dataset directory (vectors.imv, meta.json, frames.csv, gyro.csv,
+    /// range.csv), or `h264:FILE` for a recorded H.264 stream with its
+    /// timestamps in FILE.pts.
     pub dir: PathBuf,
     /// Write the per-frame estimates here (CSV); stdout otherwise.
     #[arg(long)]
@@ -145,6 +151,8 @@ pub enum ReplayError {
     },
     /// Writing the output failed.
     Io { file: PathBuf, error: io::Error },
+    /// A recorded H.264 stream could not be opened or read.
+    Source(String),
 }
 
 impl fmt::Display for ReplayError {
@@ -170,6 +178,7 @@ impl fmt::Display for ReplayError {
                 write!(f, "{}: frame {frame}: {error}", file.display())
             }
             Self::Io { file, error } => write!(f, "{}: {error}", file.display()),
+            Self::Source(e) => f.write_str(e),
         }
     }
 }
@@ -329,9 +338,56 @@ pub fn load_and_replay(
     Ok((ds, rows))
 }
 
+/// Runs the pipeline over the pictures of a recorded H.264 stream (see the
+/// module's documentation).
+pub fn replay_h264(file: &Path, args: &PipelineArgs) -> Result<Vec<ReplayRow>, ReplayError> {
+    let mut backend = H264FileBackend::open(file).map_err(|e| ReplayError::Source(e.0))?;
+    let mut video = VideoFrame::with_capacity(PayloadKind::H264, backend.max_frame_bytes());
+    let mut flow = H264Flow::new();
+    let mut frame = SensorFrame::boxed();
+    let mut processor: Option<Box<FrameProcessor>> = None;
+    let mut rows = Vec::with_capacity(backend.len());
+    let mut index = 0;
+    while backend
+        .next(&mut video, &mut frame)
+        .map_err(|e| ReplayError::Source(e.0))?
+    {
+        frame.t_us = video.t_us;
+        let start = Instant::now();
+        flow.estimate(video.payload(), &mut frame.field)
+            .map_err(|error| ReplayError::Flow {
+                file: file.to_path_buf(),
+                frame: index,
+                error,
+            })?;
+        let camera = CameraModel::camera_v2(video.width, video.height);
+        let processor =
+            processor.get_or_insert_with(|| Box::new(FrameProcessor::new(args.config(camera))));
+        if let Some(estimate) = processor.process(&frame) {
+            rows.push(ReplayRow {
+                frame: index,
+                estimate,
+                selection: Selection::Vectors {
+                    kept: frame.field.vectors.len(),
+                    over_sad: 0,
+                    outside: 0,
+                },
+                range: processor.range_used(),
+                elapsed_us: start.elapsed().as_secs_f64() * 1e6,
+            });
+        }
+        index += 1;
+    }
+    Ok(rows)
+}
+
 /// `piflow replay`.
 pub fn run(args: &ReplayArgs) -> Result<(), ReplayError> {
-    let (_, rows) = load_and_replay(&args.dir, &args.pipeline)?;
+    let h264 = args.dir.to_str().and_then(|s| s.strip_prefix("h264:"));
+    let rows = match h264 {
+        Some(file) => replay_h264(Path::new(file), &args.pipeline)?,
+        None => load_and_replay(&args.dir, &args.pipeline)?.1,
+    };
     match &args.out {
         Some(path) => {
             let io_err = |error| ReplayError::Io {
@@ -351,6 +407,46 @@ pub fn run(args: &ReplayArgs) -> Result<(), ReplayError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_recorded_h264_stream_replays_through_the_pipeline() {
+        let dir = tempfile::tempdir().unwrap();
+        let stream = dir.path().join("t.h264");
+        let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/h264");
+        std::fs::copy(fixtures.join("translate.h264"), &stream).unwrap();
+        let pts: String = (0..24).map(|i| format!("{}\n", i * 33)).collect();
+        std::fs::write(
+            dir.path().join("t.h264.pts"),
+            format!("# timecode format v2\n{pts}"),
+        )
+        .unwrap();
+        let args = PipelineArgs {
+            max_sad: None,
+            threshold: None,
+            seed: None,
+        };
+        let rows = replay_h264(&stream, &args).unwrap();
+        assert!(rows.len() >= 22, "{} rows", rows.len());
+        // The camera moves by (1.3, −0.7) px per frame: flow angles of
+        // 0.7 px / fy about x and 1.3 px / fx about y on average.
+        let camera = CameraModel::camera_v2(256, 192).intrinsics;
+        let expected = [0.7 / camera.fy, 1.3 / camera.fx];
+        let moving = &rows[1..];
+        for k in 0..2 {
+            let mean = moving
+                .iter()
+                .map(|r| r.estimate.flow_rad[k].abs())
+                .sum::<f32>()
+                / moving.len() as f32;
+            assert!(
+                (mean - expected[k]).abs() < 0.05 * expected[k],
+                "{mean} {expected:?}"
+            );
+        }
+        assert!(moving.iter().all(|r| r.estimate.quality > 0));
+        let missing = replay_h264(&dir.path().join("none.h264"), &args).unwrap_err();
+        assert!(missing.to_string().contains("none.h264"), "{missing}");
+    }
 
     fn recording<'a>(times: &'a [Micros], imv: &'a [u8]) -> Recording<'a> {
         Recording {

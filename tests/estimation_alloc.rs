@@ -87,3 +87,37 @@ fn per_frame_path_does_not_allocate() {
     assert_eq!(ok, frames - 1, "every interval should be measured");
     assert_eq!(after - before, 0, "the per-frame path allocated");
 }
+
+/// Baseline streams (what the Raspberry Pi's encoder is asked for). A
+/// slice header with a `pred_weight_table` (weighted prediction, x264's
+/// High-profile default) makes h264-reader allocate for it, once per
+/// slice: `high_cavlc` does, the same stream with `weightp=0` does not.
+#[test]
+fn the_h264_estimator_does_not_allocate_once_warm() {
+    use piflow::estimation::flow::h264::{access_units, H264Flow};
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/h264");
+    for name in ["multiref_p4x4", "slices", "intra_refresh"] {
+        let stream = std::fs::read(dir.join(format!("{name}.h264"))).expect("fixture");
+        let units: Vec<&[u8]> = access_units(&stream).collect();
+        let mut flow = H264Flow::new();
+        let mut frame = SensorFrame::boxed();
+        // The first pass sizes the buffers (RBSP, macroblocks, parameter sets).
+        for au in &units {
+            flow.estimate(Payload::H264(au), &mut frame.field)
+                .expect("picture");
+        }
+        let before = allocations();
+        let mut vectors = 0;
+        for au in &units {
+            flow.estimate(Payload::H264(au), &mut frame.field)
+                .expect("picture");
+            vectors += frame.field.vectors.len();
+        }
+        assert_eq!(
+            allocations() - before,
+            0,
+            "{name}: the H.264 estimator allocated"
+        );
+        assert!(vectors > 1000, "{name}: {vectors}");
+    }
+}

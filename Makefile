@@ -112,7 +112,7 @@ qemu-test: qemu-image venv
 ## Fuzzing (see the README's "Fuzzing"): cargo-fuzz (libFuzzer) on the
 ## stable toolchain, RUSTC_BOOTSTRAP=1 letting it pass the coverage flags.
 ## cargo-fuzz is installed once into target/tools (pinned, --locked).
-FUZZ_TARGETS := mavlink_in sonar imv config params_store dataset
+FUZZ_TARGETS := mavlink_in sonar imv config params_store dataset h264
 CARGO_FUZZ_VERSION := 0.13.2
 FUZZ_TOOLS := $(CURDIR)/target/tools
 FUZZ_ENV := PATH="$(FUZZ_TOOLS)/bin:$$PATH" RUSTC_BOOTSTRAP=1

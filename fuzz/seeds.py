@@ -2,7 +2,7 @@
 """Writes the seed inputs of the fuzz targets (fuzz/src/lib.rs has their
 input formats) from real files.
 
-    .venv/bin/python fuzz/seeds.py target/release fuzz/corpus
+    .venv/bin/python fuzz/seeds.py target/release fuzz/corpus [h264]
 
 - mavlink_in/gcs-v2, gcs-v1: what a ground station sends (pymavlink frames:
   an independent encoder), MAVLink 2 and 1;
@@ -14,7 +14,11 @@ input formats) from real files.
   and piflowd-edited: the same edited by hand (checksum repaired);
 - dataset/sim-*, imv/sim-*: two short datasets of `piflow sim`;
 - config/board-rpi3: the board's piflow.toml, and two more;
-- sonar/*: HRLV-EZ4 frames, garbage between them.
+- sonar/*: HRLV-EZ4 frames, garbage between them;
+- h264/*: four 64x48 frames encoded with libx264 (tests/interop/
+  h264_streams.py): Baseline, several slices, intra refresh, four
+  reference frames with 4x4 partitions, High profile with CAVLC and 8x8
+  transforms, and a CABAC stream (refused).
 
 Each mavlink_in and params_store file starts with the target's mode byte
 (1: the target repairs CRCs / the checksum, 0: bytes as they are). The
@@ -170,8 +174,29 @@ def text_seeds(corpus):
           b'source = "replay:/data/dataset"\nlinks = ["serial:/dev/ttyAMA0"]\n')
 
 
+def h264_seeds(corpus):
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests", "interop"))
+    from h264_streams import CABAC_STREAM, STREAMS, encode, frames
+
+    os.makedirs(os.path.join(corpus, "h264"), exist_ok=True)
+    picks = ["translate", "slices", "intra_refresh", "multiref_p4x4", "high_cavlc"]
+    streams = [(name, STREAMS[name]) for name in picks] + [("cabac", CABAC_STREAM)]
+    for name, (scene, options) in streams:
+        with tempfile.TemporaryDirectory() as tmp:
+            path = os.path.join(tmp, "s.h264")
+            options = dict(options)
+            if name == "slices":
+                options["x264-params"] = "slices=2"
+            encode(path, frames(scene, 4, 64, 48), 64, 48, options)
+            with open(path, "rb") as f:
+                write(os.path.join(corpus, "h264", name), f.read())
+
+
 def main():
     bin_dir, corpus = sys.argv[1], sys.argv[2]
+    if sys.argv[3:] == ["h264"]:
+        h264_seeds(corpus)
+        return
     piflowd = os.path.join(bin_dir, "piflowd")
     frames2 = encode(v2, gcs_messages(v2)) + [command_int(v2)]
     frames1 = encode(v1, gcs_messages(v1)) + [command_int(v1)]
@@ -183,6 +208,7 @@ def main():
     capture_daemon(piflowd, corpus)
     simulated(os.path.join(bin_dir, "piflow"), corpus)
     text_seeds(corpus)
+    h264_seeds(corpus)
 
 
 if __name__ == "__main__":

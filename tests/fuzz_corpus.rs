@@ -77,3 +77,8 @@ fn params_store_corpus() {
 fn dataset_corpus() {
     replay("dataset");
 }
+
+#[test]
+fn h264_corpus() {
+    replay("h264");
+}

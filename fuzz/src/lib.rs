@@ -18,6 +18,9 @@ use piflow::drivers::hrlv::{
     AlphaBetaGains, FilterMode, HrlvFrame, HrlvParser, RangeFilter, RangeTracker,
 };
 use piflow::estimation::flow::cme::{self, CmeFlow, ImvFile, Selection};
+use piflow::estimation::flow::h264::{
+    access_units, Decoder, ExportedVector, H264Flow, PictureKind, Shape,
+};
 use piflow::estimation::flow::{FlowEstimator, MotionField, Payload};
 use piflow::estimation::frame::SensorFrame;
 use piflow::link::frame::{scan_datagram, Frame, StreamParser};
@@ -37,6 +40,7 @@ pub const TARGETS: &[Target] = &[
     ("config", config),
     ("params_store", params_store),
     ("dataset", dataset),
+    ("h264", h264),
 ];
 
 // ---------------------------------------------------------------- MAVLink
@@ -448,6 +452,92 @@ fn check_field(field: &MotionField, selection: Option<Selection>, blocks: usize,
         let d = [v.prev[0] - x, v.prev[1] - y];
         assert!(d.iter().all(|c| (-128.0..=127.0).contains(c)), "{v:?}");
         assert!(v.cost <= u32::from(max_sad), "{v:?}");
+    }
+}
+
+// ---------------------------------------------------------------- H.264
+
+/// An H.264 Annex B stream, split into access units as the `h264:FILE`
+/// source splits it, each read by the bitstream-vector decoder and by the
+/// flow estimator.
+///
+/// Checks: errors are counted and leave no vectors; a picture's exported
+/// vectors are 16×16, 16×8, 8×16 or 8×8 blocks centred inside the
+/// macroblock grid, at most four per macroblock, none for an intra
+/// picture; the motion field has its vectors inside the frame, each a mean
+/// of the picture's vectors (within their range, in quarter pixels), no
+/// more of them than partitions; a second decoder fed the same units gives
+/// the same results.
+pub fn h264(data: &[u8]) {
+    let mut decoder = Decoder::new();
+    let mut again = Decoder::new();
+    let mut flow = H264Flow::new();
+    let mut field = Box::new(MotionField::new(0, 0));
+    let (mut vectors, mut other) = (Vec::new(), Vec::new());
+    let mut units = 0;
+    for au in access_units(data) {
+        units += 1;
+        let result = decoder.decode(au);
+        assert_eq!(again.decode(au), result, "not deterministic");
+        let estimated = flow.estimate(Payload::H264(au), &mut field);
+        assert_eq!(estimated.is_ok(), result.is_ok());
+        decoder.exported_vectors(&mut vectors);
+        again.exported_vectors(&mut other);
+        assert_eq!(vectors, other);
+        match result {
+            Ok(PictureKind::Inter) => check_h264_picture(&decoder, &vectors, &field),
+            _ => {
+                assert!(vectors.is_empty());
+                assert!(field.vectors.is_empty());
+            }
+        }
+    }
+    let stats = decoder.stats();
+    assert_eq!(stats.access_units, units);
+    assert!(stats.inter + stats.intra + stats.errors <= units);
+    assert_eq!(stats, flow.stats());
+}
+
+fn check_h264_picture(decoder: &Decoder, vectors: &[ExportedVector], field: &MotionField) {
+    let mbs = decoder.macroblocks().count();
+    let cols = decoder
+        .macroblocks()
+        .map(|(x, _, _)| x + 1)
+        .max()
+        .unwrap_or(0);
+    let rows = mbs.checked_div(cols).unwrap_or(0);
+    assert!(vectors.len() <= 4 * mbs);
+    for v in vectors {
+        assert!(
+            matches!((v.w, v.h), (16, 16) | (16, 8) | (8, 16) | (8, 8)),
+            "{v:?}"
+        );
+        assert!(v.dst[0] >= 0 && (v.dst[0] as usize) < 16 * cols, "{v:?}");
+        assert!(v.dst[1] >= 0 && (v.dst[1] as usize) < 16 * rows, "{v:?}");
+    }
+    assert!(field.vectors.len() <= vectors.len().max(mbs));
+    let (mut lo, mut hi) = ([f32::MAX; 2], [f32::MIN; 2]);
+    for (_, _, m) in decoder.macroblocks() {
+        for (b, mv) in m.mv.iter().enumerate() {
+            if m.shape != Shape::Intra && m.ref_idx[(b & 3) / 2 + 2 * (b / 8)] == 0 {
+                for k in 0..2 {
+                    lo[k] = lo[k].min(f32::from(mv[k]));
+                    hi[k] = hi[k].max(f32::from(mv[k]));
+                }
+            }
+        }
+    }
+    let (w, h) = (field.width as f32, field.height as f32);
+    for v in &field.vectors {
+        let [x, y] = v.cur;
+        assert!((0.0..w).contains(&x) && (0.0..h).contains(&y), "{v:?}");
+        for k in 0..2 {
+            let quarter = 4.0 * (v.prev[k] - v.cur[k]);
+            assert!(
+                quarter >= lo[k] - 0.01 && quarter <= hi[k] + 0.01,
+                "{v:?} {lo:?} {hi:?}"
+            );
+        }
     }
 }
 

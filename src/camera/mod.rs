@@ -8,6 +8,7 @@
 //! simulate a whole rig (dataset replay, the simulator) also deliver the
 //! gyro samples and range readings recorded with each frame.
 
+pub mod h264file;
 pub mod mmal;
 pub mod replay;
 pub mod v4l2;
@@ -20,6 +21,7 @@ use crate::estimation::motion::camera::{CameraModel, Intrinsics};
 use crate::estimation::time::Micros;
 use crate::estimation::{GyroSample, RangeSample};
 
+pub use h264file::H264FileBackend;
 pub use mmal::sensor::CameraSpec;
 pub use mmal::CameraControls;
 pub use replay::ReplayBackend;

@@ -19,6 +19,10 @@
 //! (`--no-default-features`).
 #![cfg_attr(not(feature = "std"), no_std)]
 
+// The CPU flow estimators allocate their frame buffers once, when they are
+// created (`estimation::flow::luma`); nothing in the core allocates per frame.
+extern crate alloc;
+
 pub mod drivers;
 pub mod estimation;
 

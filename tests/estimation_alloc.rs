@@ -87,3 +87,55 @@ fn per_frame_path_does_not_allocate() {
     assert_eq!(ok, frames - 1, "every interval should be measured");
     assert_eq!(after - before, 0, "the per-frame path allocated");
 }
+
+/// 480×480 luma frames of a pattern moving by (3, −2) px per frame.
+fn luma_frames(frames: usize) -> Vec<Vec<u8>> {
+    let pattern = |x: i64, y: i64| {
+        let h = (x.wrapping_mul(73_856_093) ^ y.wrapping_mul(19_349_663)) as u64;
+        let smooth = ((x as f64 * 0.21).sin() + (y as f64 * 0.17).cos()) * 50.0 + 128.0;
+        (smooth + (h % 32) as f64) as u8
+    };
+    (0..frames as i64)
+        .map(|k| {
+            let mut plane = Vec::with_capacity(480 * 480);
+            for y in 0..480 {
+                for x in 0..480 {
+                    plane.push(pattern(x + 3 * k, y - 2 * k));
+                }
+            }
+            plane
+        })
+        .collect()
+}
+
+#[test]
+fn cpu_flow_estimators_do_not_allocate_per_frame() {
+    use piflow::estimation::flow::block::{BlockConfig, BlockFlow};
+    use piflow::estimation::flow::lk::{LkConfig, LkFlow};
+    use piflow::estimation::flow::px4flow::{Px4Flow, Px4FlowConfig};
+    use piflow::estimation::flow::MotionField;
+
+    let planes = luma_frames(6);
+    let mut estimators: Vec<Box<dyn FlowEstimator>> = vec![
+        Box::new(BlockFlow::new(480, 480, BlockConfig::default()).unwrap()),
+        Box::new(BlockFlow::new(480, 480, BlockConfig::exhaustive(4)).unwrap()),
+        Box::new(LkFlow::new(480, 480, LkConfig::default()).unwrap()),
+        Box::new(Px4Flow::new(480, 480, Px4FlowConfig::default()).unwrap()),
+    ];
+    let mut field = Box::new(MotionField::new(0, 0));
+    for flow in &mut estimators {
+        let before = allocations();
+        let mut vectors = 0;
+        for plane in &planes {
+            let payload = Payload::Luma {
+                pixels: plane,
+                width: 480,
+                height: 480,
+            };
+            flow.estimate(payload, &mut field).expect("luma plane");
+            vectors += field.vectors.len();
+        }
+        assert_eq!(allocations() - before, 0, "the per-frame path allocated");
+        assert!(vectors > 0);
+    }
+}

@@ -6,7 +6,13 @@
 //! Lucas-Kanade, the simulator) produces one, and the rest of the pipeline
 //! does not care which.
 
+pub mod block;
 pub mod cme;
+pub mod lk;
+pub mod luma;
+pub mod px4flow;
+#[cfg(test)]
+mod testing;
 
 /// Largest number of vectors a field can hold (1280×720 in 16×16 blocks,
 /// including the CME padding column, is 81×45 = 3645).
@@ -101,6 +107,8 @@ pub enum FlowError {
     },
     /// A CME buffer does not fit the frame size.
     Cme(cme::CmeError),
+    /// A luma plane does not fit the estimator, or its settings are wrong.
+    Luma(luma::LumaError),
 }
 
 impl core::fmt::Display for FlowError {
@@ -110,6 +118,7 @@ impl core::fmt::Display for FlowError {
                 write!(f, "the {estimator} flow estimator cannot read a {payload}")
             }
             Self::Cme(e) => write!(f, "CME buffer: {e}"),
+            Self::Luma(e) => write!(f, "luma: {e}"),
         }
     }
 }

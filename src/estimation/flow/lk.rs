@@ -1,0 +1,531 @@
+//! Pyramidal Lucas-Kanade on a grid, with a forward-backward check.
+//!
+//! Each grid point of the current frame is tracked into the previous
+//! frame, coarsest level first: a `(2·radius+1)²` window of the current
+//! frame (bilinear, 14-bit weights, gray ×32 in integers) and its central
+//! differences give the 2×2 structure matrix; each iteration samples the
+//! previous frame at the running estimate and solves for the step, until it
+//! is below `epsilon` px or after `iterations` steps. The point found is
+//! tracked back the same way; when it does not come back within `fb_max`
+//! px of where it started, the point is dropped. Points whose smallest
+//! structure eigenvalue is below `min_eigen` (flat windows) are dropped too.
+//! `cost` is the sum of absolute gray differences over the final window.
+//!
+//! The window sums are integer (exact, whatever the vector width the
+//! compiler picks); only the 2×2 solve is floating point, in a fixed order.
+
+use alloc::vec;
+use alloc::vec::Vec;
+
+use super::block::anchors;
+use super::luma::{FramePair, Image, LumaError, Pyramid};
+use super::{FlowError, FlowEstimator, FlowVector, MotionField, Payload};
+
+/// Fractional bits of the bilinear weights.
+const W_BITS: i32 = 14;
+/// Gray levels are kept ×32 (5 fractional bits).
+const VALUE_BITS: i32 = 5;
+/// Largest window radius.
+pub const MAX_RADIUS: usize = 15;
+
+/// Settings of [`LkFlow`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LkConfig {
+    /// Grid spacing at full size, px.
+    pub step: usize,
+    /// Window radius, px (the window is `2·radius+1` wide).
+    pub radius: usize,
+    /// Pyramid levels (OpenCV's `maxLevel` + 1).
+    pub levels: usize,
+    /// Most iterations per level.
+    pub iterations: u32,
+    /// Stop iterating when a step is shorter than this, px.
+    pub epsilon: f32,
+    /// Largest forward-backward distance kept, px; `None` skips the check.
+    pub fb_max: Option<f32>,
+    /// Smallest eigenvalue of the structure matrix, per window pixel,
+    /// (gray levels/px)².
+    pub min_eigen: f32,
+}
+
+impl Default for LkConfig {
+    /// Points every 24 px, 15×15 windows, 4 levels, ≤ 10 iterations of
+    /// 0.01 px, forward-backward within 0.5 px.
+    fn default() -> Self {
+        Self {
+            step: 24,
+            radius: 7,
+            levels: 4,
+            iterations: 10,
+            epsilon: 0.01,
+            fb_max: Some(0.5),
+            min_eigen: 1.0,
+        }
+    }
+}
+
+impl LkConfig {
+    fn validate(&self) -> Result<(), LumaError> {
+        if !(1..=MAX_RADIUS).contains(&self.radius) {
+            return Err(LumaError::Config("LK window radius outside 1..=15"));
+        }
+        if !(1..=256).contains(&self.step) {
+            return Err(LumaError::Config("grid step outside 1..=256"));
+        }
+        if !(1..=100).contains(&self.iterations) {
+            return Err(LumaError::Config("LK iterations outside 1..=100"));
+        }
+        let positive = |v: f32| v.is_finite() && v >= 0.0;
+        if !positive(self.epsilon) || !positive(self.min_eigen) || !self.fb_max.is_none_or(positive)
+        {
+            return Err(LumaError::Config("LK thresholds must be finite and ≥ 0"));
+        }
+        Ok(())
+    }
+}
+
+/// Window buffers, allocated once.
+#[derive(Clone, Debug)]
+struct Scratch {
+    /// Template with a one-pixel border, `(n+2)²`.
+    template: Vec<i32>,
+    /// Template interior, `n²`.
+    t: Vec<i32>,
+    /// Its x and y differences (2·gradient), `n²` each.
+    ix: Vec<i32>,
+    iy: Vec<i32>,
+    /// The sampled target window, `n²`.
+    j: Vec<i32>,
+}
+
+impl Scratch {
+    fn new(radius: usize) -> Self {
+        let n = 2 * radius + 1;
+        Self {
+            template: vec![0; (n + 2) * (n + 2)],
+            t: vec![0; n * n],
+            ix: vec![0; n * n],
+            iy: vec![0; n * n],
+            j: vec![0; n * n],
+        }
+    }
+}
+
+/// Pyramidal Lucas-Kanade as a flow estimator for luma planes.
+#[derive(Clone, Debug)]
+pub struct LkFlow {
+    config: LkConfig,
+    frames: FramePair,
+    scratch: Scratch,
+    /// Points dropped by the forward-backward check, in total.
+    pub fb_rejected: u64,
+}
+
+impl LkFlow {
+    /// An estimator for `width × height` frames (allocates its buffers).
+    pub fn new(width: u32, height: u32, config: LkConfig) -> Result<Self, FlowError> {
+        config.validate().map_err(FlowError::Luma)?;
+        let frames = FramePair::new(width, height, config.levels).map_err(FlowError::Luma)?;
+        Ok(Self {
+            config,
+            frames,
+            scratch: Scratch::new(config.radius),
+            fb_rejected: 0,
+        })
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &LkConfig {
+        &self.config
+    }
+
+    /// Luma planes refused so far (wrong size).
+    pub fn rejected(&self) -> u32 {
+        self.frames.rejected
+    }
+
+    /// Grid points keep `radius + 3` px from the edges: the window, its
+    /// border for the differences and the bilinear neighbour stay inside.
+    fn grid_edge(&self) -> usize {
+        2 * self.config.radius + 6
+    }
+
+    /// The grid points of a frame, px.
+    pub fn points(&self) -> impl Iterator<Item = [f32; 2]> + '_ {
+        let (w, h) = self.frames.size();
+        let edge = self.grid_edge();
+        let step = self.config.step;
+        anchors(h as usize, edge, step)
+            .flat_map(move |y| anchors(w as usize, edge, step).map(move |x| [x as f32, y as f32]))
+    }
+
+    fn track_grid(&mut self, field: &mut MotionField) {
+        let (w, h) = self.frames.size();
+        let edge = self.grid_edge();
+        for y in anchors(h as usize, edge, self.config.step) {
+            for x in anchors(w as usize, edge, self.config.step) {
+                let p = [x as f32, y as f32];
+                let Some(v) = self.track_point(p) else {
+                    continue;
+                };
+                if field.vectors.push(v).is_err() {
+                    return;
+                }
+            }
+        }
+    }
+
+    /// Tracks `p` into the previous frame and back.
+    fn track_point(&mut self, p: [f32; 2]) -> Option<FlowVector> {
+        let (cfg, s) = (&self.config, &mut self.scratch);
+        let (cur, prev) = (self.frames.cur(), self.frames.prev());
+        let (q, cost) = track(cfg, s, cur, prev, p, [0.0; 2])?;
+        if let Some(fb_max) = cfg.fb_max {
+            let back = track(cfg, s, prev, cur, q, [p[0] - q[0], p[1] - q[1]]);
+            let ok = back.is_some_and(|(b, _)| {
+                let (dx, dy) = (b[0] - p[0], b[1] - p[1]);
+                dx * dx + dy * dy <= fb_max * fb_max
+            });
+            if !ok {
+                self.fb_rejected += 1;
+                return None;
+            }
+        }
+        Some(FlowVector {
+            cur: p,
+            prev: q,
+            cost,
+        })
+    }
+}
+
+impl FlowEstimator for LkFlow {
+    fn estimate(&mut self, payload: Payload<'_>, field: &mut MotionField) -> Result<(), FlowError> {
+        field.clear();
+        let Payload::Luma {
+            pixels,
+            width,
+            height,
+        } = payload
+        else {
+            return Err(FlowError::Unsupported {
+                estimator: "Lucas-Kanade",
+                payload: payload.kind(),
+            });
+        };
+        (field.width, field.height) = (width, height);
+        if self
+            .frames
+            .push(pixels, width, height)
+            .map_err(FlowError::Luma)?
+        {
+            self.track_grid(field);
+        }
+        Ok(())
+    }
+}
+
+/// Tracks `p` of `from` into `to`, starting from the full-size offset
+/// `guess`; the point found and the final window's SAD (gray levels).
+fn track(
+    cfg: &LkConfig,
+    s: &mut Scratch,
+    from: &Pyramid,
+    to: &Pyramid,
+    p: [f32; 2],
+    guess: [f32; 2],
+) -> Option<([f32; 2], u32)> {
+    let top = cfg.levels - 1;
+    let scale = 1.0 / (1u32 << top) as f32;
+    let mut offset = [guess[0] * scale, guess[1] * scale];
+    let mut cost = 0;
+    for level in (0..cfg.levels).rev() {
+        let f = 1.0 / (1u32 << level) as f32;
+        let image = from.level(level);
+        let mut pl = [p[0] * f, p[1] * f];
+        if level > 0 {
+            // Near the edge of a coarse level, a window just inside stands
+            // in for the point's own.
+            let lo = cfg.radius as f32 + 2.0;
+            pl[0] = pl[0].clamp(lo, (image.width as f32 - lo - 1.0).max(lo));
+            pl[1] = pl[1].clamp(lo, (image.height as f32 - lo - 1.0).max(lo));
+        }
+        match track_level(cfg, s, image, to.level(level), pl, offset) {
+            Some((o, c)) => (offset, cost) = (o, c),
+            // A window outside a coarse level: the finer ones take over.
+            None if level > 0 => {}
+            None => return None,
+        }
+        if level > 0 {
+            offset = [offset[0] * 2.0, offset[1] * 2.0];
+        }
+    }
+    Some(([p[0] + offset[0], p[1] + offset[1]], cost))
+}
+
+/// One level: the offset of `pl` from `from` into `to`, from `offset` on.
+fn track_level(
+    cfg: &LkConfig,
+    s: &mut Scratch,
+    from: &Image,
+    to: &Image,
+    pl: [f32; 2],
+    mut offset: [f32; 2],
+) -> Option<([f32; 2], u32)> {
+    let r = cfg.radius as f32;
+    let n = 2 * cfg.radius + 1;
+    if !sample(
+        from,
+        [pl[0] - r - 1.0, pl[1] - r - 1.0],
+        n + 2,
+        &mut s.template,
+    ) {
+        return None;
+    }
+    let g = gradients(s, n);
+    let min_eigen = cfg.min_eigen as f64 * (4096 * n * n) as f64;
+    if g.min_eigenvalue() < min_eigen {
+        return None;
+    }
+    let mut cost = 0;
+    for _ in 0..cfg.iterations {
+        let corner = [pl[0] + offset[0] - r, pl[1] + offset[1] - r];
+        if !sample(to, corner, n, &mut s.j) {
+            return None;
+        }
+        let (bx, by, sad) = mismatch(s);
+        cost = sad;
+        let step = g.solve(bx, by)?;
+        offset = [offset[0] + step[0], offset[1] + step[1]];
+        if step[0] * step[0] + step[1] * step[1] < cfg.epsilon * cfg.epsilon {
+            break;
+        }
+    }
+    Some((offset, cost))
+}
+
+/// The structure matrix Σ∇∇ᵀ of the template (differences ×64).
+#[derive(Clone, Copy, Debug)]
+struct Structure {
+    xx: f64,
+    xy: f64,
+    yy: f64,
+}
+
+impl Structure {
+    fn min_eigenvalue(&self) -> f64 {
+        let d = self.xx - self.yy;
+        0.5 * (self.xx + self.yy - libm::sqrt(d * d + 4.0 * self.xy * self.xy))
+    }
+
+    /// The step that cancels the mismatch `(bx, by)` = Σ(J − T)·∇ (×2048):
+    /// −2·G⁻¹·b in px.
+    fn solve(&self, bx: i64, by: i64) -> Option<[f32; 2]> {
+        let det = self.xx * self.yy - self.xy * self.xy;
+        if det <= f64::EPSILON {
+            return None;
+        }
+        let (bx, by) = (bx as f64, by as f64);
+        let sx = -2.0 * (self.yy * bx - self.xy * by) / det;
+        let sy = -2.0 * (self.xx * by - self.xy * bx) / det;
+        Some([sx as f32, sy as f32])
+    }
+}
+
+/// Splits the bordered template into interior and differences; the sums.
+fn gradients(s: &mut Scratch, n: usize) -> Structure {
+    let m = n + 2;
+    let (mut xx, mut xy, mut yy) = (0i64, 0i64, 0i64);
+    for r in 0..n {
+        let above = &s.template[r * m..][..m];
+        let row = &s.template[(r + 1) * m..][..m];
+        let below = &s.template[(r + 2) * m..][..m];
+        let at = r * n;
+        for c in 0..n {
+            let gx = row[c + 2] - row[c];
+            let gy = below[c + 1] - above[c + 1];
+            s.t[at + c] = row[c + 1];
+            s.ix[at + c] = gx;
+            s.iy[at + c] = gy;
+            xx += i64::from(gx * gx);
+            xy += i64::from(gx * gy);
+            yy += i64::from(gy * gy);
+        }
+    }
+    Structure {
+        xx: xx as f64,
+        xy: xy as f64,
+        yy: yy as f64,
+    }
+}
+
+/// Σ(J − T)·Ix, Σ(J − T)·Iy and Σ|J − T| in gray levels.
+fn mismatch(s: &Scratch) -> (i64, i64, u32) {
+    let (mut bx, mut by, mut sad) = (0i64, 0i64, 0u64);
+    for (((&j, &t), &gx), &gy) in s.j.iter().zip(&s.t).zip(&s.ix).zip(&s.iy) {
+        let d = j - t;
+        bx += i64::from(d * gx);
+        by += i64::from(d * gy);
+        sad += u64::from(d.unsigned_abs());
+    }
+    (bx, by, (sad >> VALUE_BITS).min(u64::from(u32::MAX)) as u32)
+}
+
+/// Bilinear samples of `image` on the `m × m` grid with top-left `corner`
+/// (px), gray ×32, into `out`; `false` when the grid leaves the image.
+fn sample(image: &Image, corner: [f32; 2], m: usize, out: &mut [i32]) -> bool {
+    let (fx, fy) = (libm::floorf(corner[0]), libm::floorf(corner[1]));
+    if !(fx >= 0.0 && fy >= 0.0) {
+        return false;
+    }
+    let (x0, y0) = (fx as usize, fy as usize);
+    if x0 + m >= image.width || y0 + m >= image.height {
+        return false;
+    }
+    let (a, b) = (corner[0] - fx, corner[1] - fy);
+    let one = (1i32 << W_BITS) as f32;
+    let w00 = libm::roundf((1.0 - a) * (1.0 - b) * one) as i32;
+    let w01 = libm::roundf(a * (1.0 - b) * one) as i32;
+    let w10 = libm::roundf((1.0 - a) * b * one) as i32;
+    let w11 = (1 << W_BITS) - w00 - w01 - w10;
+    let shift = W_BITS - VALUE_BITS;
+    let half = 1 << (shift - 1);
+    for r in 0..m {
+        let top = &image.row(x0, y0 + r)[..m + 1];
+        let bottom = &image.row(x0, y0 + r + 1)[..m + 1];
+        let o = &mut out[r * m..][..m];
+        for c in 0..m {
+            let v = w00 * i32::from(top[c])
+                + w01 * i32::from(top[c + 1])
+                + w10 * i32::from(bottom[c])
+                + w11 * i32::from(bottom[c + 1]);
+            o[c] = (v + half) >> shift;
+        }
+    }
+    true
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::testing::{error_stats, shifted_pair, Motion};
+    use super::*;
+
+    fn run(config: LkConfig, motion: Motion) -> (MotionField, LkFlow) {
+        let (w, h) = (320, 256);
+        let (prev, cur) = shifted_pair(w, h, motion);
+        let mut flow = LkFlow::new(w as u32, h as u32, config).unwrap();
+        let mut field = MotionField::new(0, 0);
+        for frame in [&prev, &cur] {
+            let payload = Payload::Luma {
+                pixels: frame,
+                width: w as u32,
+                height: h as u32,
+            };
+            flow.estimate(payload, &mut field).unwrap();
+        }
+        (field, flow)
+    }
+
+    #[test]
+    fn sub_pixel_shifts_and_rotations_are_tracked() {
+        for motion in [
+            Motion::shift([0.0, 0.0]),
+            Motion::shift([0.37, -0.81]),
+            Motion::shift([-6.6, 3.2]),
+            Motion::shift([14.3, -9.1]),
+            Motion::rotation(0.02, [1.5, -0.5]),
+        ] {
+            let (field, flow) = run(LkConfig::default(), motion);
+            let points = flow.points().count();
+            assert!(
+                field.vectors.len() * 10 >= points * 8,
+                "{motion:?}: {} of {points} points",
+                field.vectors.len()
+            );
+            // Points whose match left the frame are off by pixels.
+            let (median, within) = error_stats(&field, motion, 0.1);
+            assert!(
+                median < 0.03 && within >= 0.85,
+                "{motion:?}: median error {median} px, {within} within 0.1 px"
+            );
+        }
+    }
+
+    #[test]
+    fn forward_backward_check_drops_points_that_do_not_come_back() {
+        // Too far for one level: the tracks wander and fail the check.
+        let config = LkConfig {
+            levels: 1,
+            ..LkConfig::default()
+        };
+        let motion = Motion::shift([11.0, 7.0]);
+        let (field, flow) = run(config, motion);
+        assert!(flow.fb_rejected > 0);
+        let unchecked = run(
+            LkConfig {
+                fb_max: None,
+                ..config
+            },
+            motion,
+        )
+        .0;
+        assert!(field.vectors.len() < unchecked.vectors.len());
+        assert_eq!(
+            unchecked.vectors.len(),
+            field.vectors.len() + flow.fb_rejected as usize
+        );
+    }
+
+    #[test]
+    fn flat_windows_are_dropped() {
+        let mut flow = LkFlow::new(64, 64, LkConfig::default()).unwrap();
+        let mut field = MotionField::new(0, 0);
+        let plane = [77u8; 64 * 64];
+        for _ in 0..2 {
+            let payload = Payload::Luma {
+                pixels: &plane,
+                width: 64,
+                height: 64,
+            };
+            flow.estimate(payload, &mut field).unwrap();
+        }
+        assert!(field.vectors.is_empty());
+        assert!(flow.points().count() > 0);
+    }
+
+    #[test]
+    fn settings_out_of_range_are_refused() {
+        for config in [
+            LkConfig {
+                radius: 16,
+                ..LkConfig::default()
+            },
+            LkConfig {
+                epsilon: f32::NAN,
+                ..LkConfig::default()
+            },
+            LkConfig {
+                fb_max: Some(-1.0),
+                ..LkConfig::default()
+            },
+        ] {
+            assert!(LkFlow::new(640, 480, config).is_err(), "{config:?}");
+        }
+    }
+
+    #[test]
+    fn integer_bilinear_sampling_is_exact_on_the_pixel_grid() {
+        let mut image = Image::new(8, 8);
+        for (i, p) in image.data.iter_mut().enumerate() {
+            *p = (i * 3) as u8;
+        }
+        let mut out = [0i32; 9];
+        assert!(sample(&image, [2.0, 3.0], 3, &mut out));
+        assert_eq!(out[0], i32::from(image.data[3 * 8 + 2]) * 32);
+        assert!(sample(&image, [2.5, 3.0], 3, &mut out));
+        let mean = (i32::from(image.data[26]) + i32::from(image.data[27])) * 16;
+        assert_eq!(out[0], mean);
+        assert!(!sample(&image, [5.0, 0.0], 3, &mut out));
+        assert!(!sample(&image, [-0.5, 0.0], 3, &mut out));
+    }
+}

@@ -9,6 +9,10 @@
 //! - `gyro.csv`: `t_us,wx,wy,wz` (rad/s, sensor frame);
 //! - `range.csv`: `t_us,distance_m` (as the sonar reported them);
 //! - `truth.csv` (optional, simulator only): [`TruthRow`] per frame;
+//! - `luma.raw` (optional, `piflow sim --luma`): every frame's 8-bit luma
+//!   plane (`width × height` bytes, row-major, top row first) concatenated
+//!   in frame order, no header, like `vectors.imv`; what the CPU flow
+//!   estimators read (`--flow sad|lk`);
 //! - `frames/NNNNNN.pgm` (optional): the raw gray frames.
 //!
 //! A recording made on the sensor (`piflowd --record`) has no
@@ -20,6 +24,9 @@ use serde::{Deserialize, Serialize};
 use std::fs::File;
 use std::io::{BufRead, BufWriter, Write};
 use std::path::{Path, PathBuf};
+
+/// The luma planes' file (see the module documentation).
+pub const LUMA_FILE: &str = "luma.raw";
 
 /// Version of the dataset layout written by this code.
 pub const FORMAT_VERSION: u32 = 1;
@@ -127,6 +134,11 @@ impl Meta {
     pub fn cme_frame_bytes(&self) -> usize {
         crate::estimation::flow::cme::frame_bytes(self.width, self.height)
     }
+
+    /// Size of one frame's luma plane in `luma.raw`.
+    pub fn luma_frame_bytes(&self) -> usize {
+        self.width as usize * self.height as usize
+    }
 }
 
 /// A dataset loaded in memory.
@@ -144,6 +156,9 @@ pub struct Dataset {
     pub range: Vec<RangeSample>,
     /// Ground truth per frame (empty if the dataset has none).
     pub truth: Vec<TruthRow>,
+    /// `luma.raw`: the frames' luma planes back to back (empty if the
+    /// dataset has none).
+    pub luma: Vec<u8>,
 }
 
 /// What is wrong with a dataset file, and where.
@@ -225,7 +240,43 @@ impl Dataset {
             range_csv: &range_csv,
             truth_csv: truth_csv.as_deref(),
         };
-        Self::parse(dir, &files)
+        let mut ds = Self::parse(dir, &files)?;
+        let luma_path = dir.join(LUMA_FILE);
+        if luma_path.exists() {
+            let luma = read(LUMA_FILE)?;
+            ds.set_luma(&luma_path, luma)?;
+        }
+        Ok(ds)
+    }
+
+    /// Attaches the luma planes (`luma.raw`, named `path` in errors):
+    /// whole planes, one per frame (a live recording's surplus dropped).
+    pub fn set_luma(&mut self, path: &Path, mut luma: Vec<u8>) -> Result<(), DatasetError> {
+        let plane = self.meta.luma_frame_bytes();
+        let frames = self.frame_times.len();
+        if self.meta.live && luma.len() / plane >= frames {
+            luma.truncate(frames * plane);
+        }
+        if luma.len() as u128 != frames as u128 * plane as u128 {
+            return Err(error(
+                path,
+                None,
+                format!(
+                    "size {} bytes, expected {frames} frames × {plane} bytes ({}×{} luma planes)",
+                    luma.len(),
+                    self.meta.width,
+                    self.meta.height
+                ),
+            ));
+        }
+        self.luma = luma;
+        Ok(())
+    }
+
+    /// The luma plane of frame `index`, if the dataset has them.
+    pub fn luma_frame(&self, index: usize) -> Option<&[u8]> {
+        let n = self.meta.luma_frame_bytes();
+        self.luma.get(index * n..(index + 1) * n)
     }
 
     /// Parses and cross-checks the files of a dataset; errors name the
@@ -288,6 +339,7 @@ impl Dataset {
             gyro,
             range,
             truth,
+            luma: Vec::new(),
         })
     }
 
@@ -558,6 +610,7 @@ pub struct DatasetWriter {
     gyro_csv: BufWriter<File>,
     range_csv: BufWriter<File>,
     truth_csv: BufWriter<File>,
+    luma: Option<BufWriter<File>>,
 }
 
 impl DatasetWriter {
@@ -588,7 +641,16 @@ impl DatasetWriter {
             meta,
             write_frames,
             frames_written: 0,
+            luma: None,
         })
+    }
+
+    /// Also writes every frame's luma plane into `luma.raw`.
+    pub fn with_luma(mut self) -> Result<Self, DatasetError> {
+        let path = self.dir.join(LUMA_FILE);
+        let file = File::create(&path).map_err(|e| error(&path, None, e.to_string()))?;
+        self.luma = Some(BufWriter::new(file));
+        Ok(self)
     }
 
     /// Appends one frame.
@@ -628,6 +690,9 @@ impl DatasetWriter {
             t.yaw_rate
         )
         .map_err(|e| io("truth.csv", e))?;
+        if let Some(luma) = &mut self.luma {
+            luma.write_all(step.frame).map_err(|e| io(LUMA_FILE, e))?;
+        }
         if self.write_frames {
             let name = format!("frames/{:06}.pgm", step.index);
             let path = self.dir.join(&name);
@@ -650,6 +715,9 @@ impl DatasetWriter {
         self.gyro_csv.flush().map_err(|e| io("gyro.csv", e))?;
         self.range_csv.flush().map_err(|e| io("range.csv", e))?;
         self.truth_csv.flush().map_err(|e| io("truth.csv", e))?;
+        if let Some(luma) = &mut self.luma {
+            luma.flush().map_err(|e| io(LUMA_FILE, e))?;
+        }
         self.meta.frames = self.frames_written;
         let json = serde_json::to_string_pretty(&self.meta)
             .map_err(|e| error(&self.dir.join("meta.json"), None, e.to_string()))?;

@@ -15,9 +15,10 @@
 use std::path::Path;
 
 use piflow::dataset::{Dataset, DatasetWriter};
+use piflow::estimation::flow::FlowKind;
 use piflow::sim::{NoiseLevel, Rig, Scenario, TextureSpec, Trajectory};
 use piflow::tool::eval::{evaluate, pair, rest_of, Evaluation};
-use piflow::tool::replay::{replay, PipelineArgs, Recording};
+use piflow::tool::replay::{replay, replay_with, PipelineArgs, Recording};
 
 /// Simulates `seconds` of a scenario at nominal noise into `dir`, replays
 /// and evaluates it.
@@ -56,6 +57,7 @@ fn run_scenario(scenario: &Scenario, dir: &Path) -> Evaluation {
         max_sad: None,
         threshold: None,
         seed: None,
+        flow: Default::default(),
     };
     let rows = replay(&rec, &no_overrides.config(rec.camera), dir, |_| {}).expect("replay");
     let paired = pair(&rows, &ds.truth, &dir.join("truth.csv")).expect("truth");
@@ -144,4 +146,50 @@ fn turning_in_place_keeps_the_heading() {
     );
     assert_eq!(e.valid_frames, e.frames, "hover-yaw: frames failed");
     assert!(e.yaw_err_mean_deg <= 0.5, "hover-yaw: yaw error {e:?}");
+}
+
+/// The CPU estimators on the simulator's luma planes, through the same
+/// chain: a short squares run on grass, every estimator on the same
+/// dataset and truth. Sub-pixel flow beats the CME's 2-px vectors.
+#[test]
+fn cpu_flow_on_luma_planes_beats_cme_vectors() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let scenario = Scenario {
+        trajectory: Trajectory::Squares,
+        texture: TextureSpec::Name("grass".into()),
+        duration_s: 8.0,
+        noise: NoiseLevel::Nominal,
+        ..Scenario::default()
+    };
+    let mut rig = Rig::new(&scenario).expect("rig");
+    let writer = DatasetWriter::create(dir.path(), rig.dataset_meta(), false).expect("dataset");
+    let mut writer = writer.with_luma().expect("luma.raw");
+    while let Some(step) = rig.step() {
+        writer.write_step(&step).expect("write");
+    }
+    writer.finish().expect("finish");
+    let ds = Dataset::load(dir.path()).expect("load");
+    let rec = Recording::from_dataset(&ds);
+    let args = PipelineArgs {
+        max_sad: None,
+        threshold: None,
+        seed: None,
+        flow: FlowKind::Cme,
+    };
+    let config = args.config(rec.camera);
+    let mut errors = Vec::new();
+    for flow in FlowKind::ALL {
+        let rows = replay_with(&rec, &config, flow, dir.path(), |_| {}).expect("replay");
+        let paired = pair(&rows, &ds.truth, &dir.path().join("truth.csv")).expect("truth");
+        let e = evaluate(&paired, rest_of(&ds.meta));
+        eprintln!("{flow}: {e:?}");
+        assert_eq!(e.valid_frames, e.frames, "{flow}: frames failed");
+        errors.push(e.vel_err_mean_mps);
+    }
+    let (cme, sad, lk) = (errors[0], errors[1], errors[2]);
+    assert!(sad <= 0.015 && lk <= 0.015, "sad {sad}, lk {lk} m/s");
+    assert!(
+        sad < cme / 2.0 && lk < cme / 2.0,
+        "cme {cme}, sad {sad}, lk {lk}"
+    );
 }

@@ -54,7 +54,7 @@ fn daemon_streams_flow_and_serves_parameters() {
         .parse()
         .unwrap();
     let camera = Settings::from_params(&daemon_config.params()).camera;
-    let source = source::open(&spec, &camera).unwrap();
+    let source = source::open(&spec, piflow::estimation::flow::FlowKind::Cme, &camera).unwrap();
     let daemon = std::thread::spawn(move || {
         let stop = AtomicBool::new(false);
         run_with_source(&daemon_config, Some(Box::new(source)), None, &[], &stop)

@@ -45,6 +45,7 @@ fn replay(dir: &Path) -> Vec<ReplayRow> {
         max_sad: None,
         threshold: None,
         seed: None,
+        flow: Default::default(),
     };
     load_and_replay(dir, &args).unwrap().1
 }

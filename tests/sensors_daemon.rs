@@ -83,7 +83,12 @@ fn daemon_keeps_its_rate_and_flags_missing_sensors() {
     assert!(warnings.is_empty(), "{warnings:?}");
     daemon_config.sensors.sonar = Some(tty);
     let camera = Settings::from_params(&daemon_config.params()).camera;
-    let frames = source::open(daemon_config.source.as_ref().unwrap(), &camera).unwrap();
+    let frames = source::open(
+        daemon_config.source.as_ref().unwrap(),
+        piflow::estimation::flow::FlowKind::Cme,
+        &camera,
+    )
+    .unwrap();
     let device = GyroDevice::new(gyro.clone(), Some(gyro.int2(30)));
     let stop = Arc::new(AtomicBool::new(false));
     let daemon = {

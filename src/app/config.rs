@@ -29,6 +29,7 @@ use serde::Deserialize;
 use crate::app::inputs::{GyroSpec, SensorSpec};
 use crate::app::record::{RecordConfig, DEFAULT_LIMIT_MIB, MAX_LIMIT_MIB};
 use crate::app::source::SourceSpec;
+use crate::estimation::flow::FlowKind;
 use crate::link::transport::LinkUrl;
 use crate::platform::files::read_bounded_text;
 
@@ -42,6 +43,8 @@ use crate::params::{format_value, ParamLayer, ParamSources, Params, Store, Store
 pub struct ConfigFile {
     /// Frame source (`sim:…`, `replay:DIR` or `mmal[:…]`).
     pub source: Option<String>,
+    /// Flow estimator (`cme`, `sad`, `lk`).
+    pub flow: Option<String>,
     /// MAVLink links.
     pub links: Option<Vec<String>>,
     /// Directory of the persisted parameters.
@@ -103,6 +106,8 @@ impl ConfigFile {
 pub struct Overrides {
     /// `--source`.
     pub source: Option<String>,
+    /// `--flow`.
+    pub flow: Option<String>,
     /// `--link` (replaces the file's links when not empty).
     pub links: Vec<String>,
     /// `--data-dir`.
@@ -126,6 +131,8 @@ pub struct Overrides {
 pub struct DaemonConfig {
     /// Frame source; `None` runs without camera (HEARTBEAT, parameters).
     pub source: Option<SourceSpec>,
+    /// The flow estimator reading the source's frames.
+    pub flow: FlowKind,
     /// MAVLink links.
     pub links: Vec<LinkUrl>,
     /// Where parameters persist; `None` keeps them in memory only.
@@ -200,6 +207,13 @@ pub fn resolve(file: Option<&ConfigFile>, cli: &Overrides) -> (DaemonConfig, Vec
         },
         None => None,
     };
+    let flow = match cli.flow.as_ref().or(file.flow.as_ref()) {
+        Some(s) => s.parse::<FlowKind>().unwrap_or_else(|e| {
+            warnings.push(format!("flow {s:?}: {e}; using cme"));
+            FlowKind::Cme
+        }),
+        None => FlowKind::Cme,
+    };
     let link_texts = if cli.links.is_empty() {
         file.links.clone().unwrap_or_default()
     } else {
@@ -228,6 +242,7 @@ pub fn resolve(file: Option<&ConfigFile>, cli: &Overrides) -> (DaemonConfig, Vec
     };
     let config = DaemonConfig {
         source,
+        flow,
         links,
         data_dir,
         duration: cli.duration,

@@ -96,7 +96,7 @@ pub fn run_daemon(
     let mut notices = notices.to_vec();
     let settings = Settings::from_params(&config.params());
     let source = match &config.source {
-        Some(spec) => match source::open(spec, &settings.camera) {
+        Some(spec) => match source::open(spec, config.flow, &settings.camera) {
             Ok(s) => Some(Box::new(s) as Box<dyn FrameSource>),
             Err(e) => {
                 notices.push(format!("camera: {e}"));

@@ -16,8 +16,7 @@ use crate::camera::mmal::MmalBackend;
 use crate::camera::mmal::MmalOptions;
 pub use crate::camera::SourceError;
 use crate::camera::{ReplayBackend, VideoBackend, VideoFrame};
-use crate::estimation::flow::cme::CmeFlow;
-use crate::estimation::flow::FlowEstimator;
+use crate::estimation::flow::{FlowEstimator, FlowKind};
 pub use crate::estimation::frame::SensorFrame;
 use crate::estimation::motion::camera::CameraModel;
 #[cfg(feature = "sim")]
@@ -77,6 +76,7 @@ impl FrameSource for CameraSource {
         frame.t_us = self.video.t_us;
         if !self.video.motion {
             frame.field.clear();
+            self.flow.reset();
             return Ok(true);
         }
         self.flow
@@ -213,10 +213,17 @@ fn parse_sim(rest: &str) -> Result<SourceSpec, String> {
     })
 }
 
-/// Opens the source described by `spec`, its frames read by the CME flow
-/// estimator (the video backends deliver CME buffers).
-pub fn open(spec: &SourceSpec, camera: &CameraSettings) -> Result<CameraSource, SourceError> {
-    let backend: Box<dyn VideoBackend> = match spec {
+/// Opens the source described by `spec`, its frames read by the `flow`
+/// estimator: CME buffers for `cme`, luma planes for the CPU estimators
+/// (the simulator renders them; a dataset needs its `luma.raw`; the MMAL
+/// camera delivers CME buffers only).
+pub fn open(
+    spec: &SourceSpec,
+    flow: FlowKind,
+    camera: &CameraSettings,
+) -> Result<CameraSource, SourceError> {
+    let luma = flow.reads_luma();
+    let (backend, (width, height)): (Box<dyn VideoBackend>, _) = match spec {
         #[cfg(feature = "sim")]
         SourceSpec::Sim {
             scenario,
@@ -230,21 +237,36 @@ pub fn open(spec: &SourceSpec, camera: &CameraSettings) -> Result<CameraSource, 
                 fps: fps.unwrap_or(camera.fps),
                 ..scenario.clone()
             };
-            Box::new(SimBackend::new(&scenario)?)
+            let sim = SimBackend::new(&scenario)?;
+            let sim = if luma { sim.with_luma() } else { sim };
+            let size = sim.frame_size();
+            (Box::new(sim), size)
         }
-        SourceSpec::Replay(dir) => Box::new(ReplayBackend::open(dir)?),
+        SourceSpec::Replay(dir) => {
+            let replay = ReplayBackend::open(dir)?;
+            let replay = if luma { replay.with_luma()? } else { replay };
+            let size = replay.frame_size();
+            (Box::new(replay), size)
+        }
         #[cfg(feature = "mmal")]
         SourceSpec::Mmal(options) => {
+            if luma {
+                return Err(SourceError(format!(
+                    "mmal: the camera delivers CME vectors only, not the luma planes \
+                     the {flow} estimator reads (use --flow cme)"
+                )));
+            }
             let config = options
                 .resolve(camera.width, camera.height, camera.fps)
                 .map_err(SourceError)?;
-            Box::new(MmalBackend::new(config))
+            let size = (config.width, config.height);
+            (Box::new(MmalBackend::new(config)), size)
         }
     };
-    Ok(CameraSource::new(
-        backend,
-        Box::new(CmeFlow::new(camera.max_sad)),
-    ))
+    let estimator = flow
+        .create(width, height, camera.max_sad)
+        .map_err(|e| SourceError(format!("flow {flow}: {e}")))?;
+    Ok(CameraSource::new(backend, estimator))
 }
 
 /// Delays between attempts to restart a live camera: doubling from `min`
@@ -285,6 +307,7 @@ impl Backoff {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::estimation::flow::cme::CmeFlow;
 
     #[test]
     fn parses_replay_sources() {

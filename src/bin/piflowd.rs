@@ -24,7 +24,7 @@ use piflow::system::{self, Pid1};
 #[derive(Parser)]
 #[command(version, about, long_about)]
 struct Cli {
-    /// TOML config file: `source`, `links`, `data_dir`, `sonar`, `gyro`,
+    /// TOML config file: `source`, `flow`, `links`, `data_dir`, `sonar`, `gyro`,
     /// `record`, `record_limit_mib` and a `[params]` table.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
@@ -37,6 +37,12 @@ struct Cli {
     /// IMAGE_WIDTH, IMAGE_HEIGHT and CAM_FPS).
     #[arg(long, value_name = "SOURCE")]
     source: Option<String>,
+    /// Flow estimator: `cme` (the encoder's vectors, the default), `sad`
+    /// (CPU block matching) or `lk` (CPU pyramidal Lucas-Kanade); the CPU
+    /// estimators read luma planes (`sim:` renders them, `replay:` needs
+    /// the dataset's luma.raw).
+    #[arg(long, value_name = "FLOW")]
+    flow: Option<String>,
     /// MAVLink link, repeatable: `udpout:HOST:PORT`, `udpin:HOST:PORT`,
     /// `serial:/dev/ttyX[:BAUD]` (e.g. the kernel's SC16IS752 /dev/ttySC0),
     /// `sc16is752:/dev/spidevB.C[:BAUD[:A|B[:IRQ_GPIO]]]` (the bridge driven
@@ -86,6 +92,7 @@ impl Cli {
         };
         Ok(Overrides {
             source: self.source.clone(),
+            flow: self.flow.clone(),
             links: self.links.clone(),
             data_dir: self.data_dir.clone(),
             duration,

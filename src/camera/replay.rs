@@ -12,8 +12,8 @@ use crate::estimation::time::Micros;
 /// the monotonic clock in signed microseconds.
 pub const MAX_T_US: Micros = i64::MAX as Micros;
 
-/// Plays `vectors.imv`, `gyro.csv` and `range.csv` of a dataset frame by
-/// frame. At the end it starts again, with times continuing (the first
+/// Plays `vectors.imv` (or `luma.raw`), `gyro.csv` and `range.csv` of a
+/// dataset frame by frame. At the end it starts again, with times continuing (the first
 /// frame of each pass carries no vectors, like a camera restart). Times
 /// stay at or below [`MAX_T_US`]: a frame that would be later ends the
 /// source.
@@ -22,6 +22,8 @@ pub struct ReplayBackend {
     index: usize,
     /// Added to the dataset's times in the current pass.
     pass_offset_us: Micros,
+    /// What it delivers: CME buffers or luma planes.
+    kind: PayloadKind,
 }
 
 impl ReplayBackend {
@@ -38,7 +40,26 @@ impl ReplayBackend {
             data,
             index: 0,
             pass_offset_us: 0,
+            kind: PayloadKind::Cme,
         })
+    }
+
+    /// Delivers the dataset's luma planes (`luma.raw`) instead of its CME
+    /// buffers; an error if it has none.
+    pub fn with_luma(mut self) -> Result<Self, SourceError> {
+        if self.data.luma.is_empty() {
+            return Err(SourceError(format!(
+                "replay: the dataset has no {} (luma planes; `piflow sim --luma` writes them)",
+                crate::dataset::LUMA_FILE
+            )));
+        }
+        self.kind = PayloadKind::Luma;
+        Ok(self)
+    }
+
+    /// Frame width and height.
+    pub fn frame_size(&self) -> (u32, u32) {
+        (self.data.meta.width, self.data.meta.height)
     }
 
     /// Length of one pass including one frame interval, µs; `None` past
@@ -52,11 +73,14 @@ impl ReplayBackend {
 
 impl VideoBackend for ReplayBackend {
     fn kind(&self) -> PayloadKind {
-        PayloadKind::Cme
+        self.kind
     }
 
     fn max_frame_bytes(&self) -> usize {
-        self.data.meta.cme_frame_bytes()
+        match self.kind {
+            PayloadKind::Luma => self.data.meta.luma_frame_bytes(),
+            _ => self.data.meta.cme_frame_bytes(),
+        }
     }
 
     fn next(
@@ -82,10 +106,20 @@ impl VideoBackend for ReplayBackend {
         };
         self.index += 1;
         let t_prev = i.checked_sub(1).map(|p| self.data.frame_times[p]);
-        let bytes = self
-            .data
-            .cme_frame(i)
-            .ok_or_else(|| SourceError(format!("replay: frame {i} missing")))?;
+        if i == 0 && self.pass_offset_us > 0 && self.kind == PayloadKind::Luma {
+            // A new pass: its first plane does not follow the last one.
+            video.mark_no_motion(t_out, self.data.meta.width, self.data.meta.height);
+            fill_samples(samples, &self.data.gyro, &self.data.range, t_prev, t);
+            samples.t_us = t;
+            samples.temperature_c = None;
+            samples.shift_time(self.pass_offset_us as i64);
+            return Ok(true);
+        }
+        let bytes = match self.kind {
+            PayloadKind::Luma => self.data.luma_frame(i),
+            _ => self.data.cme_frame(i),
+        }
+        .ok_or_else(|| SourceError(format!("replay: frame {i} missing")))?;
         let (width, height) = (self.data.meta.width, self.data.meta.height);
         video.fill(t, width, height, bytes);
         fill_samples(samples, &self.data.gyro, &self.data.range, t_prev, t);
@@ -135,6 +169,7 @@ mod tests {
             gyro: Vec::new(),
             range: Vec::new(),
             truth: Vec::new(),
+            luma: Vec::new(),
         }
     }
 

@@ -1,4 +1,4 @@
-//! The simulated rig as a video backend.
+//! The simulated rig as a video backend (CME buffers or luma planes).
 
 use crate::camera::{camera_model, PayloadKind, SourceError, VideoBackend, VideoFrame};
 use crate::estimation::flow::cme;
@@ -10,24 +10,42 @@ use crate::sim::{Rig, Scenario};
 /// simulated gyro and sonar.
 pub struct SimBackend {
     rig: Rig,
+    kind: PayloadKind,
 }
 
 impl SimBackend {
     /// Builds the rig for `scenario` (loads the texture, allocates buffers).
     pub fn new(scenario: &Scenario) -> Result<Self, SourceError> {
         let rig = Rig::new(scenario).map_err(|e| SourceError(format!("simulator: {e}")))?;
-        Ok(Self { rig })
+        Ok(Self {
+            rig,
+            kind: PayloadKind::Cme,
+        })
+    }
+
+    /// Delivers the rendered luma planes instead of CME buffers.
+    pub fn with_luma(mut self) -> Self {
+        self.kind = PayloadKind::Luma;
+        self
+    }
+
+    /// Frame width and height.
+    pub fn frame_size(&self) -> (u32, u32) {
+        (self.rig.scenario().width, self.rig.scenario().height)
     }
 }
 
 impl VideoBackend for SimBackend {
     fn kind(&self) -> PayloadKind {
-        PayloadKind::Cme
+        self.kind
     }
 
     fn max_frame_bytes(&self) -> usize {
         let s = self.rig.scenario();
-        cme::frame_bytes(s.width, s.height)
+        match self.kind {
+            PayloadKind::Luma => s.width as usize * s.height as usize,
+            _ => cme::frame_bytes(s.width, s.height),
+        }
     }
 
     fn next(
@@ -39,7 +57,11 @@ impl VideoBackend for SimBackend {
         let Some(step) = self.rig.step() else {
             return Ok(false);
         };
-        video.fill(step.t_us, w, h, step.cme);
+        let bytes = match self.kind {
+            PayloadKind::Luma => step.frame,
+            _ => step.cme,
+        };
+        video.fill(step.t_us, w, h, bytes);
         samples.t_us = step.t_us;
         samples.gyro.clear();
         samples

@@ -57,7 +57,7 @@ pub struct Evaluation {
     pub final_pos_err_m: f64,
     /// `final_pos_err_m / distance_m × 100`.
     pub drift_pct: f64,
-    /// Mean time of CME selection + estimation per frame (ms).
+    /// Mean time of flow estimation (CME selection or CPU flow) + pipeline per frame (ms).
     pub ms_per_frame: f64,
     /// Mean quality.
     pub quality_mean: f64,
@@ -572,7 +572,7 @@ mod tests {
                 },
                 ..Estimate::default()
             },
-            selection: Selection::NoMotionInfo,
+            selection: Some(Selection::NoMotionInfo),
             range: None,
             elapsed_us: 500.0,
         }

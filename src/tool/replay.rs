@@ -9,9 +9,10 @@ use std::time::Instant;
 
 use crate::app::settings::default_processor;
 use crate::camera::fill_samples;
+use crate::dataset::LUMA_FILE;
 use crate::dataset::{Dataset, DatasetError};
 use crate::estimation::flow::cme::{self, CmeError, CmeFlow, ImvFile, Selection};
-use crate::estimation::flow::{FlowError, FlowEstimator, Payload};
+use crate::estimation::flow::{FlowError, FlowEstimator, FlowKind, MotionField, Payload};
 use crate::estimation::frame::{FrameProcessor, ProcessorConfig, SensorFrame};
 use crate::estimation::motion::{CameraModel, Intrinsics};
 use crate::estimation::odometry::Estimate;
@@ -42,6 +43,11 @@ pub struct PipelineArgs {
     /// RANSAC seed.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Flow estimator: cme (the dataset's CME vectors), sad (block
+    /// matching) or lk (Lucas-Kanade) on the dataset's luma planes
+    /// (luma.raw, written by `piflow sim --luma`).
+    #[arg(long, default_value = "cme")]
+    pub flow: FlowKind,
 }
 
 impl PipelineArgs {
@@ -76,6 +82,8 @@ pub struct Recording<'a> {
     pub frame_times: &'a [Micros],
     /// CME buffers of every frame, concatenated.
     pub imv: &'a [u8],
+    /// Luma planes of every frame, concatenated (empty if none).
+    pub luma: &'a [u8],
     /// Gyro samples, time order.
     pub gyro: &'a [GyroSample],
     /// Range readings, time order.
@@ -100,6 +108,7 @@ impl<'a> Recording<'a> {
             },
             frame_times: &ds.frame_times,
             imv: &ds.imv,
+            luma: &ds.luma,
             gyro: &ds.gyro,
             range: &ds.range,
         }
@@ -113,8 +122,8 @@ pub struct ReplayRow {
     pub frame: usize,
     /// The pipeline's output.
     pub estimate: Estimate,
-    /// What the CME selection did.
-    pub selection: Selection,
+    /// What the CME selection did (`None` for the CPU estimators).
+    pub selection: Option<Selection>,
     /// The range reading the frame used (voted; see
     /// [`FrameProcessor::range_used`]), which the daemon also reports.
     pub range: Option<RangeSample>,
@@ -129,6 +138,9 @@ pub enum ReplayError {
     Dataset(DatasetError),
     /// The motion vectors do not fit the frame size.
     Vectors { file: PathBuf, error: CmeError },
+    /// A CPU estimator was chosen for a dataset without luma planes, or
+    /// could not be made for its frame size.
+    Luma { file: PathBuf, message: String },
     /// The motion file and the frame list disagree.
     FrameCount {
         file: PathBuf,
@@ -152,6 +164,7 @@ impl fmt::Display for ReplayError {
         match self {
             Self::Dataset(e) => write!(f, "{e}"),
             Self::Vectors { file, error } => write!(f, "{}: {error}", file.display()),
+            Self::Luma { file, message } => write!(f, "{}: {message}", file.display()),
             Self::FrameCount {
                 file,
                 imv_frames,
@@ -194,14 +207,144 @@ fn first_unsorted(times: impl Iterator<Item = Micros>) -> Option<usize> {
     None
 }
 
-/// Runs the pipeline over every frame interval of `rec`; `progress` is
-/// called after each frame. `dir` names the dataset in errors.
+/// Runs the pipeline over every frame interval of `rec` with the CME
+/// estimator; `progress` is called after each frame. `dir` names the
+/// dataset in errors.
 pub fn replay(
     rec: &Recording<'_>,
     config: &ProcessorConfig,
     dir: &Path,
+    progress: impl FnMut(usize),
+) -> Result<Vec<ReplayRow>, ReplayError> {
+    replay_with(rec, config, FlowKind::Cme, dir, progress)
+}
+
+/// The frames one estimator reads, and the estimator.
+enum Reader<'a> {
+    /// CME buffers, read by the CME estimator (whose selection is kept).
+    Cme(CmeFlow, &'a [u8]),
+    /// Luma planes, read by a CPU estimator.
+    Luma(Box<dyn FlowEstimator>, &'a [u8]),
+}
+
+impl<'a> Reader<'a> {
+    /// The estimator `flow` with the recording's matching frames.
+    fn new(
+        rec: &Recording<'a>,
+        config: &ProcessorConfig,
+        flow: FlowKind,
+        dir: &Path,
+    ) -> Result<Self, ReplayError> {
+        if !flow.reads_luma() {
+            return Ok(Self::Cme(CmeFlow::new(config.pipeline.max_sad), rec.imv));
+        }
+        let file = dir.join(LUMA_FILE);
+        let plane = rec.width as usize * rec.height as usize;
+        if rec.luma.is_empty() || rec.luma.len() != plane * rec.frame_times.len() {
+            return Err(ReplayError::Luma {
+                file,
+                message: format!(
+                    "{} bytes, expected {} frames of {plane}: the {flow} estimator reads \
+                     luma planes (`piflow sim --luma` writes them)",
+                    rec.luma.len(),
+                    rec.frame_times.len()
+                ),
+            });
+        }
+        let estimator = flow
+            .create(rec.width, rec.height, config.pipeline.max_sad)
+            .map_err(|e| ReplayError::Luma {
+                file,
+                message: e.to_string(),
+            })?;
+        Ok(Self::Luma(estimator, rec.luma))
+    }
+
+    /// Frame `index`'s payload into `field`.
+    fn estimate(
+        &mut self,
+        rec: &Recording<'_>,
+        index: usize,
+        field: &mut MotionField,
+    ) -> Result<Option<Selection>, FlowError> {
+        let (width, height) = (rec.width, rec.height);
+        match self {
+            Self::Cme(flow, imv) => {
+                let n = cme::frame_bytes(width, height);
+                let bytes = &imv[index * n..(index + 1) * n];
+                flow.estimate(
+                    Payload::Cme {
+                        bytes,
+                        width,
+                        height,
+                    },
+                    field,
+                )?;
+                Ok(flow.last)
+            }
+            Self::Luma(flow, luma) => {
+                let n = width as usize * height as usize;
+                let pixels = &luma[index * n..(index + 1) * n];
+                flow.estimate(
+                    Payload::Luma {
+                        pixels,
+                        width,
+                        height,
+                    },
+                    field,
+                )?;
+                Ok(None)
+            }
+        }
+    }
+}
+
+/// Runs the pipeline over every frame interval of `rec` with the `flow`
+/// estimator (CPU estimators read `rec.luma`).
+pub fn replay_with(
+    rec: &Recording<'_>,
+    config: &ProcessorConfig,
+    flow: FlowKind,
+    dir: &Path,
     mut progress: impl FnMut(usize),
 ) -> Result<Vec<ReplayRow>, ReplayError> {
+    let imv_file = dir.join("vectors.imv");
+    check_recording(rec, dir)?;
+    let mut reader = Reader::new(rec, config, flow, dir)?;
+    let mut processor = Box::new(FrameProcessor::new(*config));
+    let mut frame = SensorFrame::boxed();
+    let mut rows = Vec::with_capacity(rec.frame_times.len());
+    for index in 0..rec.frame_times.len() {
+        let t = rec.frame_times[index];
+        let t_prev = index.checked_sub(1).map(|i| rec.frame_times[i]);
+        fill_samples(&mut frame, rec.gyro, rec.range, t_prev, t);
+        frame.t_us = t;
+        let start = Instant::now();
+        let selection = reader
+            .estimate(rec, index, &mut frame.field)
+            .map_err(|error| ReplayError::Flow {
+                file: imv_file.clone(),
+                frame: index,
+                error,
+            })?;
+        let estimate = processor.process(&frame);
+        let elapsed_us = start.elapsed().as_secs_f64() * 1e6;
+        if let Some(estimate) = estimate {
+            rows.push(ReplayRow {
+                frame: index,
+                estimate,
+                selection,
+                range: processor.range_used(),
+                elapsed_us,
+            });
+        }
+        progress(index);
+    }
+    Ok(rows)
+}
+
+/// Checks the vectors against the frame list and the time order.
+fn check_recording(rec: &Recording<'_>, dir: &Path) -> Result<(), ReplayError> {
     let imv_file = dir.join("vectors.imv");
     let imv =
         ImvFile::parse(rec.imv, rec.width, rec.height).map_err(|error| ReplayError::Vectors {
@@ -232,42 +375,7 @@ pub fn replay(
             index,
         });
     }
-    let mut processor = Box::new(FrameProcessor::new(*config));
-    let mut flow = CmeFlow::new(config.pipeline.max_sad);
-    let mut frame = SensorFrame::boxed();
-    let frame_bytes = cme::frame_bytes(rec.width, rec.height);
-    let mut rows = Vec::with_capacity(imv.len());
-    for (index, bytes) in rec.imv.chunks_exact(frame_bytes).enumerate() {
-        let t = rec.frame_times[index];
-        let t_prev = index.checked_sub(1).map(|i| rec.frame_times[i]);
-        fill_samples(&mut frame, rec.gyro, rec.range, t_prev, t);
-        frame.t_us = t;
-        let start = Instant::now();
-        let payload = Payload::Cme {
-            bytes,
-            width: rec.width,
-            height: rec.height,
-        };
-        flow.estimate(payload, &mut frame.field)
-            .map_err(|error| ReplayError::Flow {
-                file: imv_file.clone(),
-                frame: index,
-                error,
-            })?;
-        let estimate = processor.process(&frame);
-        let elapsed_us = start.elapsed().as_secs_f64() * 1e6;
-        if let (Some(estimate), Some(selection)) = (estimate, flow.last) {
-            rows.push(ReplayRow {
-                frame: index,
-                estimate,
-                selection,
-                range: processor.range_used(),
-                elapsed_us,
-            });
-        }
-        progress(index);
-    }
-    Ok(rows)
+    Ok(())
 }
 
 /// Header of the replay CSV.
@@ -324,7 +432,8 @@ pub fn load_and_replay(
     let ds = Dataset::load(dir)?;
     let rec = Recording::from_dataset(&ds);
     let bar = progress_bar(ds.frame_times.len().saturating_sub(1));
-    let rows = replay(&rec, &args.config(rec.camera), dir, |_| bar.inc(1))?;
+    let config = args.config(rec.camera);
+    let rows = replay_with(&rec, &config, args.flow, dir, |_| bar.inc(1))?;
     bar.finish_and_clear();
     Ok((ds, rows))
 }
@@ -359,6 +468,7 @@ mod tests {
             camera: CameraModel::camera_v2(64, 32),
             frame_times: times,
             imv,
+            luma: &[],
             gyro: &[],
             range: &[],
         }
@@ -420,10 +530,10 @@ mod tests {
         .unwrap();
         assert_eq!(rows.len(), 3);
         // All-zero buffers after the first: a still scene, every vector kept.
-        assert!(rows.iter().all(
-            |r| matches!(r.selection, Selection::Vectors { kept: 8, .. })
-                && r.estimate.flow_rad == [0.0; 2]
-        ));
+        assert!(rows.iter().all(|r| matches!(
+            r.selection,
+            Some(Selection::Vectors { kept: 8, .. })
+        ) && r.estimate.flow_rad == [0.0; 2]));
         let mut out = Vec::new();
         write_csv(&rows, &mut out).unwrap();
         let text = String::from_utf8(out).unwrap();

@@ -43,6 +43,11 @@ pub struct SimArgs {
     /// Also write the raw gray frames (frames/NNNNNN.pgm).
     #[arg(long)]
     pub frames: bool,
+    /// Also write every frame's luma plane into luma.raw (what `--flow
+    /// sad|lk` reads; width × height bytes per frame: 6.9 MB/s at 480×480,
+    /// 30 fps).
+    #[arg(long)]
+    pub luma: bool,
     /// Output directory.
     #[arg(long)]
     pub out: PathBuf,
@@ -105,6 +110,9 @@ pub fn run(args: &SimArgs) -> Result<(), SimToolError> {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     rig.set_render_threads(cores.min(4));
     let mut writer = DatasetWriter::create(&args.out, rig.dataset_meta(), args.frames)?;
+    if args.luma {
+        writer = writer.with_luma()?;
+    }
     let progress = if std::io::stderr().is_terminal() {
         let bar = indicatif::ProgressBar::new(scenario.frames() as u64);
         if let Ok(style) =

@@ -118,6 +118,10 @@ impl FlowEstimator for BlockFlow {
         }
         Ok(())
     }
+
+    fn reset(&mut self) {
+        self.frames.reset();
+    }
 }
 
 /// Grid anchors (block centre, rounded down, at full size) along an edge

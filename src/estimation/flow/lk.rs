@@ -223,6 +223,10 @@ impl FlowEstimator for LkFlow {
         }
         Ok(())
     }
+
+    fn reset(&mut self) {
+        self.frames.reset();
+    }
 }
 
 /// Tracks `p` of `from` into `to`, starting from the full-size offset

@@ -129,4 +129,76 @@ pub trait FlowEstimator: Send {
     /// Fills `field` with the motion between the previous payload and this
     /// one (empty when there is none, e.g. the first frame).
     fn estimate(&mut self, payload: Payload<'_>, field: &mut MotionField) -> Result<(), FlowError>;
+
+    /// Forgets the previous frame (a frame without motion information came
+    /// in between): the next payload starts a new pair.
+    fn reset(&mut self) {}
+}
+
+/// The flow estimators a frame source can run (`--flow`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum FlowKind {
+    /// The VideoCore's CME vectors (CME buffers).
+    #[default]
+    Cme,
+    /// CPU block matching, coarse to fine ([`block`]; luma planes).
+    Sad,
+    /// CPU pyramidal Lucas-Kanade ([`lk`]; luma planes).
+    Lk,
+}
+
+impl FlowKind {
+    /// Every kind, in `--flow` order.
+    pub const ALL: [FlowKind; 3] = [FlowKind::Cme, FlowKind::Sad, FlowKind::Lk];
+
+    /// The name `--flow` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Cme => "cme",
+            Self::Sad => "sad",
+            Self::Lk => "lk",
+        }
+    }
+
+    /// Whether the estimator reads luma planes (the others read CME buffers).
+    pub fn reads_luma(self) -> bool {
+        self != Self::Cme
+    }
+
+    /// Creates the estimator for `width × height` frames (allocates its
+    /// buffers once); `max_sad` is the CME vectors' SAD limit.
+    pub fn create(
+        self,
+        width: u32,
+        height: u32,
+        max_sad: u16,
+    ) -> Result<alloc::boxed::Box<dyn FlowEstimator>, FlowError> {
+        use alloc::boxed::Box;
+        Ok(match self {
+            Self::Cme => Box::new(cme::CmeFlow::new(max_sad)),
+            Self::Sad => Box::new(block::BlockFlow::new(
+                width,
+                height,
+                block::BlockConfig::default(),
+            )?),
+            Self::Lk => Box::new(lk::LkFlow::new(width, height, lk::LkConfig::default())?),
+        })
+    }
+}
+
+impl core::fmt::Display for FlowKind {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl core::str::FromStr for FlowKind {
+    type Err = &'static str;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or("unknown flow estimator: expected cme, sad or lk")
+    }
 }

@@ -115,6 +115,10 @@ impl FlowEstimator for Px4Flow {
         }
         Ok(())
     }
+
+    fn reset(&mut self) {
+        self.frames.reset();
+    }
 }
 
 /// Tile corners along an edge of `len` px, spaced as the firmware does.

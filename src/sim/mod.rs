@@ -189,7 +189,7 @@ pub struct StepTiming {
 }
 
 /// CPU time of the calling thread, s (0 where the clock is unavailable).
-pub(crate) fn thread_cpu_seconds() -> f64 {
+pub fn thread_cpu_seconds() -> f64 {
     use nix::time::{clock_gettime, ClockId};
     clock_gettime(ClockId::CLOCK_THREAD_CPUTIME_ID)
         .map(|t| t.tv_sec() as f64 + t.tv_nsec() as f64 * 1e-9)

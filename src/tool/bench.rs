@@ -45,6 +45,39 @@ pub struct BenchArgs {
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// Benchmark the CPU flow estimators instead (block matching,
+    /// Lucas-Kanade, PX4Flow's algorithm) on rendered frame pairs.
+    #[arg(long)]
+    pub flows: bool,
+    /// Frame sizes for --flows, comma-separated WxH.
+    #[arg(long, default_value = "480x480,640x480")]
+    pub sizes: String,
+    /// Frame pairs per size for --flows.
+    #[arg(long, default_value_t = 20)]
+    pub pairs: usize,
+    /// Largest translation per axis for --flows, px (the default stays
+    /// within the ±4.5 px PX4Flow's algorithm reaches).
+    #[arg(long, default_value_t = 3.5)]
+    pub max_shift: f64,
+    /// Ground texture for --flows: a name (grass, gravel), a PNG path, or
+    /// `procedural`.
+    #[arg(long, default_value = "grass")]
+    pub texture: String,
+    /// Write the --flows pairs (and LK points) here, for the OpenCV script.
+    #[arg(long)]
+    pub write_pairs: Option<PathBuf>,
+}
+
+/// `480x480,640x480` → sizes.
+#[cfg(feature = "sim")]
+fn parse_sizes(text: &str) -> Result<Vec<(u32, u32)>, String> {
+    text.split(',')
+        .map(|s| {
+            let (w, h) = s.split_once('x').ok_or(format!("{s:?}: expected WxH"))?;
+            let n = |v: &str| v.parse::<u32>().map_err(|_| format!("{s:?}: bad size"));
+            Ok((n(w)?, n(h)?))
+        })
+        .collect()
 }
 
 /// One synthetic field in ideal pixels about the principal point.
@@ -260,6 +293,14 @@ struct BenchReport {
 
 /// Runs the benchmark and prints the result.
 pub fn run(args: &BenchArgs) -> Result<(), std::io::Error> {
+    if args.flows {
+        #[cfg(feature = "sim")]
+        return run_flows(args);
+        #[cfg(not(feature = "sim"))]
+        return Err(std::io::Error::other(
+            "--flows needs a build with the `sim` feature",
+        ));
+    }
     let fields = generate(args.fields.max(1), args.outliers, args.seed);
     if let Some(path) = &args.write_fields {
         write_fields(path, &fields).map_err(|e| {
@@ -298,6 +339,28 @@ pub fn run(args: &BenchArgs) -> Result<(), std::io::Error> {
         println!(
             "whole pipeline   {pipeline_us:8.2} µs/frame (undistort, derotate, fit, odometry)"
         );
+    }
+    Ok(())
+}
+
+/// `piflow bench --flows`.
+#[cfg(feature = "sim")]
+fn run_flows(args: &BenchArgs) -> Result<(), std::io::Error> {
+    let options = crate::tool::flow_bench::FlowBenchOptions {
+        sizes: parse_sizes(&args.sizes).map_err(std::io::Error::other)?,
+        pairs: args.pairs.max(1),
+        passes: args.passes.clamp(1, 20),
+        max_shift: args.max_shift,
+        texture: args.texture.parse().map_err(std::io::Error::other)?,
+        seed: args.seed,
+        write_pairs: args.write_pairs.clone(),
+    };
+    let reports = crate::tool::flow_bench::run(&options).map_err(std::io::Error::other)?;
+    if args.json {
+        let json = serde_json::to_string(&reports).map_err(std::io::Error::other)?;
+        println!("{json}");
+    } else {
+        crate::tool::flow_bench::print(&reports);
     }
     Ok(())
 }

@@ -2,6 +2,8 @@
 
 pub mod bench;
 pub mod eval;
+#[cfg(feature = "sim")]
+pub mod flow_bench;
 pub mod param;
 pub mod replay;
 #[cfg(feature = "sim")]

@@ -256,14 +256,50 @@ impl FramePair {
 /// Sum of absolute differences of an `n × n` block of `a` at (`ax`, `ay`)
 /// and of `b` at (`bx`, `by`) (top-left corners, inside both images).
 /// Rows are summed as slices, which the compiler vectorises (`psadbw` on
-/// x86-64, `vabal` with `+neon`).
+/// x86-64, `vabal` with `+neon`); 8- and 16-pixel blocks have fixed-width
+/// rows, without a scalar tail.
 #[inline]
 pub fn sad(a: &Image, ax: usize, ay: usize, b: &Image, bx: usize, by: usize, n: usize) -> u32 {
+    match n {
+        8 => sad_fixed::<8>(a, ax, ay, b, bx, by),
+        16 => sad_fixed::<16>(a, ax, ay, b, bx, by),
+        _ => {
+            let mut total = 0u32;
+            for r in 0..n {
+                let ra = &a.row(ax, ay + r)[..n];
+                let rb = &b.row(bx, by + r)[..n];
+                total += row_sad(ra, rb);
+            }
+            total
+        }
+    }
+}
+
+/// [`sad`] for `N × N` blocks.
+#[inline]
+fn sad_fixed<const N: usize>(
+    a: &Image,
+    ax: usize,
+    ay: usize,
+    b: &Image,
+    bx: usize,
+    by: usize,
+) -> u32 {
     let mut total = 0u32;
-    for r in 0..n {
-        let ra = &a.row(ax, ay + r)[..n];
-        let rb = &b.row(bx, by + r)[..n];
-        total += row_sad(ra, rb);
+    for r in 0..N {
+        let (Some(ra), Some(rb)) = (
+            a.row(ax, ay + r).first_chunk::<N>(),
+            b.row(bx, by + r).first_chunk::<N>(),
+        ) else {
+            // The caller keeps blocks inside; a row cut short counts as
+            // the worst match.
+            return u32::MAX;
+        };
+        let mut s = 0u16;
+        for i in 0..N {
+            s += u16::from(ra[i].abs_diff(rb[i]));
+        }
+        total += u32::from(s);
     }
     total
 }

@@ -427,4 +427,24 @@ mod tests {
         assert_eq!(warnings.len(), 1);
         assert!(dir.path().join("params.txt.bad").exists());
     }
+
+    #[test]
+    fn flow_comes_from_the_command_line_then_the_file_and_a_bad_one_is_reported() {
+        let file = ConfigFile::parse("flow = \"sad\"\n").unwrap();
+        let (config, warnings) = resolve(Some(&file), &Overrides::default());
+        assert_eq!((config.flow, warnings.len()), (FlowKind::Sad, 0));
+        let cli = Overrides {
+            flow: Some("lk".into()),
+            ..Overrides::default()
+        };
+        assert_eq!(resolve(Some(&file), &cli).0.flow, FlowKind::Lk);
+        assert_eq!(resolve(None, &Overrides::default()).0.flow, FlowKind::Cme);
+        let bad = Overrides {
+            flow: Some("optical".into()),
+            ..Overrides::default()
+        };
+        let (config, warnings) = resolve(None, &bad);
+        assert_eq!(config.flow, FlowKind::Cme);
+        assert!(warnings[0].contains("optical"), "{warnings:?}");
+    }
 }

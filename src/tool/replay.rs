@@ -542,4 +542,22 @@ mod tests {
         assert!(lines.next().unwrap().starts_with("33333,"));
         assert_eq!(text.lines().count(), 4);
     }
+
+    #[test]
+    fn cpu_flow_needs_luma_planes_of_every_frame() {
+        let times = [0, 33_333];
+        // The CPU estimators' pyramids need 128×64 (4 levels).
+        let bytes = vec![0u8; cme::frame_bytes(128, 64) * 2];
+        let mut rec = recording(&times, &bytes);
+        (rec.width, rec.height) = (128, 64);
+        let config = ProcessorConfig::default();
+        let err = replay_with(&rec, &config, FlowKind::Lk, Path::new("/d"), |_| {}).unwrap_err();
+        assert!(err.to_string().starts_with("/d/luma.raw:"), "{err}");
+        let luma = vec![128u8; 128 * 64 * 2];
+        rec.luma = &luma;
+        let rows = replay_with(&rec, &config, FlowKind::Sad, Path::new("/d"), |_| {}).unwrap();
+        // One interval, as from CME buffers.
+        assert_eq!(rows.len(), 1);
+        assert!(rows[0].selection.is_none());
+    }
 }

@@ -7,7 +7,9 @@ algorithm timed on them), then on the very same pairs, one thread:
 
 - cv2.calcOpticalFlowPyrLK at piflow's LK points, same window, levels,
   iterations and epsilon, with the same forward-backward check (a second
-  call backwards, points kept within the same distance), and without it
+  call backwards from the point found, starting at the point it came from
+  as piflow does, OPTFLOW_USE_INITIAL_FLOW; points kept within the same
+  distance), and without it
   (one call, against piflow's LK without the check). OpenCV 5.1's Python
   binding takes images, not prebuilt pyramids, so each call builds both
   pyramids (piflow builds one per frame: that is part of what is compared);
@@ -73,8 +75,11 @@ def opencv_lk(pairs, lk, width, height, passes):
         )
         ok = st[:, 0] == 1
         if fb:
+            # Back from the point found, starting at the point it came from,
+            # as piflow does.
             back, st2, _ = cv2.calcOpticalFlowPyrLK(
-                prev, cur, q, None, winSize=win, maxLevel=levels, criteria=criteria
+                prev, cur, q, points.copy(), winSize=win, maxLevel=levels, criteria=criteria,
+                flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
             )
             ok &= (st2[:, 0] == 1) & (np.linalg.norm((back - points)[:, 0, :], axis=1) <= fb_max)
         return q[:, 0, :], ok

@@ -106,15 +106,6 @@ impl VideoBackend for ReplayBackend {
         };
         self.index += 1;
         let t_prev = i.checked_sub(1).map(|p| self.data.frame_times[p]);
-        if i == 0 && self.pass_offset_us > 0 && self.kind == PayloadKind::Luma {
-            // A new pass: its first plane does not follow the last one.
-            video.mark_no_motion(t_out, self.data.meta.width, self.data.meta.height);
-            fill_samples(samples, &self.data.gyro, &self.data.range, t_prev, t);
-            samples.t_us = t;
-            samples.temperature_c = None;
-            samples.shift_time(self.pass_offset_us as i64);
-            return Ok(true);
-        }
         let bytes = match self.kind {
             PayloadKind::Luma => self.data.luma_frame(i),
             _ => self.data.cme_frame(i),
@@ -122,6 +113,12 @@ impl VideoBackend for ReplayBackend {
         .ok_or_else(|| SourceError(format!("replay: frame {i} missing")))?;
         let (width, height) = (self.data.meta.width, self.data.meta.height);
         video.fill(t, width, height, bytes);
+        // A new pass's first plane does not follow the last one (CME
+        // buffers carry that themselves: the first is all zero).
+        let new_pass = i == 0 && self.pass_offset_us > 0 && self.kind == PayloadKind::Luma;
+        if new_pass || !self.data.motion.get(i).copied().unwrap_or(true) {
+            video.mark_no_motion(t, width, height);
+        }
         fill_samples(samples, &self.data.gyro, &self.data.range, t_prev, t);
         samples.t_us = t;
         samples.temperature_c = None;
@@ -166,6 +163,7 @@ mod tests {
             imv: vec![0; times.len() * meta.cme_frame_bytes()],
             meta,
             frame_times: times.to_vec(),
+            motion: vec![true; times.len()],
             gyro: Vec::new(),
             range: Vec::new(),
             truth: Vec::new(),
@@ -183,6 +181,21 @@ mod tests {
             times.push(video.t_us);
         }
         times
+    }
+
+    #[test]
+    fn a_frame_recorded_without_motion_is_delivered_without_motion() {
+        let mut data = dataset(&[1_000, 2_000, 3_000]);
+        data.motion[1] = false;
+        let mut backend = ReplayBackend::new(data).expect("frames");
+        let mut video = VideoFrame::with_capacity(PayloadKind::Cme, backend.max_frame_bytes());
+        let mut samples = SensorFrame::boxed();
+        let mut seen = Vec::new();
+        for _ in 0..3 {
+            assert!(backend.next(&mut video, &mut samples).expect("replay"));
+            seen.push((video.t_us, video.motion));
+        }
+        assert_eq!(seen, [(1_000, true), (2_000, false), (3_000, true)]);
     }
 
     #[test]

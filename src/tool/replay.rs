@@ -80,6 +80,9 @@ pub struct Recording<'a> {
     pub camera: CameraModel,
     /// Timestamp of every frame.
     pub frame_times: &'a [Micros],
+    /// Whether each frame carries motion information (a frame past its
+    /// end does).
+    pub motion: &'a [bool],
     /// CME buffers of every frame, concatenated.
     pub imv: &'a [u8],
     /// Luma planes of every frame, concatenated (empty if none).
@@ -107,6 +110,7 @@ impl<'a> Recording<'a> {
                 distortion: m.distortion.map(|k| k as f32),
             },
             frame_times: &ds.frame_times,
+            motion: &ds.motion,
             imv: &ds.imv,
             luma: &ds.luma,
             gyro: &ds.gyro,
@@ -260,6 +264,18 @@ impl<'a> Reader<'a> {
         Ok(Self::Luma(estimator, rec.luma))
     }
 
+    /// A frame without motion information came: the estimator forgets its
+    /// previous frame; the selection to report.
+    fn reset(&mut self) -> Option<Selection> {
+        match self {
+            Self::Cme(..) => Some(Selection::NoMotionInfo),
+            Self::Luma(flow, _) => {
+                flow.reset();
+                None
+            }
+        }
+    }
+
     /// Frame `index`'s payload into `field`.
     fn estimate(
         &mut self,
@@ -320,13 +336,20 @@ pub fn replay_with(
         fill_samples(&mut frame, rec.gyro, rec.range, t_prev, t);
         frame.t_us = t;
         let start = Instant::now();
-        let selection = reader
-            .estimate(rec, index, &mut frame.field)
-            .map_err(|error| ReplayError::Flow {
-                file: imv_file.clone(),
-                frame: index,
-                error,
-            })?;
+        let selection = if rec.motion.get(index).copied().unwrap_or(true) {
+            reader
+                .estimate(rec, index, &mut frame.field)
+                .map_err(|error| ReplayError::Flow {
+                    file: imv_file.clone(),
+                    frame: index,
+                    error,
+                })?
+        } else {
+            // As the daemon does: no estimate from the frame, and the next
+            // one does not pair with the one before.
+            frame.field.clear();
+            reader.reset()
+        };
         let estimate = processor.process(&frame);
         let elapsed_us = start.elapsed().as_secs_f64() * 1e6;
         if let Some(estimate) = estimate {
@@ -467,6 +490,7 @@ mod tests {
             height: 32,
             camera: CameraModel::camera_v2(64, 32),
             frame_times: times,
+            motion: &[],
             imv,
             luma: &[],
             gyro: &[],

@@ -147,8 +147,12 @@ fn camera_notices_and_counters_reach_the_link() {
         }
     }
     daemon.join().expect("daemon").expect("daemon result");
-    let expected = [("CAM_MODE", 0.0), ("CAM_MODE", 4.0), ("CAM_AWB", 5.0)];
-    let values: Vec<(&str, f32)> = values.iter().map(|(n, v)| (n.as_str(), *v)).collect();
+    // The refusal goes to the asking link alone, the values taken to every
+    // link: their order on the wire is not fixed.
+    let mut expected = [("CAM_MODE", 0.0), ("CAM_MODE", 4.0), ("CAM_AWB", 5.0)];
+    let mut values: Vec<(&str, f32)> = values.iter().map(|(n, v)| (n.as_str(), *v)).collect();
+    values.sort_by(|a, b| a.partial_cmp(b).expect("finite values"));
+    expected.sort_by(|a, b| a.partial_cmp(b).expect("finite values"));
     assert_eq!(
         values, expected,
         "mode 7 refused with the current value, mode 4 and AWB 5 taken"

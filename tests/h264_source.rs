@@ -8,6 +8,7 @@ use std::path::Path;
 
 use piflow::app::settings::{CameraSettings, Settings};
 use piflow::app::source::{open, FrameSource, SensorFrame, SourceSpec};
+use piflow::estimation::flow::FlowKind;
 use piflow::params::Params;
 
 fn fixture(name: &str) -> Vec<u8> {
@@ -45,7 +46,7 @@ fn recording(dir: &Path, frames: usize) -> std::path::PathBuf {
 fn a_recorded_stream_plays_its_vectors_at_its_times() {
     let dir = tempfile::tempdir().expect("tempdir");
     let stream = recording(dir.path(), 24);
-    let mut source = open(&SourceSpec::H264(stream), &camera()).expect("source");
+    let mut source = open(&SourceSpec::H264(stream), FlowKind::Cme, &camera()).expect("source");
     let mut frame = SensorFrame::boxed();
     let mut n = 0;
     while source.next_frame(&mut frame).expect("frame") {
@@ -90,12 +91,12 @@ fn a_recorded_stream_plays_its_vectors_at_its_times() {
 fn timestamps_that_do_not_match_the_pictures_are_refused() {
     let dir = tempfile::tempdir().expect("tempdir");
     let stream = recording(dir.path(), 23);
-    let e = open(&SourceSpec::H264(stream.clone()), &camera())
+    let e = open(&SourceSpec::H264(stream.clone()), FlowKind::Cme, &camera())
         .err()
         .expect("refused");
     assert!(e.0.contains("24 pictures but 23 timestamps"), "{e}");
     fs::remove_file(dir.path().join("translate.h264.pts")).expect("rm");
-    let e = open(&SourceSpec::H264(stream), &camera())
+    let e = open(&SourceSpec::H264(stream), FlowKind::Cme, &camera())
         .err()
         .expect("refused");
     assert!(e.0.contains(".pts"), "{e}");
@@ -111,7 +112,7 @@ fn a_cabac_recording_is_refused_when_opened() {
         "# timecode format v2\n0\n33\n67\n",
     )
     .expect("pts");
-    let e = open(&SourceSpec::H264(stream), &camera())
+    let e = open(&SourceSpec::H264(stream), FlowKind::Cme, &camera())
         .err()
         .expect("refused");
     assert!(e.0.contains("CABAC"), "{e}");

@@ -45,6 +45,7 @@ fn replay(dir: &Path) -> Vec<ReplayRow> {
         max_sad: None,
         threshold: None,
         seed: None,
+        flow: Default::default(),
     };
     load_and_replay(dir, &args).unwrap().1
 }
@@ -134,7 +135,7 @@ fn rec_enable_over_mavlink_starts_and_stops_recordings() {
     assert!(warnings.is_empty(), "{warnings:?}");
     let spec: SourceSpec = "sim:circles,size=160x160,fps=20,rest=0".parse().unwrap();
     let camera = Settings::from_params(&daemon_config.params()).camera;
-    let source = source::open(&spec, &camera).unwrap();
+    let source = source::open(&spec, piflow::estimation::flow::FlowKind::Cme, &camera).unwrap();
     let daemon = std::thread::spawn(move || {
         let stop = AtomicBool::new(false);
         run_with_source(&daemon_config, Some(Box::new(source)), None, &[], &stop)

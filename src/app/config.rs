@@ -29,6 +29,7 @@ use serde::Deserialize;
 use crate::app::inputs::{GyroSpec, SensorSpec};
 use crate::app::record::{RecordConfig, DEFAULT_LIMIT_MIB, MAX_LIMIT_MIB, RECORD_SUBDIR};
 use crate::app::source::SourceSpec;
+use crate::estimation::flow::FlowKind;
 use crate::link::transport::LinkUrl;
 use crate::platform::files::read_bounded_text;
 
@@ -42,6 +43,8 @@ use crate::params::{format_value, ParamId, ParamLayer, ParamSources, Params, Sto
 pub struct ConfigFile {
     /// Frame source (`sim:…`, `replay:DIR` or `mmal[:…]`).
     pub source: Option<String>,
+    /// Flow estimator (`cme`, `sad`, `lk`).
+    pub flow: Option<String>,
     /// MAVLink links.
     pub links: Option<Vec<String>>,
     /// Directory of the persisted parameters.
@@ -104,6 +107,8 @@ impl ConfigFile {
 pub struct Overrides {
     /// `--source`.
     pub source: Option<String>,
+    /// `--flow`.
+    pub flow: Option<String>,
     /// `--link` (replaces the file's links when not empty).
     pub links: Vec<String>,
     /// `--data-dir`.
@@ -127,6 +132,8 @@ pub struct Overrides {
 pub struct DaemonConfig {
     /// Frame source; `None` runs without camera (HEARTBEAT, parameters).
     pub source: Option<SourceSpec>,
+    /// The flow estimator reading the source's frames.
+    pub flow: FlowKind,
     /// MAVLink links.
     pub links: Vec<LinkUrl>,
     /// Where parameters persist; `None` keeps them in memory only.
@@ -216,6 +223,13 @@ pub fn resolve(file: Option<&ConfigFile>, cli: &Overrides) -> (DaemonConfig, Vec
         },
         None => None,
     };
+    let flow = match cli.flow.as_ref().or(file.flow.as_ref()) {
+        Some(s) => s.parse::<FlowKind>().unwrap_or_else(|e| {
+            warnings.push(format!("flow {s:?}: {e}; using cme"));
+            FlowKind::Cme
+        }),
+        None => FlowKind::Cme,
+    };
     let link_texts = if cli.links.is_empty() {
         file.links.clone().unwrap_or_default()
     } else {
@@ -245,6 +259,7 @@ pub fn resolve(file: Option<&ConfigFile>, cli: &Overrides) -> (DaemonConfig, Vec
     let record = record_config(file, cli, data_dir_of(&data_dir), &mut warnings);
     let config = DaemonConfig {
         source,
+        flow,
         links,
         data_dir,
         duration: cli.duration,
@@ -487,5 +502,25 @@ mod tests {
         assert_eq!(config.params(), Params::default());
         assert_eq!(warnings.len(), 1);
         assert!(dir.path().join("params.txt.bad").exists());
+    }
+
+    #[test]
+    fn flow_comes_from_the_command_line_then_the_file_and_a_bad_one_is_reported() {
+        let file = ConfigFile::parse("flow = \"sad\"\n").unwrap();
+        let (config, warnings) = resolve(Some(&file), &Overrides::default());
+        assert_eq!((config.flow, warnings.len()), (FlowKind::Sad, 0));
+        let cli = Overrides {
+            flow: Some("lk".into()),
+            ..Overrides::default()
+        };
+        assert_eq!(resolve(Some(&file), &cli).0.flow, FlowKind::Lk);
+        assert_eq!(resolve(None, &Overrides::default()).0.flow, FlowKind::Cme);
+        let bad = Overrides {
+            flow: Some("optical".into()),
+            ..Overrides::default()
+        };
+        let (config, warnings) = resolve(None, &bad);
+        assert_eq!(config.flow, FlowKind::Cme);
+        assert!(warnings[0].contains("optical"), "{warnings:?}");
     }
 }

@@ -101,7 +101,7 @@ pub fn run_daemon(
     settings.camera.centre_set =
         config.sources.is_set(ParamId::CamCx) || config.sources.is_set(ParamId::CamCy);
     let source = match &config.source {
-        Some(spec) => match source::open(spec, &settings.camera) {
+        Some(spec) => match source::open(spec, config.flow, &settings.camera) {
             Ok(s) => Some(Box::new(s) as Box<dyn FrameSource>),
             Err(e) => {
                 notices.push(format!("camera: {e}"));

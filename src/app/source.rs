@@ -20,9 +20,8 @@ use crate::camera::{
     CameraControls, CameraCounters, CameraNotice, CameraSpec, H264FileBackend, PayloadKind,
     ReplayBackend, VideoBackend, VideoFrame,
 };
-use crate::estimation::flow::cme::CmeFlow;
 use crate::estimation::flow::h264::H264Flow;
-use crate::estimation::flow::FlowEstimator;
+use crate::estimation::flow::{FlowEstimator, FlowKind};
 pub use crate::estimation::frame::SensorFrame;
 use crate::estimation::motion::camera::CameraModel;
 use crate::params::{ParamId, Params};
@@ -105,6 +104,7 @@ impl FrameSource for CameraSource {
         frame.t_us = self.video.t_us;
         if !self.video.motion {
             frame.field.clear();
+            self.flow.reset();
             return Ok(true);
         }
         self.flow
@@ -298,11 +298,18 @@ fn parse_sim(rest: &str) -> Result<SourceSpec, String> {
     })
 }
 
-/// Opens the source described by `spec`, its frames read by the flow
-/// estimator of what the backend captures: CME buffers by the CME
-/// estimator, H.264 access units by the bitstream-vector one.
-pub fn open(spec: &SourceSpec, camera: &CameraSettings) -> Result<CameraSource, SourceError> {
-    let backend: Box<dyn VideoBackend> = match spec {
+/// Opens the source described by `spec`, its frames read by the `flow`
+/// estimator: CME buffers for `cme`, luma planes for the CPU estimators
+/// (the simulator renders them; a dataset needs its `luma.raw`; the MMAL
+/// camera delivers CME buffers only). A recorded H.264 stream is read by
+/// the bitstream-vector estimator whatever `flow` says.
+pub fn open(
+    spec: &SourceSpec,
+    flow: FlowKind,
+    camera: &CameraSettings,
+) -> Result<CameraSource, SourceError> {
+    let luma = flow.reads_luma();
+    let (backend, (width, height)): (Box<dyn VideoBackend>, _) = match spec {
         #[cfg(feature = "sim")]
         SourceSpec::Sim {
             scenario,
@@ -316,12 +323,35 @@ pub fn open(spec: &SourceSpec, camera: &CameraSettings) -> Result<CameraSource, 
                 fps: fps.unwrap_or(camera.fps),
                 ..scenario.clone()
             };
-            Box::new(SimBackend::new(&scenario)?)
+            let sim = SimBackend::new(&scenario)?;
+            let sim = if luma { sim.with_luma() } else { sim };
+            let size = sim.frame_size();
+            (Box::new(sim), size)
         }
-        SourceSpec::Replay(dir) => Box::new(ReplayBackend::open(dir)?),
-        SourceSpec::H264(file) => Box::new(H264FileBackend::open(file)?),
+        SourceSpec::Replay(dir) => {
+            let replay = ReplayBackend::open(dir)?;
+            let replay = if luma { replay.with_luma()? } else { replay };
+            let size = replay.frame_size();
+            (Box::new(replay), size)
+        }
+        SourceSpec::H264(file) => {
+            if luma {
+                return Err(SourceError(format!(
+                    "h264: a recorded stream is read by its own motion vectors, not by the \
+                     {flow} estimator (use --flow cme)"
+                )));
+            }
+            let size = (camera.width, camera.height);
+            (Box::new(H264FileBackend::open(file)?), size)
+        }
         #[cfg(feature = "mmal")]
         SourceSpec::Mmal(options) => {
+            if luma {
+                return Err(SourceError(format!(
+                    "mmal: the camera delivers CME vectors only, not the luma planes \
+                     the {flow} estimator reads (use --flow cme)"
+                )));
+            }
             let mut config = options
                 .resolve(camera.width, camera.height, camera.fps)
                 .map_err(SourceError)?;
@@ -331,14 +361,17 @@ pub fn open(spec: &SourceSpec, camera: &CameraSettings) -> Result<CameraSource, 
             config.lens = camera.lens;
             config.focal_set = camera.focal_set;
             config.centre_set = camera.centre_set;
-            Box::new(MmalBackend::new(config))
+            let size = (config.width, config.height);
+            (Box::new(MmalBackend::new(config)), size)
         }
     };
-    let flow: Box<dyn FlowEstimator> = match backend.kind() {
+    let estimator: Box<dyn FlowEstimator> = match backend.kind() {
         PayloadKind::H264 => Box::new(H264Flow::new()),
-        PayloadKind::Cme | PayloadKind::Luma => Box::new(CmeFlow::new(camera.max_sad)),
+        PayloadKind::Cme | PayloadKind::Luma => flow
+            .create(width, height, camera.max_sad)
+            .map_err(|e| SourceError(format!("flow {flow}: {e}")))?,
     };
-    Ok(CameraSource::new(backend, flow))
+    Ok(CameraSource::new(backend, estimator))
 }
 
 /// Delays between attempts to restart a live camera: doubling from `min`
@@ -379,6 +412,7 @@ impl Backoff {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::estimation::flow::cme::CmeFlow;
 
     #[test]
     fn parses_replay_sources() {

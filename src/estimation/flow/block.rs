@@ -1,0 +1,492 @@
+//! Block matching on the CPU: the SAD of square blocks on a grid over the
+//! whole frame, coarse to fine, with a parabolic sub-pixel refinement.
+//!
+//! Each block of the current frame is searched for in the previous frame.
+//! With one level the search is exhaustive over ±`radius` px. With more,
+//! the coarsest level is tiled with blocks searched exhaustively over
+//! ±`radius` (once per tile, not per grid block: at 480×480 and 4 levels,
+//! 49 tiles for 900 blocks), and each grid block starts from its tile's
+//! offset, doubled at each finer level and refined there by a cross
+//! search (±1 px in x and y, moving while a neighbour is better). At full size the SADs one pixel
+//! either side of the best offset give the sub-pixel offset per axis
+//! (equiangular fit: SAD is V-shaped about its minimum, and a parabola
+//! through it is biased towards whole pixels). `cost` is the best
+//! full-size SAD.
+
+use alloc::vec;
+use alloc::vec::Vec;
+
+use super::luma::{sad, FramePair, Image, LumaError, Pyramid};
+use super::{FlowError, FlowEstimator, FlowVector, MotionField, Payload};
+
+/// Settings of [`BlockFlow`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct BlockConfig {
+    /// Block edge, px (at every level).
+    pub block: usize,
+    /// Grid spacing at full size, px.
+    pub step: usize,
+    /// Pyramid levels (1 = exhaustive search at full size).
+    pub levels: usize,
+    /// Search radius at the coarsest level, px of that level.
+    pub radius: usize,
+}
+
+impl Default for BlockConfig {
+    /// 8×8 blocks every 16 px, 4 levels, ±4 px at the coarsest: motion up
+    /// to ±39 px per frame at full size (more where the cross searches
+    /// walk on).
+    fn default() -> Self {
+        Self {
+            block: 8,
+            step: 16,
+            levels: 4,
+            radius: 4,
+        }
+    }
+}
+
+impl BlockConfig {
+    /// An exhaustive search over ±`radius` at full size.
+    pub fn exhaustive(radius: usize) -> Self {
+        Self {
+            levels: 1,
+            radius,
+            ..Self::default()
+        }
+    }
+
+    /// Largest motion per frame it can find, px at full size.
+    pub fn reach(&self) -> usize {
+        (self.radius << (self.levels - 1)) + (1 << (self.levels - 1)) - 1
+    }
+
+    fn validate(&self) -> Result<(), LumaError> {
+        if !(4..=32).contains(&self.block) {
+            return Err(LumaError::Config("block edge outside 4..=32"));
+        }
+        if !(1..=256).contains(&self.step) {
+            return Err(LumaError::Config("grid step outside 1..=256"));
+        }
+        if !(1..=32).contains(&self.radius) {
+            return Err(LumaError::Config("search radius outside 1..=32"));
+        }
+        Ok(())
+    }
+}
+
+/// Block matching as a flow estimator for luma planes.
+#[derive(Clone, Debug)]
+pub struct BlockFlow {
+    config: BlockConfig,
+    frames: FramePair,
+    /// The coarsest level's tile offsets (allocated once).
+    top: Vec<[i32; 2]>,
+}
+
+impl BlockFlow {
+    /// An estimator for `width × height` frames (allocates its pyramids).
+    pub fn new(width: u32, height: u32, config: BlockConfig) -> Result<Self, FlowError> {
+        config.validate().map_err(FlowError::Luma)?;
+        let frames = FramePair::new(width, height, config.levels).map_err(FlowError::Luma)?;
+        let top = vec![[0; 2]; max_tiles(width, height, &config)];
+        Ok(Self {
+            config,
+            frames,
+            top,
+        })
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &BlockConfig {
+        &self.config
+    }
+
+    /// Luma planes refused so far (wrong size).
+    pub fn rejected(&self) -> u32 {
+        self.frames.rejected
+    }
+}
+
+impl FlowEstimator for BlockFlow {
+    fn estimate(&mut self, payload: Payload<'_>, field: &mut MotionField) -> Result<(), FlowError> {
+        field.clear();
+        let Payload::Luma {
+            pixels,
+            width,
+            height,
+        } = payload
+        else {
+            return Err(FlowError::Unsupported {
+                estimator: "block matching",
+                payload: payload.kind(),
+            });
+        };
+        (field.width, field.height) = (width, height);
+        if self
+            .frames
+            .push(pixels, width, height)
+            .map_err(FlowError::Luma)?
+        {
+            let (cur, prev) = (self.frames.cur(), self.frames.prev());
+            match_grid(&self.config, cur, prev, &mut self.top, field);
+        }
+        Ok(())
+    }
+
+    fn reset(&mut self) {
+        self.frames.reset();
+    }
+}
+
+/// Grid anchors (block centre, rounded down, at full size) along an edge
+/// of `len` px: blocks fully inside, spread evenly.
+pub fn anchors(len: usize, block: usize, step: usize) -> impl Iterator<Item = usize> {
+    let span = len.saturating_sub(block);
+    let count = span / step + 1;
+    let first = (span - (count - 1) * step) / 2;
+    (0..count).map(move |i| first + i * step + block / 2)
+}
+
+/// Matches every grid block of `cur` in `prev`, appending to `field`.
+/// With more than one level, the coarsest is searched once per block of
+/// a grid tiling that level (`top`: one offset per tile), and each grid
+/// block starts from the offset of the tile holding it.
+fn match_grid(
+    config: &BlockConfig,
+    cur: &Pyramid,
+    prev: &Pyramid,
+    top: &mut [[i32; 2]],
+    field: &mut MotionField,
+) {
+    let b = config.block;
+    let levels = config.levels;
+    let tiles = if levels > 1 {
+        search_tiles(config, cur.level(levels - 1), prev.level(levels - 1), top)
+    } else {
+        0
+    };
+    let full = cur.level(0);
+    for ay in anchors(full.height, b, config.step) {
+        for ax in anchors(full.width, b, config.step) {
+            let start = if levels > 1 {
+                let Some(t) = tile_of(cur.level(levels - 1), [ax, ay], levels - 1, b) else {
+                    continue;
+                };
+                if t >= tiles {
+                    continue;
+                }
+                Some(top[t])
+            } else {
+                None
+            };
+            let Some((offset, cost)) = match_block(config, cur, prev, [ax, ay], start) else {
+                continue;
+            };
+            let centre = [
+                (ax - b / 2) as f32 + (b as f32 - 1.0) * 0.5,
+                (ay - b / 2) as f32 + (b as f32 - 1.0) * 0.5,
+            ];
+            let v = FlowVector {
+                cur: centre,
+                prev: [centre[0] + offset[0], centre[1] + offset[1]],
+                cost,
+            };
+            if field.vectors.push(v).is_err() {
+                return;
+            }
+        }
+    }
+}
+
+/// Tiles of `b × b` covering a level, row-major: (columns, rows).
+fn tile_grid(image: &Image, b: usize) -> (usize, usize) {
+    (image.width / b, image.height / b)
+}
+
+/// The tile holding a full-size anchor at `level`.
+fn tile_of(image: &Image, anchor: [usize; 2], level: usize, b: usize) -> Option<usize> {
+    let (cols, rows) = tile_grid(image, b);
+    if cols == 0 || rows == 0 {
+        return None;
+    }
+    let col = ((anchor[0] >> level) / b).min(cols - 1);
+    let row = ((anchor[1] >> level) / b).min(rows - 1);
+    Some(row * cols + col)
+}
+
+/// Searches every tile of the coarsest level over ±`radius`; the number
+/// of tiles written into `top` (tiles whose search fails keep 0).
+fn search_tiles(config: &BlockConfig, cur: &Image, prev: &Image, top: &mut [[i32; 2]]) -> usize {
+    let b = config.block;
+    let (cols, rows) = tile_grid(cur, b);
+    let n = (cols * rows).min(top.len());
+    for (i, slot) in top.iter_mut().enumerate().take(n) {
+        let t = [(i % cols) * b, (i / cols) * b];
+        *slot = search(cur, prev, t, [0, 0], config.radius as i32, b).map_or([0, 0], |(o, _)| o);
+    }
+    n
+}
+
+/// Most tiles of the coarsest level a frame can have.
+fn max_tiles(width: u32, height: u32, config: &BlockConfig) -> usize {
+    let shift = config.levels - 1;
+    ((width as usize >> shift) / config.block) * ((height as usize >> shift) / config.block)
+}
+
+/// The block's top-left corner at a level: under the anchor, moved inside
+/// the image where a coarse level is too small for it.
+fn corner(image: &Image, anchor: [usize; 2], level: usize, b: usize) -> Option<[usize; 2]> {
+    if image.width < b || image.height < b {
+        return None;
+    }
+    let x = (anchor[0] >> level).saturating_sub(b / 2);
+    let y = (anchor[1] >> level).saturating_sub(b / 2);
+    Some([x.min(image.width - b), y.min(image.height - b)])
+}
+
+/// SAD of the template at `t` against `prev` at `t + o`; `None` outside.
+#[inline]
+fn sad_at(cur: &Image, prev: &Image, t: [usize; 2], o: [i32; 2], b: usize) -> Option<u32> {
+    let x = t[0] as i64 + i64::from(o[0]);
+    let y = t[1] as i64 + i64::from(o[1]);
+    if x < 0 || y < 0 || x as usize + b > prev.width || y as usize + b > prev.height {
+        return None;
+    }
+    Some(sad(cur, t[0], t[1], prev, x as usize, y as usize, b))
+}
+
+/// The best offset within ±`r` of `centre` (the centre wins ties, then
+/// raster order).
+fn search(
+    cur: &Image,
+    prev: &Image,
+    t: [usize; 2],
+    centre: [i32; 2],
+    r: i32,
+    b: usize,
+) -> Option<([i32; 2], u32)> {
+    // The centre first: ties (flat blocks) keep the predicted offset.
+    let mut best = sad_at(cur, prev, t, centre, b).map(|s| (centre, s));
+    for dy in -r..=r {
+        for dx in -r..=r {
+            let o = [centre[0] + dx, centre[1] + dy];
+            if let Some(s) = sad_at(cur, prev, t, o, b) {
+                if best.is_none_or(|(_, bs)| s < bs) {
+                    best = Some((o, s));
+                }
+            }
+        }
+    }
+    best
+}
+
+/// The SADs one pixel left, right, up and down of an offset.
+type Cross = [Option<u32>; 4];
+
+/// Cross search from `start`: the SADs at ±1 in x and y; moves to the
+/// best of them while one is lower than the centre (at most 8 moves).
+/// The final offset, its SAD and its cross.
+fn descend(
+    cur: &Image,
+    prev: &Image,
+    t: [usize; 2],
+    start: [i32; 2],
+    b: usize,
+) -> Option<([i32; 2], u32, Cross)> {
+    const STEPS: [[i32; 2]; 4] = [[-1, 0], [1, 0], [0, -1], [0, 1]];
+    let mut at = start;
+    let mut best = sad_at(cur, prev, t, at, b)?;
+    for _ in 0..8 {
+        let mut cross = [None; 4];
+        let mut next: Option<([i32; 2], u32)> = None;
+        for (k, d) in STEPS.iter().enumerate() {
+            let o = [at[0] + d[0], at[1] + d[1]];
+            cross[k] = sad_at(cur, prev, t, o, b);
+            if let Some(s) = cross[k] {
+                if s < best && next.is_none_or(|(_, n)| s < n) {
+                    next = Some((o, s));
+                }
+            }
+        }
+        match next {
+            Some((o, s)) => (at, best) = (o, s),
+            None => return Some((at, best, cross)),
+        }
+    }
+    let mut cross = [None; 4];
+    for (k, d) in STEPS.iter().enumerate() {
+        cross[k] = sad_at(cur, prev, t, [at[0] + d[0], at[1] + d[1]], b);
+    }
+    Some((at, best, cross))
+}
+
+/// Offset (sub-pixel, full size) and SAD of one block: from the tile's
+/// offset `start` at the coarsest level (exhaustive ±`radius` at full size
+/// without one), down the finer levels by cross search.
+fn match_block(
+    config: &BlockConfig,
+    cur: &Pyramid,
+    prev: &Pyramid,
+    anchor: [usize; 2],
+    start: Option<[i32; 2]>,
+) -> Option<([f32; 2], u32)> {
+    let b = config.block;
+    let (offset, best, cross) = match start {
+        None => {
+            let (c, p) = (cur.level(0), prev.level(0));
+            let t = corner(c, anchor, 0, b)?;
+            let (o, s) = search(c, p, t, [0, 0], config.radius as i32, b)?;
+            let cross = [[-1, 0], [1, 0], [0, -1], [0, 1]]
+                .map(|d| sad_at(c, p, t, [o[0] + d[0], o[1] + d[1]], b));
+            (o, s, cross)
+        }
+        Some(top) => {
+            let mut offset = top;
+            let mut last = None;
+            for level in (0..config.levels - 1).rev() {
+                offset = [offset[0] * 2, offset[1] * 2];
+                let (c, p) = (cur.level(level), prev.level(level));
+                let t = corner(c, anchor, level, b)?;
+                let (o, s, cross) = descend(c, p, t, offset, b)?;
+                offset = o;
+                last = Some((s, cross));
+            }
+            let (s, cross) = last?;
+            (offset, s, cross)
+        }
+    };
+    let sub = |lo: Option<u32>, hi: Option<u32>| match (lo, hi) {
+        (Some(l), Some(h)) => vee_minimum(l, best, h),
+        _ => 0.0,
+    };
+    let (sx, sy) = (sub(cross[0], cross[1]), sub(cross[2], cross[3]));
+    Some(([offset[0] as f32 + sx, offset[1] as f32 + sy], best))
+}
+
+/// Sub-pixel position of the minimum of a V-shaped cost (SAD) sampled at
+/// −1 (`l`), 0 (`m`) and 1 (`h`): the crossing of two lines of equal and
+/// opposite slope through the samples (equiangular fit), within ±0.5; 0
+/// when `m` is not the lowest.
+pub fn vee_minimum(l: u32, m: u32, h: u32) -> f32 {
+    if m > l || m > h {
+        return 0.0;
+    }
+    let rise = l.max(h) - m;
+    if rise == 0 {
+        return 0.0;
+    }
+    (0.5 * (l as f32 - h as f32) / rise as f32).clamp(-0.5, 0.5)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::testing::{error_stats, shifted_pair, Motion};
+    use super::*;
+
+    fn run(config: BlockConfig, motion: Motion) -> MotionField {
+        let (w, h) = (480, 384);
+        let (prev, cur) = shifted_pair(w, h, motion);
+        let mut flow = BlockFlow::new(w as u32, h as u32, config).unwrap();
+        let mut field = MotionField::new(0, 0);
+        for frame in [&prev, &cur] {
+            let payload = Payload::Luma {
+                pixels: frame,
+                width: w as u32,
+                height: h as u32,
+            };
+            flow.estimate(payload, &mut field).unwrap();
+        }
+        field
+    }
+
+    /// Median error below `median` px, at least `share` within 0.3 px.
+    fn check(config: BlockConfig, motion: Motion, median: f64, share: f64) {
+        let field = run(config, motion);
+        // Blocks whose match lies outside the frame may be dropped.
+        let n = field.vectors.len();
+        assert!(n * 4 >= 30 * 24 * 3, "{motion:?}: {n} vectors");
+        let (m, within) = error_stats(&field, motion, 0.3);
+        assert!(
+            m < median && within >= share,
+            "{motion:?}: median {m} px, {within} within 0.3 px"
+        );
+    }
+
+    #[test]
+    fn sub_pixel_shifts_are_found_by_exhaustive_search() {
+        for shift in [[0.0, 0.0], [1.3, -2.6], [-3.5, 0.25]] {
+            check(BlockConfig::exhaustive(4), Motion::shift(shift), 0.15, 0.8);
+        }
+    }
+
+    #[test]
+    fn coarse_to_fine_finds_fast_motion_and_rotation() {
+        let config = BlockConfig::default();
+        assert_eq!(config.reach(), 39);
+        // Blocks within 17 px of the border have their match outside.
+        check(config, Motion::shift([17.4, -11.8]), 0.2, 0.65);
+        check(config, Motion::rotation(0.03, [2.0, 1.0]), 0.12, 0.8);
+        check(config, Motion::shift([0.4, 0.7]), 0.15, 0.9);
+        // Beyond an exhaustive ±4 search.
+        let motion = Motion::shift([17.4, -11.8]);
+        let (m, _) = error_stats(&run(BlockConfig::exhaustive(4), motion), motion, 0.3);
+        assert!(m > 3.0, "{m}");
+    }
+
+    #[test]
+    fn the_first_frame_gives_an_empty_field_and_other_payloads_are_refused() {
+        let mut flow = BlockFlow::new(64, 64, BlockConfig::exhaustive(2)).unwrap();
+        let mut field = MotionField::new(0, 0);
+        let plane = [9u8; 64 * 64];
+        let luma = Payload::Luma {
+            pixels: &plane,
+            width: 64,
+            height: 64,
+        };
+        flow.estimate(luma, &mut field).unwrap();
+        assert!(field.vectors.is_empty());
+        assert_eq!((field.width, field.height), (64, 64));
+        let e = flow.estimate(Payload::H264(&[]), &mut field).unwrap_err();
+        assert!(matches!(e, FlowError::Unsupported { .. }), "{e:?}");
+        let short = Payload::Luma {
+            pixels: &plane[..100],
+            width: 64,
+            height: 64,
+        };
+        assert!(flow.estimate(short, &mut field).is_err());
+        assert_eq!(flow.rejected(), 1);
+        flow.estimate(luma, &mut field).unwrap();
+        assert!(field.vectors.iter().all(|v| v.cur == v.prev), "flat, still");
+    }
+
+    #[test]
+    fn settings_out_of_range_are_refused() {
+        for config in [
+            BlockConfig {
+                block: 2,
+                ..BlockConfig::default()
+            },
+            BlockConfig {
+                radius: 0,
+                ..BlockConfig::default()
+            },
+            BlockConfig {
+                levels: 7,
+                ..BlockConfig::default()
+            },
+        ] {
+            assert!(BlockFlow::new(640, 480, config).is_err(), "{config:?}");
+        }
+    }
+
+    #[test]
+    fn vee_minimum_is_exact_for_vees() {
+        // s(x) = 100 |x − 0.3| + 1000 at −1, 0, 1.
+        let s = |x: f32| (100.0 * (x - 0.3).abs() + 1000.0) as u32;
+        let m = vee_minimum(s(-1.0), s(0.0), s(1.0));
+        assert!((m - 0.3).abs() < 0.01, "{m}");
+        assert_eq!(vee_minimum(5, 5, 5), 0.0);
+        assert_eq!(vee_minimum(5, 6, 9), 0.0, "not a minimum");
+    }
+}

@@ -66,20 +66,24 @@ sitl-test: build venv
 ## rebuilt with the feature, the tests run 6 s).
 FAKE_MMAL := $(CURDIR)/fakes/mmal/target/release
 mmal-test:
-	cd fakes/mmal && $(CARGO) build --release
+	cd fakes/mmal && $(CARGO) build --release --target-dir target
 	PIFLOW_MMAL_LIB_DIR=$(FAKE_MMAL) PIFLOW_MMAL_LIBS=fakemmal LD_LIBRARY_PATH=$(FAKE_MMAL) \
 		$(CARGO) test --release --features mmal --test mmal_fake
 
 ## The SD image (see the README's "The SD-card image").
 CROSS_TARGETS := armv7-unknown-linux-gnueabihf aarch64-unknown-linux-gnu
+## The card's piflowd (armv7, with the camera: dynamic, against the fake
+## userland offline; `cross-build.sh card`).
+PIFLOWD_CARD := target/cross-card/armv7-unknown-linux-gnueabihf/release/piflowd
 PIFLOWD_ARMV7 := target/cross/armv7-unknown-linux-gnueabihf/release/piflowd
 QEMU_IMAGES := target/qemu/images
 BUILDROOT_OUT ?= $(CURDIR)/build/buildroot
 
-## make cross: static piflowd for the Pi (armv7, production) and aarch64.
+## make cross: the card's piflowd (armv7 with the camera, dynamic) and the
+## static ones without the camera (armv7, aarch64).
 cross:
 	tests/qemu/install-deps.sh cross
-	CARGO=$(CARGO) tests/qemu/cross-build.sh $(CROSS_TARGETS)
+	CARGO=$(CARGO) tests/qemu/cross-build.sh card $(CROSS_TARGETS)
 
 ## make image BUILDROOT=/path/to/buildroot-2025.11.x: production piflow-rpi3.img.
 image:

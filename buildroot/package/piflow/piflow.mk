@@ -26,8 +26,12 @@ define PIFLOW_VENDOR_CRATES
 endef
 PIFLOW_PRE_BUILD_HOOKS += PIFLOW_VENDOR_CRATES
 
-# rpi: the L3GD20H driver on the Pi's I2C and GPIO (rppal).
-PIFLOW_CARGO_BUILD_OPTS = --bin piflowd --no-default-features --features rpi
+# rpi: the L3GD20H driver on the Pi's I2C and GPIO (rppal); mmal: the
+# camera, linked (dynamically: rpi-userland is shared-only) against the
+# userland libraries in staging, which Buildroot installs in /usr/lib.
+PIFLOW_DEPENDENCIES = rpi-userland
+PIFLOW_CARGO_BUILD_OPTS = --bin piflowd --no-default-features --features rpi,mmal
+PIFLOW_CARGO_ENV = PIFLOW_MMAL_LIB_DIR=$(STAGING_DIR)/usr/lib
 
 define PIFLOW_INSTALL_TARGET_CMDS
 	$(INSTALL) -D -m 0755 $(@D)/target/$(RUSTC_TARGET_NAME)/release/piflowd \

@@ -62,13 +62,14 @@ sitl-test: build venv
 	$(PYTHON) -m pytest -q -s $(SITL_TESTS)
 
 ## make mmal-test: the MMAL camera backend linked against the fake libmmal
-## (fakes/mmal) on the host; part of `make test` (about 50 s: the crate is
-## rebuilt with the feature, the tests run 6 s).
+## (fakes/mmal) on the host, and the card's piflow.toml with the camera
+## built in; part of `make test` (about 50 s: the crate is rebuilt with the
+## feature, the tests run 6 s).
 FAKE_MMAL := $(CURDIR)/fakes/mmal/target/release
 mmal-test:
 	cd fakes/mmal && $(CARGO) build --release --target-dir target
 	PIFLOW_MMAL_LIB_DIR=$(FAKE_MMAL) PIFLOW_MMAL_LIBS=fakemmal LD_LIBRARY_PATH=$(FAKE_MMAL) \
-		$(CARGO) test --release --features mmal --test mmal_fake
+		$(CARGO) test --release --features mmal --test mmal_fake --test board_config
 
 ## The SD image (see the README's "The SD-card image").
 CROSS_TARGETS := armv7-unknown-linux-gnueabihf aarch64-unknown-linux-gnu

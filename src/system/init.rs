@@ -99,12 +99,16 @@ impl Pid1 {
         let signals = block_signals();
         let config = load_system_config();
         load_modules(&config.modules);
-        let watchdog = open_watchdog(&config);
+        let mut watchdog = open_watchdog(&config);
         log::info!(
             "checking data partition {}",
             config.data.partition.device.display()
         );
-        let data = mounts::mount_data(&config.data, DEVICE_WAIT);
+        // Recreating the partition writes it in synced chunks, each one
+        // progress: the watchdog is fed after each (a hang still resets).
+        let mut progress = || feed(&mut watchdog);
+        let data = mounts::mount_data(&config.data, DEVICE_WAIT, &mut progress);
+        feed(&mut watchdog);
         report_data_state(&data, &config);
         attach_log_file(&config);
         if !mounts::wait_for_device(&config.boot.device, DEVICE_WAIT) {
@@ -171,11 +175,7 @@ impl Pid1 {
     }
 
     fn feed_watchdog(&mut self) {
-        if let Some(watchdog) = self.watchdog.as_mut() {
-            if let Err(error) = watchdog.feed() {
-                log::error!("feeding the watchdog: {error}");
-            }
-        }
+        feed(&mut self.watchdog);
     }
 
     fn sleep_feeding(&mut self, delay: Duration) {
@@ -242,6 +242,15 @@ impl Pid1 {
             let Err(errno) = nix::sys::reboot::reboot(mode);
             log::error!("reboot(2) failed: {errno}");
             self.sleep_feeding(Duration::from_secs(5));
+        }
+    }
+}
+
+/// Restarts the watchdog's countdown, if there is one.
+fn feed(watchdog: &mut Option<Watchdog>) {
+    if let Some(watchdog) = watchdog.as_mut() {
+        if let Err(error) = watchdog.feed() {
+            log::error!("feeding the watchdog: {error}");
         }
     }
 }

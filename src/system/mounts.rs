@@ -221,8 +221,18 @@ fn write_probe(dir: &Path) -> std::io::Result<()> {
     File::open(dir)?.sync_all()
 }
 
-/// Overwrites `device` with the template image.
-pub fn write_template(template: &Path, device: &Path) -> std::io::Result<u64> {
+/// Bytes of the template written and synced at a time: each is progress
+/// that the caller can report (PID 1 feeds the watchdog), so that a slow
+/// card cannot make a long write look like a hang.
+pub const TEMPLATE_CHUNK: usize = 1 << 20;
+
+/// Overwrites `device` with the template image, [`TEMPLATE_CHUNK`] bytes
+/// at a time, each synced to the device before `progress` is called.
+pub fn write_template(
+    template: &Path,
+    device: &Path,
+    progress: &mut dyn FnMut(),
+) -> std::io::Result<u64> {
     let mut source = File::open(template)?;
     let length = source.metadata()?.len();
     let mut target = OpenOptions::new().write(true).open(device)?;
@@ -234,14 +244,26 @@ pub fn write_template(template: &Path, device: &Path) -> std::io::Result<u64> {
         )));
     }
     std::io::Seek::rewind(&mut target)?;
-    let written = std::io::copy(&mut source, &mut target)?;
+    let mut chunk = vec![0u8; TEMPLATE_CHUNK];
+    let mut written = 0;
+    loop {
+        let n = std::io::Read::read(&mut source, &mut chunk)?;
+        if n == 0 {
+            break;
+        }
+        target.write_all(&chunk[..n])?;
+        target.sync_data()?;
+        written += n as u64;
+        progress();
+    }
     target.sync_all()?;
     Ok(written)
 }
 
 /// Mounts the data partition; recreates it when blank or damaged; as the
 /// last resort mounts a tmpfs in its place so the sensor keeps working.
-pub fn mount_data(data: &DataPartition, wait: Duration) -> DataState {
+/// `progress` is called as the recreation advances (see [`write_template`]).
+pub fn mount_data(data: &DataPartition, wait: Duration, progress: &mut dyn FnMut()) -> DataState {
     let part = &data.partition;
     let reason = if !wait_for_device(&part.device, wait) {
         Unusable::Absent(format!("{} did not appear", part.device.display()))
@@ -255,7 +277,7 @@ pub fn mount_data(data: &DataPartition, wait: Duration) -> DataState {
         Unusable::Absent(reason) => reason,
         Unusable::Damaged(reason) => {
             let salvaged = salvage_params(part);
-            match write_template(&data.template, &part.device) {
+            match write_template(&data.template, &part.device, progress) {
                 Err(error) => format!(
                     "{reason}; recreating from {} failed: {error}",
                     data.template.display()
@@ -313,10 +335,33 @@ mod tests {
         let image: Vec<u8> = (0..10_000u32).map(|i| (i % 251) as u8).collect();
         std::fs::write(&template, &image).unwrap();
         std::fs::write(&device, vec![0xEEu8; 12_000]).unwrap();
-        assert_eq!(write_template(&template, &device).unwrap(), 10_000);
+        let mut chunks = 0;
+        let copied = write_template(&template, &device, &mut || chunks += 1).unwrap();
+        assert_eq!(copied, 10_000);
+        assert_eq!(chunks, 1);
         let written = std::fs::read(&device).unwrap();
         assert_eq!(&written[..10_000], &image[..]);
         assert_eq!(written.len(), 12_000);
+    }
+
+    #[test]
+    fn a_large_template_reports_progress_after_every_synced_chunk() {
+        let dir = tempfile::tempdir().unwrap();
+        let template = dir.path().join("data.ext4");
+        let device = dir.path().join("device");
+        let length = 2 * TEMPLATE_CHUNK + 1000;
+        let image: Vec<u8> = (0..length).map(|i| (i % 253) as u8).collect();
+        std::fs::write(&template, &image).unwrap();
+        // 0xFF is no byte of the image: the matching prefix is what was written.
+        std::fs::write(&device, vec![0xFFu8; length]).unwrap();
+        let mut prefixes = Vec::new();
+        let mut progress = || {
+            let now = std::fs::read(&device).unwrap();
+            prefixes.push(now.iter().zip(&image).take_while(|(a, b)| a == b).count());
+        };
+        write_template(&template, &device, &mut progress).unwrap();
+        assert_eq!(prefixes, [TEMPLATE_CHUNK, 2 * TEMPLATE_CHUNK, length]);
+        assert_eq!(std::fs::read(&device).unwrap(), image);
     }
 
     #[test]
@@ -326,7 +371,9 @@ mod tests {
         let device = dir.path().join("device");
         std::fs::write(&template, vec![1u8; 2000]).unwrap();
         std::fs::write(&device, vec![0u8; 1000]).unwrap();
-        let error = write_template(&template, &device).unwrap_err().to_string();
+        let error = write_template(&template, &device, &mut || {})
+            .unwrap_err()
+            .to_string();
         assert!(error.contains("only 1000"), "{error}");
         assert_eq!(std::fs::read(&device).unwrap(), vec![0u8; 1000]);
     }

@@ -60,6 +60,13 @@ pub struct Watchdog {
     pub device: PathBuf,
     /// Seconds without a feed before the board resets.
     pub timeout_s: u32,
+    /// Test only, never set on the card: the emulated board's boot test
+    /// sets it in that image's own system.toml. When this file exists as
+    /// supervision starts, PID 1's main loop stops making progress (see
+    /// `Pid1::supervise`) so that the test sees the watchdog reset the
+    /// board. The card's root is read-only and its system.toml names no
+    /// such file, so nothing on the card can reach it.
+    pub test_hang_file: Option<PathBuf>,
 }
 
 /// Bounds of the log on the data partition.
@@ -115,6 +122,7 @@ impl Default for Watchdog {
             enabled: true,
             device: "/dev/watchdog".into(),
             timeout_s: 15,
+            test_hang_file: None,
         }
     }
 }
@@ -241,6 +249,7 @@ fstype = "ext4"
 template = "/usr/share/piflow/data.ext4"
 [watchdog]
 timeout_s = 10
+test_hang_file = "/boot/hang"
 [log]
 max_bytes = 1000
 [daemon]
@@ -250,6 +259,10 @@ args = ["--link", "serial:/dev/ttyAMA0:115200"]
         assert_eq!(config.modules, ["bcm2835_wdt", "ext4"]);
         assert_eq!(config.watchdog.timeout_s, 10);
         assert_eq!(config.watchdog.device, Path::new("/dev/watchdog"));
+        assert_eq!(
+            config.watchdog.test_hang_file.as_deref(),
+            Some(Path::new("/boot/hang"))
+        );
         assert_eq!(config.log.max_bytes, 1000);
         assert_eq!(config.log.keep, 3);
         assert_eq!(config.data.partition.fstype, "ext4");

@@ -136,7 +136,10 @@ impl Pid1 {
     /// Runs the main loop forever: feeds the watchdog, reaps children,
     /// restarts failed workers and acts on signals. `stop` is raised to ask
     /// workers to save their state and end before the system goes down.
+    /// The loop turning is what the watchdog is fed for: a loop that stops
+    /// gets the board reset, whatever the workers still do.
     pub fn supervise(mut self, mut workers: Supervisor, stop: Arc<AtomicBool>) -> ! {
+        self.hang_if_tested();
         let tick = self.tick();
         let mut last_log_sync = Instant::now();
         loop {
@@ -161,6 +164,29 @@ impl Pid1 {
                 self.sleep_feeding(delay);
                 self.go_down(RebootMode::RB_AUTOBOOT, &mut workers, &stop);
             }
+        }
+    }
+
+    /// The watchdog boot test's fault (`[watchdog] test_hang_file`, set
+    /// only in the emulated board's system.toml): when the file exists, the
+    /// main loop stops for good right after a last feed, while the workers
+    /// go on. Nothing else feeds the watchdog, so it resets the board one
+    /// timeout later.
+    fn hang_if_tested(&mut self) {
+        let Some(file) = self.config.watchdog.test_hang_file.clone() else {
+            return;
+        };
+        if !file.exists() {
+            return;
+        }
+        log::warn!(
+            "watchdog test: {} exists: the main loop stops now (no more feeding, reaping or restarts)",
+            file.display()
+        );
+        self.feed_watchdog();
+        system_log::sync();
+        loop {
+            std::thread::park();
         }
     }
 

@@ -66,8 +66,14 @@ fn fault() -> Fault {
 
 /// The fake STC: µs since the library was first used.
 fn stc_us() -> u64 {
+    stc_at(Instant::now())
+}
+
+/// The fake STC at instant `t`: µs since the library was first used, plus 1 s.
+fn stc_at(t: Instant) -> u64 {
     static START: std::sync::OnceLock<Instant> = std::sync::OnceLock::new();
-    START.get_or_init(Instant::now).elapsed().as_micros() as u64 + 1_000_000
+    let start = *START.get_or_init(Instant::now);
+    t.saturating_duration_since(start).as_micros() as u64 + 1_000_000
 }
 
 /// A port with its format, the buffers sent to it and its callback.
@@ -521,6 +527,23 @@ unsafe fn stop_feeder(c: &mut Component) {
     }
 }
 
+/// CLOCK_MONOTONIC in µs (the clock `Instant` reads on Linux).
+fn monotonic_us() -> u64 {
+    #[repr(C)]
+    struct Timespec {
+        sec: std::ffi::c_long,
+        nsec: std::ffi::c_long,
+    }
+    extern "C" {
+        fn clock_gettime(clock: i32, t: *mut Timespec) -> i32;
+    }
+    const CLOCK_MONOTONIC: i32 = 1;
+    let mut t = Timespec { sec: 0, nsec: 0 };
+    // SAFETY: `t` is a timespec of the C library's layout (c_long fields).
+    unsafe { clock_gettime(CLOCK_MONOTONIC, &mut t) };
+    t.sec as u64 * 1_000_000 + t.nsec as u64 / 1_000
+}
+
 /// Bytes of one CME buffer.
 fn cme_bytes(w: u32, h: u32) -> usize {
     (w.div_ceil(16) as usize + 1) * h.div_ceil(16) as usize * 4
@@ -535,6 +558,12 @@ fn run_feed(feed: Feed, vectors: bool, stop: &AtomicBool) {
     let fault = fault();
     let interval = Duration::from_secs_f64(1.0 / feed.fps.max(1.0));
     let start = Instant::now();
+    // Where the dataset's frame 0 falls on the board's clock, for tests
+    // that compare the flow with the dataset's truth.
+    eprintln!(
+        "fake-mmal: serving {dir}: {frames} frames, frame 0 at monotonic {} us",
+        monotonic_us()
+    );
     // SAFETY: the port lives until mmal_port_disable, which joins us first.
     let emit = |flags: u32, pts: i64, data: &[u8]| unsafe { emit(feed.port, flags, pts, data) };
     emit(0x24, TIME_UNKNOWN, &[0, 0, 0, 1, 0x67]);
@@ -552,10 +581,12 @@ fn run_feed(feed: Feed, vectors: bool, stop: &AtomicBool) {
             }
             continue;
         }
+        // Stamped when the frame was due, as a camera stamps the capture,
+        // however late this thread delivers it.
         let pts = if fault == Fault::UnknownPts(i) {
             TIME_UNKNOWN
         } else {
-            stc_us() as i64
+            stc_at(due) as i64
         };
         if i == 0 || fault == Fault::Intra(i) {
             emit(0x0c, pts, &[0; 64]);

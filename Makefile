@@ -76,7 +76,6 @@ CROSS_TARGETS := armv7-unknown-linux-gnueabihf aarch64-unknown-linux-gnu
 ## The card's piflowd (armv7, with the camera: dynamic, against the fake
 ## userland offline; `cross-build.sh card`).
 PIFLOWD_CARD := target/cross-card/armv7-unknown-linux-gnueabihf/release/piflowd
-PIFLOWD_ARMV7 := target/cross/armv7-unknown-linux-gnueabihf/release/piflowd
 QEMU_IMAGES := target/qemu/images
 BUILDROOT_OUT ?= $(CURDIR)/build/buildroot
 
@@ -101,16 +100,19 @@ image:
 QEMU_DATASET := target/qemu/dataset
 qemu-image: build
 	tests/qemu/install-deps.sh qemu
-	CARGO=$(CARGO) tests/qemu/cross-build.sh armv7-unknown-linux-gnueabihf
+	CARGO=$(CARGO) tests/qemu/cross-build.sh card
 	@test -f $(QEMU_DATASET)/meta.json || \
 		$(PIFLOW) sim --trajectory squares --texture grass --duration 20 --out $(QEMU_DATASET)
-	tests/qemu/build-image.sh $(PIFLOWD_ARMV7) $(QEMU_DATASET)
+	tests/qemu/build-image.sh $(PIFLOWD_CARD) $(QEMU_DATASET)
 
 ## make qemu: boot the emulated board interactively (Ctrl-A X quits).
 qemu: qemu-image
 	tests/qemu/run.sh $(QEMU_IMAGES)
 
-## make qemu-test: boot tests on the emulated board (pymavlink on the UART).
+## make qemu-test: boot tests on the emulated board (pymavlink on the UART),
+## the production configuration (camera through the fake libmmal) among
+## them; about 10 min of tests, 150 s of which the healthy-sensor run
+## (PIFLOW_HEALTHY_S) that also spans 19 watchdog timeouts.
 qemu-test: qemu-image venv
 	$(PYTHON) -m pytest -q tests/qemu
 

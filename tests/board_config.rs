@@ -1,5 +1,6 @@
-//! The card's own `piflow.toml` (board/raspberrypi3/): it parses, names
-//! the camera as the source and gives the calibrated camera settings.
+//! The card's own `piflow.toml` (board/raspberrypi3/) and the emulated
+//! board's (tests/qemu/): each parses, names the camera as the source and
+//! gives the camera settings the emulated board's dataset was made with.
 //! A build with the camera (`make mmal-test`) resolves them without a
 //! warning; a build without it says why it cannot use the source.
 
@@ -10,10 +11,10 @@ use piflow::app::source::SourceSpec;
 use piflow::app::{config, ConfigFile, Overrides};
 use piflow::params::ParamId;
 
-const FILES: [&str; 1] = ["board/raspberrypi3/piflow.toml"];
+const FILES: [&str; 2] = ["board/raspberrypi3/piflow.toml", "tests/qemu/piflow.toml"];
 
 #[test]
-fn the_card_runs_the_camera() {
+fn the_card_and_the_emulated_board_run_the_camera() {
     for name in FILES {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(name);
         let file = ConfigFile::load(&path).unwrap_or_else(|e| panic!("{name}: {e}"));

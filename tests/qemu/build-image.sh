@@ -1,10 +1,14 @@
 #!/bin/sh
 # Builds the emulated-board SD image, target/qemu/images/piflow-rpi3.img,
 # with the production layout (boot vfat, squashfs root, ext4 data) from the
-# static cross-built piflowd, the board files and overlays, and Debian's
-# arm64 kernel (its drivers are modules, loaded by piflowd; the SD card and
+# cross-built piflowd, the board files and overlays, and Debian's arm64
+# kernel (its drivers are modules, loaded by piflowd; the SD card and
 # squashfs drivers by piflowd's first stage in a tiny initramfs).
 #   build-image.sh PIFLOWD [DATASET_DIR]
+# A dynamic piflowd (the card's, with the camera) gets the libraries it
+# needs: the userland's from $USERLAND (default: the fake libmmal of
+# `cross-build.sh card`) in /usr/lib, where Buildroot installs the real
+# ones, and the C library from Debian's armhf packages in /lib.
 set -eu
 
 piflowd=${1:?usage: build-image.sh PIFLOWD [DATASET_DIR]}
@@ -13,6 +17,8 @@ repo=$(cd "$(dirname "$0")/../.." && pwd)
 out=${QEMU_OUT:-$repo/target/qemu}
 here="$repo/tests/qemu"
 board="$repo/board/raspberrypi3"
+USERLAND=${USERLAND:-$repo/target/cross-card/userland}
+armhf="$out/armhf/root"
 
 release=$("$here/fetch-kernel.sh" "$out/kernel")
 kroot="$out/kernel/root"
@@ -40,6 +46,45 @@ copy_modules() {
     depmod -b "$dest" "$release"
 }
 
+# needed ELF: its DT_NEEDED entries, one a line.
+needed() {
+    readelf -d "$1" | sed -n 's/.*(NEEDED).*\[\(.*\)\]/\1/p'
+}
+
+# install_needed DEST BINARY: the loader BINARY names and the shared
+# libraries it needs, with theirs; nothing for a static binary. Libraries
+# are not executable (mode 0644); the loader is (the kernel executes it).
+install_needed() {
+    dest=$1
+    interp=$(readelf -l "$2" | sed -n 's/.*Requesting program interpreter: \(.*\)\]$/\1/p')
+    [ -n "$interp" ] || return 0
+    "$here/fetch-armhf.sh" "$out/armhf"
+    todo=$(needed "$2")
+    seen=" "
+    while [ -n "$todo" ]; do
+        # shellcheck disable=SC2086
+        set -- $todo
+        name=$1
+        shift
+        todo="$*"
+        case "$seen" in *" $name "*) continue ;; esac
+        seen="$seen$name "
+        if [ -f "$USERLAND/$name" ]; then
+            src="$USERLAND/$name" dir=/usr/lib
+        elif [ -f "$armhf/lib/arm-linux-gnueabihf/$name" ]; then
+            src="$armhf/lib/arm-linux-gnueabihf/$name" dir=/lib/arm-linux-gnueabihf
+        else
+            echo "build-image: $name (needed by piflowd) is neither in $USERLAND nor in Debian's armhf C library" >&2
+            exit 1
+        fi
+        install -D -m 0644 "$src" "$dest$dir/$name"
+        todo="$todo $(needed "$src")"
+    done
+    loader=$(basename "$interp")
+    install -D -m 0755 "$armhf/lib/arm-linux-gnueabihf/$loader" "$dest/lib/arm-linux-gnueabihf/$loader"
+    [ "$interp" = "/lib/arm-linux-gnueabihf/$loader" ] || ln -sf "arm-linux-gnueabihf/$loader" "$dest$interp"
+}
+
 # toml_list FILE KEY: the strings of a one-line TOML array.
 toml_list() {
     sed -n "s/^$2 *= *\[\(.*\)\].*/\1/p" "$1" | tr -d '",'
@@ -53,6 +98,7 @@ case "$(file -b "$piflowd")" in
     *ARM,*) arm-linux-gnueabihf-strip "$rootfs/sbin/piflowd" ;;
     *aarch64*) aarch64-linux-gnu-strip "$rootfs/sbin/piflowd" ;;
 esac
+install_needed "$rootfs" "$piflowd"
 cp "$here/system.toml" "$rootfs/etc/piflow/system.toml"
 # shellcheck disable=SC2046
 copy_modules "$rootfs" $(toml_list "$here/system.toml" modules)
@@ -66,6 +112,7 @@ mksquashfs "$rootfs" "$images/rootfs.squashfs" -noappend -all-root -comp xz -qui
 # The first stage: piflowd as /init plus the SD-card and squashfs drivers.
 mkdir -p "$initramfs/etc/piflow" "$initramfs/dev" "$initramfs/proc" "$initramfs/sys" "$initramfs/newroot"
 cp "$rootfs/sbin/piflowd" "$initramfs/init"
+install_needed "$initramfs" "$piflowd"
 cp "$here/stage1.toml" "$initramfs/etc/piflow/stage1.toml"
 # shellcheck disable=SC2046
 copy_modules "$initramfs" $(toml_list "$here/stage1.toml" modules)

@@ -13,6 +13,7 @@ import socket
 import struct
 import subprocess
 import time
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -23,6 +24,11 @@ from pymavlink import mavutil  # noqa: E402
 REPO = Path(__file__).resolve().parents[2]
 IMAGES = Path(os.environ.get("PIFLOW_QEMU_IMAGES", REPO / "target" / "qemu" / "images"))
 CMDLINE = (REPO / "tests" / "qemu" / "cmdline.txt").read_text().strip()
+#: The emulated image's system.toml: its watchdog (the softdog) and the
+#: watchdog test's fault file, which the tests put on the boot partition.
+WATCHDOG = tomllib.loads((REPO / "tests" / "qemu" / "system.toml").read_text())["watchdog"]
+WATCHDOG_TIMEOUT_S = WATCHDOG["timeout_s"]
+HANG_FILE = Path(WATCHDOG["test_hang_file"]).name
 
 #: Wall-clock limit for one boot to reach the daemon (2 shared cores).
 BOOT_TIMEOUT = float(os.environ.get("PIFLOW_BOOT_TIMEOUT", "120"))
@@ -65,8 +71,10 @@ class Board:
         self.received = []
 
     # --- power -----------------------------------------------------------
-    def boot(self):
-        """Powers the board on and connects to its MAVLink UART."""
+    def boot(self, cmdline_extra=""):
+        """Powers the board on and connects to its MAVLink UART;
+        `cmdline_extra` is appended to the kernel command line (its
+        key=value words reach PID 1's environment, e.g. FAKE_MMAL_FAULT)."""
         assert self.qemu is None, "already running"
         self.boots += 1
         port = free_port()
@@ -76,7 +84,7 @@ class Board:
             "-kernel", str(IMAGES / "Image.gz"),
             "-dtb", str(IMAGES / "bcm2837-rpi-3-b.dtb"),
             "-initrd", str(IMAGES / "initramfs.gz"),
-            "-append", CMDLINE,
+            "-append", f"{CMDLINE} {cmdline_extra}".strip(),
             "-drive", f"if=sd,file={self.sd},format=raw",
             # first UART: PL011 = ttyAMA0 (MAVLink); QEMU waits for us to connect
             "-serial", f"tcp:127.0.0.1:{port},server=on,wait=on",

@@ -1,6 +1,8 @@
 #!/bin/sh
 # Installs the Debian packages that the cross builds and the emulated-board
-# image need. Idempotent: does nothing when everything is already present.
+# image need, and adds the armhf and arm64 architectures to apt, whose lists
+# fetch-kernel.sh and fetch-armhf.sh download the board's kernel and C
+# library from. Idempotent: does nothing when everything is already present.
 #   tests/qemu/install-deps.sh cross   # cross Rust + linkers
 #   tests/qemu/install-deps.sh image   # cross + genimage, filesystems, kmod
 #   tests/qemu/install-deps.sh qemu    # image + qemu-system-arm
@@ -10,8 +12,8 @@ set -eu
 what=${1:-qemu}
 
 cross_pkgs="rustc-web libstd-rust-web-dev:armhf libstd-rust-web-dev:arm64 \
-gcc-arm-linux-gnueabihf gcc-aarch64-linux-gnu libc6-dev-armhf-cross libc6-dev-arm64-cross file"
-image_pkgs="genimage mtools dosfstools squashfs-tools e2fsprogs kmod cpio device-tree-compiler"
+gcc-arm-linux-gnueabihf gcc-aarch64-linux-gnu libc6-dev-armhf-cross libc6-dev-arm64-cross file binutils"
+image_pkgs="genimage mtools dosfstools squashfs-tools e2fsprogs kmod cpio device-tree-compiler binutils"
 qemu_pkgs="qemu-system-arm"
 host_pkgs="fonts-dejavu-core"
 

@@ -1,5 +1,7 @@
 """MAVLink from the emulated board's UART, read with pymavlink: flow against
-the replayed dataset's ground truth, parameters across power cuts, bad input."""
+the dataset's ground truth (the production camera configuration with the
+fake libmmal, and the replay source), parameters across power cuts, bad
+input."""
 
 import bisect
 import json
@@ -11,7 +13,7 @@ import threading
 import time
 from pathlib import Path
 
-from conftest import REPO
+from conftest import REPO, WATCHDOG, WATCHDOG_TIMEOUT_S
 
 from pymavlink import mavutil
 
@@ -64,7 +66,70 @@ def collect(board, seconds):
     return out
 
 
-def test_boot_to_mavlink_flow_consistent_with_the_simulated_motion(board):
+#: How long the production configuration runs in the healthy-sensor test,
+#: s: many watchdog timeouts.
+HEALTHY_S = float(os.environ.get("PIFLOW_HEALTHY_S", "150"))
+REPLAY_TOML = 'source = "replay:/usr/share/piflow/dataset"\n'
+
+
+def flow_pairs(messages, anchors, with_gyro):
+    """(message, truth over its window) for the integrated OPTICAL_FLOW_RAD
+    messages whose window lies inside the dataset. `anchors` are (dataset
+    time, monotonic time) pairs, µs; a message belongs to the latest anchor
+    before it. Without a gyro the messages' gyro integrals are NaN."""
+    truth = read_truth()
+    times = [r["t_us"] for r in truth]
+    meta = json.loads((DATASET / "meta.json").read_text())
+    period = times[-1] - times[0] + 1e6 / meta.get("fps", 30)
+    pairs = []
+    for m in messages:
+        if m.get_type() != "OPTICAL_FLOW_RAD" or m.quality == 0 or m.integration_time_us == 0:
+            continue
+        if with_gyro == math.isnan(m.integrated_xgyro):  # gyro in the window or not
+            continue
+        earlier = [a for a in anchors if a[1] <= m.time_usec]
+        if not earlier:
+            continue
+        src0, mono0 = earlier[-1]
+        t_end = times[0] + (m.time_usec - mono0 + src0 - times[0]) % period
+        t_start = t_end - m.integration_time_us
+        i, j = bisect.bisect_right(times, t_start), bisect.bisect_right(times, t_end)
+        if i < 1 or j <= i:
+            continue
+        rows = truth[i:j]
+        w = {k: sum(r[k] for r in rows) / len(rows) for k in ("vx", "vy", "altitude")}
+        # rotation over the window (small angles: body rates are the
+        # Euler angles' rates), from the frame before it to its last
+        for k in ("roll", "pitch"):
+            w["d" + k] = truth[j - 1][k] - truth[i - 1][k]
+        pairs.append((m, w))
+    return pairs
+
+
+def flow_fit(pairs, derotated):
+    """Slope and correlation of the flow angles against the truth, x and y.
+    Derotated: flow minus the message's gyro integrals against translation;
+    otherwise the flow itself against translation plus rotation."""
+    T = [m.integration_time_us * 1e-6 for m, _ in pairs]
+    exp_y = [w["vx"] * t / w["altitude"] for (_, w), t in zip(pairs, T)]
+    exp_x = [-w["vy"] * t / w["altitude"] for (_, w), t in zip(pairs, T)]
+    if derotated:
+        got_x = [m.integrated_x - m.integrated_xgyro for m, _ in pairs]
+        got_y = [m.integrated_y - m.integrated_ygyro for m, _ in pairs]
+    else:
+        exp_x = [e + w["droll"] for e, (_, w) in zip(exp_x, pairs)]
+        exp_y = [e + w["dpitch"] for e, (_, w) in zip(exp_y, pairs)]
+        got_x = [m.integrated_x for m, _ in pairs]
+        got_y = [m.integrated_y for m, _ in pairs]
+    return slope_and_corr(exp_x, got_x) + slope_and_corr(exp_y, got_y)
+
+
+def test_production_camera_flow_matches_the_dataset_and_the_watchdog_never_fires(board):
+    """The card's configuration (piflowd with the camera, source = "mmal")
+    with the fake libmmal serving the dataset: flow against the dataset's
+    truth, over many passes of it (the fake's feed ends with the dataset;
+    the camera is restarted as after a stall), while PID 1 keeps the
+    softdog fed: no reset over many watchdog timeouts."""
     board.boot()
     first = board.recv("HEARTBEAT")
     boot_s = time.monotonic() - board.started
@@ -73,7 +138,40 @@ def test_boot_to_mavlink_flow_consistent_with_the_simulated_motion(board):
           f"(PID 1 started at {pid1_at:.2f} s kernel time; emulated, 2 shared cores)")
     assert first.get_srcSystem() == SYS and first.get_srcComponent() == COMP
     assert first.autopilot == mavutil.mavlink.MAV_AUTOPILOT_INVALID
+    board.wait_console(rf"watchdog {WATCHDOG['device']} armed, timeout {WATCHDOG_TIMEOUT_S} s")
 
+    messages = collect(board, HEALTHY_S)
+    assert board.qemu.poll() is None, "the board reset"
+    console = board.console()
+    assert console.count("Booting Linux") == 1 and "Initiating system reboot" not in console
+    beats = [m for m in messages if m.get_type() == "HEARTBEAT"]
+    assert abs(len(beats) - HEALTHY_S) <= 0.1 * HEALTHY_S, f"{len(beats)} HEARTBEATs in {HEALTHY_S} s"
+    print(f"healthy sensor: {HEALTHY_S:.0f} s = {HEALTHY_S / WATCHDOG_TIMEOUT_S:.0f} watchdog "
+          f"timeouts without a reset, {len(beats)} HEARTBEATs")
+
+    anchors = [(read_truth()[0]["t_us"], int(mono)) for mono in
+               re.findall(r"fake-mmal: serving \S+: \d+ frames, frame 0 at monotonic (\d+) us", console)]
+    assert anchors, "the fake camera never started"
+    pairs = flow_pairs(messages, anchors, with_gyro=False)
+    assert len(pairs) > 1000, f"only {len(pairs)} integrated OPTICAL_FLOW_RAD"
+    sx, cx, sy, cy = flow_fit(pairs, derotated=False)
+    print(f"camera (mmal, fake libmmal) on the emulated board, {len(anchors)} passes of the dataset, "
+          f"{len(pairs)} messages: integrated_x slope {sx:.3f} corr {cx:.3f}; "
+          f"integrated_y slope {sy:.3f} corr {cy:.3f}")
+    assert 0.8 < sx < 1.2 and cx > 0.9
+    assert 0.8 < sy < 1.2 and cy > 0.9
+    for m, _ in pairs:
+        assert m.sensor_id == 77
+        assert m.distance == -1, "no sonar on the emulated board"
+
+
+def test_replayed_dataset_with_its_gyro_derotates_on_the_board(board):
+    """The replay source brings the dataset's gyro and range, which the
+    emulated board has no device for: the derotated flow (flow minus the
+    gyro integrals beside it) against the translation, and the distance."""
+    board.write_boot_file("piflow.toml", REPLAY_TOML)
+    board.boot()
+    board.recv("HEARTBEAT")
     messages = collect(board, 20)
     kinds = {m.get_type() for m in messages}
     assert {"HEARTBEAT", "OPTICAL_FLOW_RAD", "OPTICAL_FLOW", "DISTANCE_SENSOR"} <= kinds, kinds
@@ -83,37 +181,10 @@ def test_boot_to_mavlink_flow_consistent_with_the_simulated_motion(board):
     anchors = [(int(a), int(b)) for a, b in
                re.findall(r"source time (\d+) us = monotonic (\d+) us", board.console())]
     assert anchors, "the replay source printed no time anchor"
-    truth = read_truth()
-    times = [r["t_us"] for r in truth]
-    meta = json.loads((DATASET / "meta.json").read_text())
-    period = times[-1] + 1e6 / meta.get("fps", 30)
-    pairs = []
-    for m in messages:
-        if m.get_type() != "OPTICAL_FLOW_RAD" or m.quality == 0 or m.integration_time_us == 0:
-            continue
-        if math.isnan(m.integrated_xgyro):  # a window without gyro samples
-            continue
-        earlier = [a for a in anchors if a[1] <= m.time_usec]
-        if not earlier:
-            continue
-        src0, mono0 = earlier[-1]
-        t_end = (m.time_usec - mono0 + src0) % period
-        t_start = t_end - m.integration_time_us
-        i, j = bisect.bisect_right(times, t_start), bisect.bisect_right(times, t_end)
-        if t_start < 0 or j <= i:
-            continue
-        rows = truth[i:j]
-        w = {k: sum(r[k] for r in rows) / len(rows) for k in ("vx", "vy", "altitude")}
-        pairs.append((m, w))
+    pairs = flow_pairs(messages, anchors, with_gyro=True)
     assert len(pairs) > 100, f"only {len(pairs)} integrated OPTICAL_FLOW_RAD"
-    T = [m.integration_time_us * 1e-6 for m, _ in pairs]
-    exp_y = [w["vx"] * t / w["altitude"] for (_, w), t in zip(pairs, T)]
-    exp_x = [-w["vy"] * t / w["altitude"] for (_, w), t in zip(pairs, T)]
-    got_x = [m.integrated_x - m.integrated_xgyro for m, _ in pairs]
-    got_y = [m.integrated_y - m.integrated_ygyro for m, _ in pairs]
-    sx, cx = slope_and_corr(exp_x, got_x)
-    sy, cy = slope_and_corr(exp_y, got_y)
-    print(f"on the emulated board, {len(pairs)} messages: integrated_x slope {sx:.3f} corr {cx:.3f}; "
+    sx, cx, sy, cy = flow_fit(pairs, derotated=True)
+    print(f"\nreplay on the emulated board, {len(pairs)} messages: integrated_x slope {sx:.3f} corr {cx:.3f}; "
           f"integrated_y slope {sy:.3f} corr {cy:.3f}")
     assert 0.8 < sx < 1.2 and cx > 0.9
     assert 0.8 < sy < 1.2 and cy > 0.9
@@ -179,7 +250,7 @@ def test_power_cut_while_saving_leaves_the_old_or_the_new_value(board):
 
 
 def test_malformed_piflow_toml_boots_with_defaults_and_says_which_line(board):
-    board.write_boot_file("piflow.toml", 'source = "replay:/usr/share/piflow/dataset"\n'
+    board.write_boot_file("piflow.toml", 'source = "mmal"\n'
                                          "[params]\nSYS_ID = 81\nBFLOW_RATE = = 5\n")
     board.boot()
     board.recv("HEARTBEAT")
@@ -195,13 +266,14 @@ def test_malformed_piflow_toml_boots_with_defaults_and_says_which_line(board):
 
 
 def test_missing_camera_is_reported_and_heartbeat_continues(board):
-    board.write_boot_file("piflow.toml", 'source = "replay:/usr/share/piflow/no-such-dataset"\n')
-    board.boot()
+    """The production configuration without a camera (the fake libmmal's
+    no-camera fault: the camera component cannot be created)."""
+    board.boot(cmdline_extra="FAKE_MMAL_FAULT=no-camera")
     board.recv("HEARTBEAT")
     messages = collect(board, 8)
     texts = statustexts(board)
     console = board.console()
-    assert any("camera" in t for t in texts) or "camera: replay" in console, (texts, console[-2000:])
+    assert any("camera" in t for t in texts), (texts, console[-2000:])
     assert sum(m.get_type() == "HEARTBEAT" for m in messages) >= 5
     rad = [m for m in messages if m.get_type() == "OPTICAL_FLOW_RAD"]
     assert all(m.quality == 0 for m in rad), "no camera, no flow quality"

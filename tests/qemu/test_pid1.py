@@ -1,8 +1,11 @@
-"""piflowd as PID 1 on the emulated board: mounts, data partition, log."""
+"""piflowd as PID 1 on the emulated board: mounts, data partition, log,
+the watchdog."""
 
 import re
 import subprocess
 import time
+
+from conftest import HANG_FILE, WATCHDOG_TIMEOUT_S
 
 PID1 = r"piflowd info: running as PID 1"
 MOUNTS = r"piflowd info: mounts: ([^\r\n]*)"
@@ -114,3 +117,27 @@ def test_missing_sonar_is_in_the_data_log_and_sent_as_statustext(board):
     lines = re.findall(r"\[\s*[\d.]+\] piflowd warn: sonar missing: /dev/ttyAMA1: [^\n]*", log)
     assert len(lines) == 1, log[-2000:]
     assert "No such file or directory" in lines[0], lines
+
+
+
+def test_a_stopped_main_loop_gets_the_board_reset_by_the_watchdog(board):
+    """What PID 1 feeds the watchdog for is its main loop turning (reaping,
+    signals, worker restarts). The fault: with the test's file on the boot
+    partition ([watchdog] test_hang_file, set in the emulated image's
+    system.toml only) the loop stops right after a last feed, while the
+    daemon's threads go on sending MAVLink. The softdog resets the board
+    one timeout later (QEMU runs with -no-reboot: the reset ends it)."""
+    board.write_boot_file(HANG_FILE, "")
+    board.boot()
+    board.recv("HEARTBEAT")
+    board.wait_console(r"piflowd warn: watchdog test: \S+ exists: the main loop stops now")
+    # PID 1's log and the kernel's messages have different clocks: time
+    # it here (the console file is polled every 0.2 s)
+    hung = time.monotonic()
+    # the daemon's threads still run: MAVLink goes on after the hang
+    board.recv("HEARTBEAT", timeout=5)
+    assert board.wait_exit(timeout=WATCHDOG_TIMEOUT_S + 30) == 0
+    after = time.monotonic() - hung
+    assert "softdog: Initiating system reboot" in board.console(), board.console()[-2000:]
+    print(f"\nwatchdog reset {after:.1f} s (wall) after the main loop stopped; timeout {WATCHDOG_TIMEOUT_S} s")
+    assert WATCHDOG_TIMEOUT_S - 1 <= after <= WATCHDOG_TIMEOUT_S + 5

@@ -62,24 +62,28 @@ sitl-test: build venv
 	$(PYTHON) -m pytest -q -s $(SITL_TESTS)
 
 ## make mmal-test: the MMAL camera backend linked against the fake libmmal
-## (fakes/mmal) on the host; part of `make test` (about 60 s: the crate is
-## rebuilt with the feature, the 13 tests run about 11 s).
+## (fakes/mmal) on the host, and the card's piflow.toml with the camera
+## built in; part of `make test` (about 60 s: the crate is rebuilt with the
+## feature, the tests run about 11 s).
 FAKE_MMAL := $(CURDIR)/fakes/mmal/target/release
 mmal-test:
-	cd fakes/mmal && $(CARGO) build --release
+	cd fakes/mmal && $(CARGO) build --release --target-dir target
 	PIFLOW_MMAL_LIB_DIR=$(FAKE_MMAL) PIFLOW_MMAL_LIBS=fakemmal LD_LIBRARY_PATH=$(FAKE_MMAL) \
-		$(CARGO) test --release --features mmal --test mmal_fake
+		$(CARGO) test --release --features mmal --test mmal_fake --test board_config
 
 ## The SD image (see the README's "The SD-card image").
 CROSS_TARGETS := armv7-unknown-linux-gnueabihf aarch64-unknown-linux-gnu
-PIFLOWD_ARMV7 := target/cross/armv7-unknown-linux-gnueabihf/release/piflowd
+## The card's piflowd (armv7, with the camera: dynamic, against the fake
+## userland offline; `cross-build.sh card`).
+PIFLOWD_CARD := target/cross-card/armv7-unknown-linux-gnueabihf/release/piflowd
 QEMU_IMAGES := target/qemu/images
 BUILDROOT_OUT ?= $(CURDIR)/build/buildroot
 
-## make cross: static piflowd for the Pi (armv7, production) and aarch64.
+## make cross: the card's piflowd (armv7 with the camera, dynamic) and the
+## static ones without the camera (armv7, aarch64).
 cross:
 	tests/qemu/install-deps.sh cross
-	CARGO=$(CARGO) tests/qemu/cross-build.sh $(CROSS_TARGETS)
+	CARGO=$(CARGO) tests/qemu/cross-build.sh card $(CROSS_TARGETS)
 
 ## make image BUILDROOT=/path/to/buildroot-2025.11.x: production piflow-rpi3.img.
 image:
@@ -96,16 +100,19 @@ image:
 QEMU_DATASET := target/qemu/dataset
 qemu-image: build
 	tests/qemu/install-deps.sh qemu
-	CARGO=$(CARGO) tests/qemu/cross-build.sh armv7-unknown-linux-gnueabihf
+	CARGO=$(CARGO) tests/qemu/cross-build.sh card
 	@test -f $(QEMU_DATASET)/meta.json || \
 		$(PIFLOW) sim --trajectory squares --texture grass --duration 20 --out $(QEMU_DATASET)
-	tests/qemu/build-image.sh $(PIFLOWD_ARMV7) $(QEMU_DATASET)
+	tests/qemu/build-image.sh $(PIFLOWD_CARD) $(QEMU_DATASET)
 
 ## make qemu: boot the emulated board interactively (Ctrl-A X quits).
 qemu: qemu-image
 	tests/qemu/run.sh $(QEMU_IMAGES)
 
-## make qemu-test: boot tests on the emulated board (pymavlink on the UART).
+## make qemu-test: boot tests on the emulated board (pymavlink on the UART),
+## the production configuration (camera through the fake libmmal) among
+## them; about 10 min of tests, 150 s of which the healthy-sensor run
+## (PIFLOW_HEALTHY_S) that also spans 19 watchdog timeouts.
 qemu-test: qemu-image venv
 	$(PYTHON) -m pytest -q tests/qemu
 

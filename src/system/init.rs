@@ -99,12 +99,16 @@ impl Pid1 {
         let signals = block_signals();
         let config = load_system_config();
         load_modules(&config.modules);
-        let watchdog = open_watchdog(&config);
+        let mut watchdog = open_watchdog(&config);
         log::info!(
             "checking data partition {}",
             config.data.partition.device.display()
         );
-        let data = mounts::mount_data(&config.data, DEVICE_WAIT);
+        // Recreating the partition writes it in synced chunks, each one
+        // progress: the watchdog is fed after each (a hang still resets).
+        let mut progress = || feed(&mut watchdog);
+        let data = mounts::mount_data(&config.data, DEVICE_WAIT, &mut progress);
+        feed(&mut watchdog);
         report_data_state(&data, &config);
         attach_log_file(&config);
         if !mounts::wait_for_device(&config.boot.device, DEVICE_WAIT) {
@@ -132,7 +136,10 @@ impl Pid1 {
     /// Runs the main loop forever: feeds the watchdog, reaps children,
     /// restarts failed workers and acts on signals. `stop` is raised to ask
     /// workers to save their state and end before the system goes down.
+    /// The loop turning is what the watchdog is fed for: a loop that stops
+    /// gets the board reset, whatever the workers still do.
     pub fn supervise(mut self, mut workers: Supervisor, stop: Arc<AtomicBool>) -> ! {
+        self.hang_if_tested();
         let tick = self.tick();
         let mut last_log_sync = Instant::now();
         loop {
@@ -160,6 +167,29 @@ impl Pid1 {
         }
     }
 
+    /// The watchdog boot test's fault (`[watchdog] test_hang_file`, set
+    /// only in the emulated board's system.toml): when the file exists, the
+    /// main loop stops for good right after a last feed, while the workers
+    /// go on. Nothing else feeds the watchdog, so it resets the board one
+    /// timeout later.
+    fn hang_if_tested(&mut self) {
+        let Some(file) = self.config.watchdog.test_hang_file.clone() else {
+            return;
+        };
+        if !file.exists() {
+            return;
+        }
+        log::warn!(
+            "watchdog test: {} exists: the main loop stops now (no more feeding, reaping or restarts)",
+            file.display()
+        );
+        self.feed_watchdog();
+        system_log::sync();
+        loop {
+            std::thread::park();
+        }
+    }
+
     /// The main loop's period: well inside the watchdog timeout.
     fn tick(&self) -> Duration {
         let timeout = self.watchdog.as_ref().map_or(0, |w| w.timeout_s);
@@ -171,11 +201,7 @@ impl Pid1 {
     }
 
     fn feed_watchdog(&mut self) {
-        if let Some(watchdog) = self.watchdog.as_mut() {
-            if let Err(error) = watchdog.feed() {
-                log::error!("feeding the watchdog: {error}");
-            }
-        }
+        feed(&mut self.watchdog);
     }
 
     fn sleep_feeding(&mut self, delay: Duration) {
@@ -242,6 +268,15 @@ impl Pid1 {
             let Err(errno) = nix::sys::reboot::reboot(mode);
             log::error!("reboot(2) failed: {errno}");
             self.sleep_feeding(Duration::from_secs(5));
+        }
+    }
+}
+
+/// Restarts the watchdog's countdown, if there is one.
+fn feed(watchdog: &mut Option<Watchdog>) {
+    if let Some(watchdog) = watchdog.as_mut() {
+        if let Err(error) = watchdog.feed() {
+            log::error!("feeding the watchdog: {error}");
         }
     }
 }

@@ -15,6 +15,7 @@ use std::time::Duration;
 #[cfg(feature = "mmal")]
 use crate::camera::mmal::MmalBackend;
 use crate::camera::mmal::MmalOptions;
+use crate::camera::v4l2::{V4l2Backend, V4l2Config};
 pub use crate::camera::SourceError;
 use crate::camera::{
     CameraControls, CameraCounters, CameraNotice, CameraSpec, H264FileBackend, PayloadKind,
@@ -194,6 +195,10 @@ pub enum SourceSpec {
     /// `h264:FILE` — a recorded H.264 stream with its timestamps in
     /// `FILE.pts`, played once (see [`crate::camera::h264file`]).
     H264(PathBuf),
+    /// `v4l2:/dev/videoN[,key=value...]` — a V4L2 capture device's luma
+    /// planes, read by a CPU flow estimator (see [`V4l2Config::parse`]);
+    /// unset size and rate come from the camera settings.
+    V4l2(String),
     /// `mmal[:width=W,height=H,fps=F]` — the Raspberry Pi camera; unset
     /// options come from the camera settings. Only in builds with the
     /// `mmal` feature.
@@ -203,9 +208,10 @@ pub enum SourceSpec {
 
 /// What `--source` accepts, for error messages.
 const SOURCES: &str = if cfg!(feature = "sim") {
-    "sim:TRAJECTORY[,key=value...], replay:DIR, h264:FILE or mmal[:width=W,height=H,fps=F]"
+    "sim:TRAJECTORY[,key=value...], replay:DIR, h264:FILE, v4l2:/dev/videoN[,key=value...] \
+     or mmal[:width=W,height=H,fps=F]"
 } else {
-    "replay:DIR, h264:FILE or mmal[:width=W,height=H,fps=F]"
+    "replay:DIR, h264:FILE, v4l2:/dev/videoN[,key=value...] or mmal[:width=W,height=H,fps=F]"
 };
 
 /// Parses the options of an `mmal` source (after `mmal:`).
@@ -229,6 +235,11 @@ impl std::str::FromStr for SourceSpec {
                 return Err("replay: needs a dataset directory".into());
             }
             return Ok(Self::Replay(PathBuf::from(dir)));
+        }
+        if let Some(spec) = s.strip_prefix("v4l2:") {
+            // The syntax now; size and rate against the settings at open.
+            V4l2Config::parse(spec, 480, 480, 30.0)?;
+            return Ok(Self::V4l2(spec.to_string()));
         }
         if let Some(file) = s.strip_prefix("h264:") {
             if file.is_empty() {
@@ -344,6 +355,19 @@ pub fn open(
             let size = (camera.width, camera.height);
             (Box::new(H264FileBackend::open(file)?), size)
         }
+        SourceSpec::V4l2(spec) => {
+            if !luma {
+                return Err(SourceError(
+                    "v4l2: the camera delivers luma planes: choose a CPU flow estimator \
+                     (--flow sad or --flow lk)"
+                        .into(),
+                ));
+            }
+            let config = V4l2Config::parse(spec, camera.width, camera.height, camera.fps)
+                .map_err(SourceError)?;
+            let size = (config.width, config.height);
+            (Box::new(V4l2Backend::new(config)), size)
+        }
         #[cfg(feature = "mmal")]
         SourceSpec::Mmal(options) => {
             if luma {
@@ -427,6 +451,28 @@ mod tests {
         for bad in ["replay:", "h264:", "cam"] {
             assert!(bad.parse::<SourceSpec>().is_err(), "{bad} accepted");
         }
+    }
+
+    #[test]
+    fn v4l2_sources_are_read_by_a_cpu_estimator_and_opened_at_the_first_frame() {
+        let spec: SourceSpec = "v4l2:/dev/no-such-video,fps=60".parse().unwrap();
+        assert_eq!(spec, SourceSpec::V4l2("/dev/no-such-video,fps=60".into()));
+        let e = "v4l2:/dev/video0,iso=100"
+            .parse::<SourceSpec>()
+            .unwrap_err();
+        assert!(e.contains("unknown key"), "{e}");
+        assert!("v4l2:"
+            .parse::<SourceSpec>()
+            .unwrap_err()
+            .contains("no device"));
+        let camera = crate::app::settings::Settings::from_params(&Default::default()).camera;
+        let e = open(&spec, FlowKind::Cme, &camera).err().unwrap();
+        assert!(e.0.contains("--flow sad"), "{e}");
+        let mut source = open(&spec, FlowKind::Sad, &camera).expect("opened lazily");
+        assert!(source.live());
+        let mut frame = SensorFrame::boxed();
+        let e = source.next_frame(&mut frame).unwrap_err();
+        assert!(e.0.contains("/dev/no-such-video"), "{e}");
     }
 
     #[test]

@@ -37,7 +37,10 @@ struct Cli {
     /// time (builds with the `sim` feature, the default; not the card's);
     /// `mmal[:width=W,height=H,fps=F]` is the Raspberry Pi camera's encoder
     /// vectors (builds with the `mmal` feature; unset options come from
-    /// IMAGE_WIDTH, IMAGE_HEIGHT and CAM_FPS).
+    /// IMAGE_WIDTH, IMAGE_HEIGHT and CAM_FPS);
+    /// `v4l2:/dev/videoN[,width=W,height=H,fps=F,format=GREY|YUYV|NV12|YU12,exposure=US,ctrl.NAME=V]`
+    /// is a V4L2 capture device (USB cameras too) read with `--flow sad`
+    /// or `--flow lk`.
     #[arg(long, value_name = "SOURCE")]
     source: Option<String>,
     /// Flow estimator: `cme` (the encoder's vectors, the default), `sad`

@@ -121,12 +121,17 @@ impl Device {
                 fourcc_text(pix.pixelformat)
             ))
         })?;
-        if pix.width > config.width || pix.height > config.height {
+        if (pix.width, pix.height) != (config.width, config.height) {
+            // The flow estimator and the camera model are made for the
+            // size asked for.
             return Err(SourceError(format!(
-                "v4l2: {}: asked for {}x{}, the device offers {}x{}: ask for that size",
+                "v4l2: {}: asked for {}x{}, the device offers {}x{}: ask for that size \
+                 (width={},height={}) and set the CAM_* intrinsics for it",
                 config.device.display(),
                 config.width,
                 config.height,
+                pix.width,
+                pix.height,
                 pix.width,
                 pix.height
             )));

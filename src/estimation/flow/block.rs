@@ -110,24 +110,7 @@ impl BlockFlow {
 
 impl FlowEstimator for BlockFlow {
     fn estimate(&mut self, payload: Payload<'_>, field: &mut MotionField) -> Result<(), FlowError> {
-        field.clear();
-        let Payload::Luma {
-            pixels,
-            width,
-            height,
-        } = payload
-        else {
-            return Err(FlowError::Unsupported {
-                estimator: "block matching",
-                payload: payload.kind(),
-            });
-        };
-        (field.width, field.height) = (width, height);
-        if self
-            .frames
-            .push(pixels, width, height)
-            .map_err(FlowError::Luma)?
-        {
+        if self.frames.take("block matching", payload, field)? {
             let (cur, prev) = (self.frames.cur(), self.frames.prev());
             match_grid(&self.config, cur, prev, &mut self.top, field);
         }

@@ -208,24 +208,7 @@ impl LkFlow {
 
 impl FlowEstimator for LkFlow {
     fn estimate(&mut self, payload: Payload<'_>, field: &mut MotionField) -> Result<(), FlowError> {
-        field.clear();
-        let Payload::Luma {
-            pixels,
-            width,
-            height,
-        } = payload
-        else {
-            return Err(FlowError::Unsupported {
-                estimator: "Lucas-Kanade",
-                payload: payload.kind(),
-            });
-        };
-        (field.width, field.height) = (width, height);
-        if self
-            .frames
-            .push(pixels, width, height)
-            .map_err(FlowError::Luma)?
-        {
+        if self.frames.take("Lucas-Kanade", payload, field)? {
             self.track_grid(field);
         }
         Ok(())

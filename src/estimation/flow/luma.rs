@@ -9,6 +9,8 @@ use alloc::vec;
 use alloc::vec::Vec;
 use core::fmt;
 
+use super::{FlowError, MotionField, Payload};
+
 /// Most pyramid levels an estimator builds.
 pub const MAX_LEVELS: usize = 6;
 
@@ -218,6 +220,32 @@ impl FramePair {
         let pair = self.have_prev;
         self.have_prev = true;
         Ok(pair)
+    }
+
+    /// What every luma estimator does first: clears `field`, takes the
+    /// luma plane of `payload` (another kind is refused in the name of
+    /// `estimator`) and gives the field its size. `Ok(true)` when there is
+    /// a pair to match (see [`FramePair::push`]).
+    pub fn take(
+        &mut self,
+        estimator: &'static str,
+        payload: Payload<'_>,
+        field: &mut MotionField,
+    ) -> Result<bool, FlowError> {
+        field.clear();
+        let Payload::Luma {
+            pixels,
+            width,
+            height,
+        } = payload
+        else {
+            return Err(FlowError::Unsupported {
+                estimator,
+                payload: payload.kind(),
+            });
+        };
+        (field.width, field.height) = (width, height);
+        self.push(pixels, width, height).map_err(FlowError::Luma)
     }
 
     /// Forgets the previous frame (the next push starts a new pair).

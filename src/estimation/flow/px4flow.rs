@@ -91,24 +91,7 @@ impl Px4Flow {
 
 impl FlowEstimator for Px4Flow {
     fn estimate(&mut self, payload: Payload<'_>, field: &mut MotionField) -> Result<(), FlowError> {
-        field.clear();
-        let Payload::Luma {
-            pixels,
-            width,
-            height,
-        } = payload
-        else {
-            return Err(FlowError::Unsupported {
-                estimator: "PX4Flow",
-                payload: payload.kind(),
-            });
-        };
-        (field.width, field.height) = (width, height);
-        if self
-            .frames
-            .push(pixels, width, height)
-            .map_err(FlowError::Luma)?
-        {
+        if self.frames.take("PX4Flow", payload, field)? {
             let prev = self.frames.prev().level(0);
             let cur = self.frames.cur().level(0);
             self.last = Some(compute_flow(&self.config, prev, cur, field));

@@ -177,9 +177,7 @@ impl VideoBackend for H264FileBackend {
         };
         self.index += 1;
         video.fill(t, self.width, self.height, &self.stream[start..end]);
-        samples.gyro.clear();
-        samples.range.clear();
-        samples.gyro_present = false;
+        samples.clear_samples();
         samples.t_us = t;
         Ok(true)
     }

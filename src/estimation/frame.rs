@@ -44,6 +44,15 @@ impl SensorFrame {
         })
     }
 
+    /// Empties the gyro samples, range readings and temperature: a camera
+    /// alone delivers none.
+    pub fn clear_samples(&mut self) {
+        self.gyro.clear();
+        self.gyro_present = false;
+        self.range.clear();
+        self.temperature_c = None;
+    }
+
     /// Shifts every timestamp by `offset_us` (source time → monotonic).
     pub fn shift_time(&mut self, offset_us: i64) {
         let shift = |t: Micros| t.saturating_add_signed(offset_us);

@@ -207,10 +207,7 @@ impl VideoBackend for MmalBackend {
         video: &mut VideoFrame,
         samples: &mut SensorFrame,
     ) -> Result<bool, SourceError> {
-        samples.gyro.clear();
-        samples.range.clear();
-        samples.gyro_present = false;
-        samples.temperature_c = None;
+        samples.clear_samples();
         if self.pipeline.is_none() {
             self.start()?;
         }

@@ -223,10 +223,7 @@ impl VideoBackend for V4l2Backend {
         video: &mut VideoFrame,
         samples: &mut SensorFrame,
     ) -> Result<bool, SourceError> {
-        samples.gyro.clear();
-        samples.range.clear();
-        samples.gyro_present = false;
-        samples.temperature_c = None;
+        samples.clear_samples();
         let timeout = if self.delivered == 0 {
             START_TIMEOUT
         } else {

@@ -107,6 +107,9 @@ pub struct ScenarioMeta {
     /// Still period at the start, s (0 in datasets written before it existed).
     #[serde(default)]
     pub rest_s: f32,
+    /// Sun glints in the image (false in datasets written before they existed).
+    #[serde(default)]
+    pub glint: bool,
 }
 
 /// `meta.json`.

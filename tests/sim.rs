@@ -465,3 +465,40 @@ fn truth_velocity_integrates_to_truth_position_and_gyro_to_yaw() {
         assert!(truth.iter().all(|r| r.pose.altitude > 0.3));
     }
 }
+
+/// The frames of a run.
+fn frames_of(scenario: &Scenario) -> Vec<Vec<u8>> {
+    let mut rig = Rig::new(scenario).expect("rig");
+    let mut frames = Vec::new();
+    while let Some(step) = rig.step() {
+        frames.push(step.frame.to_vec());
+    }
+    frames
+}
+
+#[test]
+fn glints_stay_in_the_image_while_the_ground_moves() {
+    let mut scenario = small(Trajectory::Squares, NoiseLevel::None, 3.0);
+    (scenario.width, scenario.height, scenario.rest_s) = (96, 96, 0.0);
+    let plain = frames_of(&scenario);
+    scenario.glint = true;
+    let glinted = frames_of(&scenario);
+    let saturated = |f: &[u8]| -> Vec<usize> { (0..f.len()).filter(|&i| f[i] == 255).collect() };
+    let (first, last) = (&glinted[0], &glinted[glinted.len() - 1]);
+    // The ground moved under the camera...
+    let moved = plain[0].iter().zip(&plain[plain.len() - 1]);
+    assert!(moved.filter(|(a, b)| a != b).count() > 96 * 96 / 2);
+    // ...while the glints' saturated cores stayed where they were (their
+    // edges follow the texture under them).
+    let (start, end) = (saturated(first), saturated(last));
+    let both = start.iter().filter(|i| end.contains(i)).count();
+    assert!(start.len() > 40, "{} saturated pixels", start.len());
+    assert!(
+        both as f64 > 0.85 * start.len().max(end.len()) as f64,
+        "{both} of {start:?} {end:?}"
+    );
+    assert!(saturated(&plain[0]).is_empty());
+    // Far from the spots the image is the plain one.
+    let same = |f: &[u8], g: &[u8]| f.iter().zip(g).filter(|(a, b)| a == b).count();
+    assert!(same(first, &plain[0]) > 96 * 96 / 4);
+}

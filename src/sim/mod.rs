@@ -72,6 +72,8 @@ pub struct Scenario {
     pub width: u32,
     /// Frame height, pixels.
     pub height: u32,
+    /// Sun glints: bright spots fixed in the image ([`render::Glints`]).
+    pub glint: bool,
 }
 
 impl Default for Scenario {
@@ -89,6 +91,7 @@ impl Default for Scenario {
             seed: 1,
             width: 480,
             height: 480,
+            glint: false,
         }
     }
 }
@@ -159,6 +162,7 @@ pub struct Rig {
     params: NoiseParams,
     path: Path,
     renderer: Renderer,
+    glints: Option<render::Glints>,
     cme: CmeEmulator,
     gyro: GyroModel,
     sonar: SonarModel,
@@ -243,6 +247,7 @@ impl Rig {
                 seed: s.seed,
                 duration_s: s.duration_s,
                 rest_s: s.rest_s,
+                glint: s.glint,
             }),
         }
     }
@@ -277,6 +282,9 @@ impl Rig {
             start: path.pose(0.0),
             path,
             renderer,
+            glints: scenario
+                .glint
+                .then(|| render::Glints::new(w, h, scenario.seed)),
             cme_buffer: vec![0; cme.frame_bytes()],
             cme,
             gyro: GyroModel::new(&params, scenario.seed),
@@ -405,6 +413,9 @@ impl Rig {
         let centre = self.path.pose(t);
         self.renderer
             .render_blurred(&centre, &poses[..n], &mut self.sharp, &mut self.blurred);
+        if let Some(glints) = &self.glints {
+            glints.add_to(&mut self.blurred);
+        }
         let gain = (1.0 + p.flicker_sigma * self.image_rng.gaussian()) as f32;
         let sigma = p.image_sigma;
         for (out, &value) in self.frame.iter_mut().zip(&self.blurred) {

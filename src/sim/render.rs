@@ -291,6 +291,57 @@ pub fn view_pixel(camera: &CameraModel, pose: &Pose, g: [f64; 2]) -> Option<(f64
     Some(camera.project(p[0] / p[2], p[1] / p[2]))
 }
 
+/// Sun glints: bright specular spots fixed in the image. A reflection of
+/// the sun on wet or glossy ground stays where the geometry of sun, ground
+/// and camera puts it, so it moves with the camera, against the texture.
+/// Two spots, drawn from the seed: centres in the middle 60 % of the frame,
+/// core σ 10–25 px (at 480 px width) saturating the sensor (peak +300 gray
+/// levels), each within a halo three times as wide (+40).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Glints {
+    /// Brightness added to each pixel, row-major.
+    added: Vec<f32>,
+}
+
+/// Number of glint spots.
+const GLINTS: usize = 2;
+
+impl Glints {
+    /// The glints of a `width`×`height` frame for `seed`.
+    pub fn new(width: u32, height: u32, seed: u64) -> Self {
+        let (w, h) = (width as usize, height as usize);
+        let scale = width as f64 / 480.0;
+        let mut rng = super::rng::Rng::substream(seed, 90);
+        let spots: Vec<[f64; 3]> = (0..GLINTS)
+            .map(|_| {
+                let cx = rng.range(0.2, 0.8) * width as f64;
+                let cy = rng.range(0.2, 0.8) * height as f64;
+                [cx, cy, rng.range(10.0, 25.0) * scale]
+            })
+            .collect();
+        let added = (0..w * h)
+            .map(|i| {
+                let (u, v) = ((i % w) as f64, (i / w) as f64);
+                spots.iter().map(|&s| spot(u, v, s)).sum::<f64>() as f32
+            })
+            .collect();
+        Self { added }
+    }
+
+    /// Adds the glints to `image` (the frame's size).
+    pub fn add_to(&self, image: &mut [f32]) {
+        image.iter_mut().zip(&self.added).for_each(|(p, a)| *p += a);
+    }
+}
+
+/// Brightness a spot `[cx, cy, σ]` adds at pixel (u, v).
+fn spot(u: f64, v: f64, [cx, cy, sigma]: [f64; 3]) -> f64 {
+    let r2 = (u - cx).powi(2) + (v - cy).powi(2);
+    let core = 300.0 * (-r2 / (2.0 * sigma * sigma)).exp();
+    let halo = 40.0 * (-r2 / (18.0 * sigma * sigma)).exp();
+    core + halo
+}
+
 /// Bilinear sample of a `w`×`h` image at (u, v), clamped to the edges.
 #[inline]
 fn bilinear(image: &[f32], w: usize, h: usize, u: f32, v: f32) -> f32 {

@@ -1,5 +1,6 @@
-//! Ground textures: 8-bit gray photographs (by name or path) or a procedural
-//! pattern, stored as a box-filtered mip pyramid for anti-aliased sampling.
+//! Ground textures: 8-bit gray photographs (by name or path), a procedural
+//! pattern or one of the hard patterns ([`Pattern`]: bricks, weak,
+//! patchy), stored as a box-filtered mip pyramid for anti-aliased sampling.
 
 use super::rng::{hash3, unit_f64, Rng};
 use super::SimError;
@@ -14,16 +15,75 @@ pub enum TextureSpec {
     Path(PathBuf),
     /// Multi-scale value noise with blobs, generated from the seed.
     Procedural,
+    /// A hard pattern, generated from the seed.
+    Hard(Pattern),
+}
+
+/// Hard ground patterns, generated deterministically from the seed: the
+/// surfaces a flow sensor meets that photographs of grass and gravel do
+/// not cover.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Pattern {
+    /// Periodic running-bond bricks (120×56 texels with 8-texel mortar
+    /// joints, i.e. 12×5.6 cm at the ground scale): strong edges, flat
+    /// faces (±4 gray levels per brick, σ 3 grain), a period well inside
+    /// the flow estimators' search range.
+    Bricks,
+    /// Low contrast: smooth multi-scale noise (coarse octaves dominate)
+    /// of σ 8 gray levels around 128, like concrete or a carpet in dim
+    /// light (the procedural texture has σ 45).
+    Weak,
+    /// Partially textureless: the procedural texture, with about half the
+    /// area replaced by large flat regions (uniform to ±0.5 gray level,
+    /// blobs of 0.2–0.5 m with soft edges), like a painted floor with
+    /// patches.
+    Patchy,
+}
+
+impl Pattern {
+    /// Every pattern, in the order of their names.
+    pub const ALL: [Pattern; 3] = [Self::Bricks, Self::Weak, Self::Patchy];
+
+    /// The `--texture` name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Bricks => "bricks",
+            Self::Weak => "weak",
+            Self::Patchy => "patchy",
+        }
+    }
+
+    /// Generates the `side`×`side` texture of this pattern for `seed`.
+    pub fn generate(self, seed: u64, side: usize) -> Texture {
+        let side = side.max(MIN_TEXTURE_SIDE);
+        let texels = match self {
+            Self::Bricks => bricks(seed, side),
+            Self::Weak => weak(seed, side),
+            Self::Patchy => patchy(seed, side),
+        };
+        Texture::from_level(Level {
+            width: side,
+            height: side,
+            texels,
+        })
+    }
 }
 
 impl std::str::FromStr for TextureSpec {
     type Err = String;
-    /// `procedural`, a path (contains `/` or ends in `.png`) or a name.
+    /// `procedural`, a [`Pattern`] name, a path (contains `/` or ends in
+    /// `.png`) or a name.
     fn from_str(s: &str) -> Result<Self, String> {
         if s.is_empty() {
-            Err("empty texture name (valid: grass, gravel, procedural or a PNG path)".into())
+            Err(
+                "empty texture name (valid: grass, gravel, procedural, bricks, weak, patchy \
+                 or a PNG path)"
+                    .into(),
+            )
         } else if s == "procedural" {
             Ok(Self::Procedural)
+        } else if let Some(p) = Pattern::ALL.into_iter().find(|p| p.name() == s) {
+            Ok(Self::Hard(p))
         } else if s.contains('/') || s.ends_with(".png") && Path::new(s).exists() {
             Ok(Self::Path(PathBuf::from(s)))
         } else {
@@ -38,6 +98,7 @@ impl std::fmt::Display for TextureSpec {
             Self::Name(n) => f.write_str(n),
             Self::Path(p) => write!(f, "{}", p.display()),
             Self::Procedural => f.write_str("procedural"),
+            Self::Hard(p) => f.write_str(p.name()),
         }
     }
 }
@@ -149,6 +210,7 @@ impl Texture {
     pub fn load(spec: &TextureSpec, seed: u64) -> Result<Self, SimError> {
         match spec {
             TextureSpec::Procedural => Ok(procedural(seed, 1024)),
+            TextureSpec::Hard(p) => Ok(p.generate(seed, 1024)),
             TextureSpec::Path(path) => load_png(path),
             TextureSpec::Name(name) => load_png(&find_named(name)?),
         }
@@ -245,19 +307,7 @@ fn value_noise(seed: u64, x: f64, y: f64, period: f64) -> f64 {
 /// brightness added on top and a per-texel grain, contrast-stretched to mean 128, σ ≈ 45.
 pub fn procedural(seed: u64, side: usize) -> Texture {
     let side = side.max(MIN_TEXTURE_SIDE);
-    let mut field = vec![0.0f64; side * side];
-    let mut period = 256.0;
-    let mut octave = 0u64;
-    while period >= 2.0 {
-        let amplitude = (period / 256.0f64).powf(0.1);
-        let octave_seed = hash3(seed, 77, octave as i64);
-        for (i, value) in field.iter_mut().enumerate() {
-            let (x, y) = ((i % side) as f64, (i / side) as f64);
-            *value += amplitude * value_noise(octave_seed, x, y, period);
-        }
-        period /= 2.0;
-        octave += 1;
-    }
+    let mut field = octaves(seed, side, 2.0, 0.1);
     let mut rng = Rng::substream(seed, 78);
     for _ in 0..(side * side / 300) {
         add_blob(&mut field, side, &mut rng);
@@ -267,20 +317,94 @@ pub fn procedural(seed: u64, side: usize) -> Texture {
     for (i, value) in field.iter_mut().enumerate() {
         *value += 0.8 * (unit_f64(hash3(grain_seed, i as i64, 0)) - 0.5);
     }
+    Texture::from_level(Level {
+        width: side,
+        height: side,
+        texels: stretch(&field, 45.0),
+    })
+}
+
+/// Octaves of value noise from 256 texels down to `finest`, each octave's
+/// amplitude ∝ period^`exponent` (small: fine detail strong).
+fn octaves(seed: u64, side: usize, finest: f64, exponent: f64) -> Vec<f64> {
+    let mut field = vec![0.0f64; side * side];
+    let mut period = 256.0;
+    let mut octave = 0u64;
+    while period >= finest {
+        let amplitude = (period / 256.0f64).powf(exponent);
+        let octave_seed = hash3(seed, 77, octave as i64);
+        for (i, value) in field.iter_mut().enumerate() {
+            let (x, y) = ((i % side) as f64, (i / side) as f64);
+            *value += amplitude * value_noise(octave_seed, x, y, period);
+        }
+        period /= 2.0;
+        octave += 1;
+    }
+    field
+}
+
+/// Texels of `field` stretched to mean 128 and standard deviation `sigma`,
+/// rounded to 8-bit levels.
+fn stretch(field: &[f64], sigma: f64) -> Vec<f32> {
     let n = field.len() as f64;
     let mean = field.iter().sum::<f64>() / n;
     let std = (field.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n)
         .sqrt()
         .max(1e-9);
-    let texels = field
+    field
         .iter()
-        .map(|v| (128.0 + 45.0 * (v - mean) / std).clamp(0.0, 255.0).round() as f32)
-        .collect();
-    Texture::from_level(Level {
-        width: side,
-        height: side,
-        texels,
-    })
+        .map(|v| (128.0 + sigma * (v - mean) / std).clamp(0.0, 255.0).round() as f32)
+        .collect()
+}
+
+/// Brick size and mortar joint of [`Pattern::Bricks`], texels.
+const BRICK: (usize, usize, usize) = (120, 56, 8);
+
+/// [`Pattern::Bricks`]: running bond, each row shifted by half a brick.
+fn bricks(seed: u64, side: usize) -> Vec<f32> {
+    let (bw, bh, joint) = BRICK;
+    let grain_seed = hash3(seed, 81, 0);
+    (0..side * side)
+        .map(|i| {
+            let (x, y) = (i % side, i / side);
+            let row = y / bh;
+            let shifted = x + (row % 2) * bw / 2;
+            let (col, u, v) = (shifted / bw, shifted % bw, y % bh);
+            let grain = 6.0 * (unit_f64(hash3(grain_seed, i as i64, 0)) - 0.5);
+            let base = if u < joint || v < joint {
+                85.0
+            } else {
+                let face = unit_f64(hash3(seed, 80 + col as i64, row as i64));
+                160.0 + 8.0 * (face - 0.5)
+            };
+            (base + grain).round() as f32
+        })
+        .collect()
+}
+
+/// [`Pattern::Weak`]: smooth noise, coarse octaves dominant, σ 8.
+fn weak(seed: u64, side: usize) -> Vec<f32> {
+    stretch(&octaves(seed, side, 4.0, 0.5), 8.0)
+}
+
+/// [`Pattern::Patchy`]: the procedural texture under a soft mask of flat
+/// regions (a 384-texel value noise above its median is flat).
+fn patchy(seed: u64, side: usize) -> Vec<f32> {
+    let textured = procedural(seed, side);
+    let flat_seed = hash3(seed, 82, 0);
+    textured.levels[0]
+        .texels
+        .iter()
+        .enumerate()
+        .map(|(i, &t)| {
+            let (x, y) = ((i % side) as f64, (i / side) as f64);
+            let n = value_noise(flat_seed, x, y, 384.0);
+            let textured_weight = ((0.05 - n) / 0.1).clamp(0.0, 1.0) as f32;
+            let grain = unit_f64(hash3(flat_seed, i as i64, 1)) as f32 - 0.5;
+            let flat = 128.0 + grain;
+            (flat + (t - flat) * textured_weight).round()
+        })
+        .collect()
 }
 
 /// Adds one elliptical blob with a soft edge.
@@ -303,5 +427,91 @@ fn add_blob(field: &mut [f64], side: usize, rng: &mut Rng) {
                 field[y as usize * side + x as usize] += level * weight;
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Side of the textures tested, texels (the patchy mask's 384-texel
+    /// noise needs the full size to show both kinds of region).
+    const SIDE: usize = 1024;
+
+    fn texels(p: Pattern, seed: u64) -> Vec<f32> {
+        p.generate(seed, SIDE).levels[0].texels.clone()
+    }
+
+    /// Mean and standard deviation.
+    fn stats(v: impl Iterator<Item = f32> + Clone) -> (f64, f64) {
+        let n = v.clone().count() as f64;
+        let mean = v.clone().map(f64::from).sum::<f64>() / n;
+        let var = v.map(|x| (f64::from(x) - mean).powi(2)).sum::<f64>() / n;
+        (mean, var.sqrt())
+    }
+
+    /// Standard deviation of each 16×16 block.
+    fn block_sigmas(t: &[f32]) -> Vec<f64> {
+        let mut out = Vec::new();
+        for by in (0..SIDE).step_by(16) {
+            for bx in (0..SIDE).step_by(16) {
+                let block = (0..256).map(|k| t[(by + k / 16) * SIDE + bx + k % 16]);
+                out.push(stats(block).1);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn patterns_are_named_and_deterministic_per_seed() {
+        for p in Pattern::ALL {
+            let spec: TextureSpec = p.name().parse().unwrap();
+            assert_eq!(spec, TextureSpec::Hard(p));
+            assert_eq!(spec.to_string(), p.name());
+            assert_eq!(texels(p, 7), texels(p, 7), "{p:?}");
+            assert_ne!(texels(p, 7), texels(p, 8), "{p:?}");
+        }
+    }
+
+    #[test]
+    fn bricks_repeat_with_the_brick_period() {
+        let t = texels(Pattern::Bricks, 3);
+        let (bw, bh, _) = BRICK;
+        // One brick to the right on the next-but-one row: the same place in
+        // the bond. Only the grain (±3) and the faces' ±4 differ.
+        let (mut same, mut total) = (0, 0);
+        for y in 0..SIDE - 2 * bh {
+            for x in 0..SIDE - bw {
+                total += 1;
+                same +=
+                    usize::from((t[y * SIDE + x] - t[(y + 2 * bh) * SIDE + x + bw]).abs() <= 14.0);
+            }
+        }
+        assert!(same as f64 > 0.99 * total as f64, "{same} of {total}");
+        // Mortar and faces: strong contrast.
+        assert!(stats(t.iter().copied()).1 > 25.0);
+    }
+
+    #[test]
+    fn weak_has_low_contrast_but_structure() {
+        let t = texels(Pattern::Weak, 5);
+        let (mean, sigma) = stats(t.iter().copied());
+        assert!(
+            (mean - 128.0).abs() < 1.0 && (sigma - 8.0).abs() < 0.2,
+            "{mean} {sigma}"
+        );
+        // Not white noise: neighbours are close, far texels are not.
+        let near = stats((0..SIDE * SIDE - 1).map(|i| t[i + 1] - t[i])).1;
+        assert!(near < 0.3 * sigma, "{near}");
+    }
+
+    #[test]
+    fn patchy_has_large_flat_regions_beside_texture() {
+        let t = texels(Pattern::Patchy, 9);
+        let sigmas = block_sigmas(&t);
+        let flat = sigmas.iter().filter(|&&s| s < 1.0).count() as f64 / sigmas.len() as f64;
+        let textured = sigmas.iter().filter(|&&s| s > 20.0).count() as f64 / sigmas.len() as f64;
+        assert!((0.2..0.7).contains(&flat), "flat {flat}");
+        assert!(textured > 0.2, "textured {textured}");
     }
 }

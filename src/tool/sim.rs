@@ -11,7 +11,11 @@ pub struct SimArgs {
     /// Trajectory: squares, circles, hover-yaw, flight.
     #[arg(long)]
     pub trajectory: Trajectory,
-    /// Ground texture: a name (grass, gravel), a PNG path, or `procedural`.
+    /// Ground texture: a name (grass, gravel: photographs in the texture
+    /// directory), a PNG path, `procedural` (value noise with blobs), or a
+    /// hard pattern generated from the seed: `bricks` (periodic running-bond
+    /// bricks, 12×5.6 cm), `weak` (low contrast, σ 8 gray levels), `patchy`
+    /// (about half the area flat, in patches of 0.2–0.5 m).
     #[arg(long)]
     pub texture: TextureSpec,
     /// Nominal altitude, m (default: the trajectory's own).
@@ -34,6 +38,10 @@ pub struct SimArgs {
     /// Seed of every random choice.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Add sun glints: two saturated specular spots (σ 10–25 px, placed by
+    /// the seed) fixed in the image, so they move against the ground.
+    #[arg(long)]
+    pub glint: bool,
     /// Frame width, pixels.
     #[arg(long, default_value_t = 480)]
     pub width: u32,
@@ -99,6 +107,7 @@ impl SimArgs {
             seed: self.seed,
             width: self.width,
             height: self.height,
+            glint: self.glint,
         }
     }
 }
@@ -144,7 +153,7 @@ pub fn run(args: &SimArgs) -> Result<(), SimToolError> {
     let timing = rig.timing();
     let per_frame = |s: f64| 1e3 * s / timing.frames.max(1) as f64;
     println!(
-        "{}: {} frames ({}×{} @ {} fps), {} on {}, noise {}, path length {:.2} m; \
+        "{}: {} frames ({}×{} @ {} fps), {} on {}{}, noise {}, path length {:.2} m; \
          CPU per frame: render {:.2} ms, CME {:.2} ms",
         args.out.display(),
         meta.frames,
@@ -153,6 +162,7 @@ pub fn run(args: &SimArgs) -> Result<(), SimToolError> {
         meta.fps,
         scenario.trajectory,
         scenario.texture,
+        if scenario.glint { " with glints" } else { "" },
         scenario.noise,
         path_length,
         per_frame(timing.render_s),

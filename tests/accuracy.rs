@@ -174,7 +174,7 @@ fn cpu_flow_on_luma_planes_beats_cme_vectors() {
         max_sad: None,
         threshold: None,
         seed: None,
-        flow: FlowKind::Cme,
+        flow: Default::default(),
     };
     let config = args.config(rec.camera);
     let mut errors = Vec::new();

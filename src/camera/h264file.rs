@@ -132,12 +132,12 @@ impl H264FileBackend {
 }
 
 /// Byte ranges of access units in a stream.
-type Units = Vec<(usize, usize)>;
+pub type Units = Vec<(usize, usize)>;
 
 /// The access units of `stream` that hold a picture, and the frame size;
 /// decodes the whole stream once, so that a stream the estimator cannot
 /// read is refused before it plays.
-fn pictures(stream: &[u8]) -> Result<(Units, (u32, u32)), String> {
+pub fn pictures(stream: &[u8]) -> Result<(Units, (u32, u32)), String> {
     let mut decoder = Decoder::new();
     let mut units = Vec::new();
     let base = stream.as_ptr() as usize;

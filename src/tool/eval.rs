@@ -21,6 +21,10 @@ pub struct EvalArgs {
     /// Write a PNG: estimated vs true trajectory and velocity over time.
     #[arg(long)]
     pub plot: Option<PathBuf>,
+    /// Write every frame's estimate beside its truth and errors here (CSV,
+    /// columns in the first line; see [`PER_FRAME_HEADER`]).
+    #[arg(long, value_name = "FILE")]
+    pub per_frame: Option<PathBuf>,
     #[command(flatten)]
     pub pipeline: PipelineArgs,
 }
@@ -72,13 +76,17 @@ pub enum EvalError {
     Truth { file: PathBuf, message: String },
     /// The plot could not be drawn.
     Plot { file: PathBuf, message: String },
+    /// The per-frame file could not be written.
+    Output { file: PathBuf, message: String },
 }
 
 impl fmt::Display for EvalError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             Self::Replay(e) => write!(f, "{e}"),
-            Self::Truth { file, message } | Self::Plot { file, message } => {
+            Self::Truth { file, message }
+            | Self::Plot { file, message }
+            | Self::Output { file, message } => {
                 write!(f, "{}: {message}", file.display())
             }
         }
@@ -470,6 +478,52 @@ fn draw_panel(
     Ok(())
 }
 
+/// Header of the `--per-frame` CSV: frame index, time since the first
+/// frame (s), whether the frame is scored (after the still period), the
+/// frame status, quality and inliers, estimated and true velocity (m/s),
+/// the velocity error's norm (m/s; empty unless the status is `Ok`), and
+/// estimated and true yaw relative to the first frame (degrees) with
+/// their wrapped difference.
+pub const PER_FRAME_HEADER: &str =
+    "frame,t_s,scored,status,quality,inliers,vx,vy,true_vx,true_vy,vel_err,yaw_deg,true_yaw_deg,yaw_err_deg";
+
+/// Writes one CSV row per frame ([`PER_FRAME_HEADER`]); frames of the
+/// first `rest_s` seconds are marked unscored.
+pub fn write_per_frame(
+    paired: &[Paired<'_>],
+    rest_s: f64,
+    mut w: impl std::io::Write,
+) -> std::io::Result<()> {
+    let rest_us = (rest_s.max(0.0) * 1e6).round() as u64;
+    writeln!(w, "{PER_FRAME_HEADER}")?;
+    for p in paired {
+        let e = &p.row.estimate;
+        let (vx, vy) = (f64::from(e.velocity[0]), f64::from(e.velocity[1]));
+        let vel_err = if e.status == FrameStatus::Ok {
+            format!("{:.6}", (vx - p.truth.vx).hypot(vy - p.truth.vy))
+        } else {
+            String::new()
+        };
+        let yaw = f64::from(e.yaw);
+        writeln!(
+            w,
+            "{},{:.6},{},{:?},{},{},{vx:.6},{vy:.6},{:.6},{:.6},{vel_err},{:.5},{:.5},{:.5}",
+            p.row.frame,
+            p.since_start_us as f64 * 1e-6,
+            u8::from(p.since_start_us >= rest_us),
+            e.status,
+            e.quality,
+            e.inliers,
+            p.truth.vx,
+            p.truth.vy,
+            yaw.to_degrees(),
+            p.yaw.to_degrees(),
+            wrap(yaw - p.yaw).to_degrees()
+        )?;
+    }
+    w.flush()
+}
+
 /// Prints the evaluation as a table.
 pub fn print_table(name: &str, e: &Evaluation) {
     println!("evaluation of {name}");
@@ -539,6 +593,14 @@ pub fn run(args: &EvalArgs) -> Result<(), EvalError> {
     }
     if let Some(file) = &args.plot {
         plot(&paired, file)?;
+    }
+    if let Some(file) = &args.per_frame {
+        let written = std::fs::File::create(file)
+            .and_then(|f| write_per_frame(&paired, evaluation.rest_s, std::io::BufWriter::new(f)));
+        written.map_err(|e| EvalError::Output {
+            file: file.clone(),
+            message: e.to_string(),
+        })?;
     }
     Ok(())
 }
@@ -650,6 +712,35 @@ mod tests {
             (all.distance_m, all.final_pos_err_m, all.drift_pct),
             (moving.distance_m, moving.final_pos_err_m, moving.drift_pct)
         );
+    }
+
+    #[test]
+    fn per_frame_rows_carry_estimate_truth_and_errors() {
+        let truth: Vec<TruthRow> = (0..=2).map(|k| truth(k, f64::from(k), 10.0, 0.0)).collect();
+        let rows = [
+            row(1, [1.0, 0.0], [10.5, 0.0], 0.0, 0),
+            row(2, [2.0, 0.0], [10.1, 0.0], 1f32.to_radians(), 200),
+        ];
+        let paired = pair(&rows, &truth, Path::new("truth.csv")).unwrap();
+        let mut out = Vec::new();
+        write_per_frame(&paired, 0.15, &mut out).unwrap();
+        let text = String::from_utf8(out).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines[0], PER_FRAME_HEADER);
+        let cells = |line: &str| line.split(',').map(str::to_owned).collect::<Vec<_>>();
+        let columns = PER_FRAME_HEADER.split(',').count();
+        let (first, second) = (cells(lines[1]), cells(lines[2]));
+        assert_eq!(
+            (first.len(), second.len(), lines.len()),
+            (columns, columns, 3)
+        );
+        // Frame 1 (0.1 s) is in the still period and has no velocity.
+        assert_eq!(&first[..4], ["1", "0.100000", "0", "NoConsensus"]);
+        assert_eq!(first[10], "");
+        assert_eq!(&second[..6], ["2", "0.200000", "1", "Ok", "200", "0"]);
+        let number = |s: &str| s.parse::<f64>().unwrap();
+        assert!((number(&second[10]) - 0.1).abs() < 1e-5, "{}", second[10]);
+        assert!((number(&second[13]) - 1.0).abs() < 1e-4, "{}", second[13]);
     }
 
     #[test]

@@ -11,7 +11,9 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use crate::app::settings::default_processor;
-use crate::camera::{fill_samples, H264FileBackend, PayloadKind, VideoBackend, VideoFrame};
+use crate::camera::{
+    fill_samples, h264file, H264FileBackend, PayloadKind, VideoBackend, VideoFrame,
+};
 use crate::dataset::{Dataset, DatasetError, LUMA_FILE};
 use crate::estimation::flow::cme::{self, CmeError, CmeFlow, ImvFile, Selection};
 use crate::estimation::flow::h264::H264Flow;
@@ -48,11 +50,59 @@ pub struct PipelineArgs {
     /// RANSAC seed.
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Flow estimator: cme (the dataset's CME vectors), sad (block
+    /// Flow source: cme (the dataset's CME vectors), sad (block
     /// matching) or lk (Lucas-Kanade) on the dataset's luma planes
-    /// (luma.raw, written by `piflow sim --luma`).
+    /// (luma.raw, written by `piflow sim --luma`), or h264 (the motion
+    /// vectors of the dataset's `stream.h264`, an H.264 CAVLC stream of
+    /// its frames, one picture per frame: e.g. luma.raw encoded by x264
+    /// Baseline).
     #[arg(long, default_value = "cme")]
-    pub flow: FlowKind,
+    pub flow: FlowSource,
+}
+
+/// Where a replay's motion fields come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FlowSource {
+    /// An estimator on the dataset's CME buffers or luma planes (the
+    /// default: the CME vectors).
+    Estimator(FlowKind),
+    /// The vectors of the dataset's H.264 stream ([`H264_FILE`]).
+    H264,
+}
+
+impl Default for FlowSource {
+    fn default() -> Self {
+        Self::Estimator(FlowKind::default())
+    }
+}
+
+/// The H.264 stream of a dataset's frames that `--flow h264` reads.
+pub const H264_FILE: &str = "stream.h264";
+
+impl std::str::FromStr for FlowSource {
+    type Err = String;
+    /// `h264` or a [`FlowKind`] name.
+    fn from_str(s: &str) -> Result<Self, String> {
+        if s == "h264" {
+            return Ok(Self::H264);
+        }
+        s.parse().map(Self::Estimator).map_err(|_| {
+            let names: Vec<&str> = FlowKind::ALL.iter().map(|k| k.name()).collect();
+            format!(
+                "unknown flow source '{s}' (valid: {}, h264)",
+                names.join(", ")
+            )
+        })
+    }
+}
+
+impl fmt::Display for FlowSource {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Estimator(kind) => write!(f, "{kind}"),
+            Self::H264 => f.write_str("h264"),
+        }
+    }
 }
 
 impl PipelineArgs {
@@ -168,6 +218,8 @@ pub enum ReplayError {
     Io { file: PathBuf, error: io::Error },
     /// A recorded H.264 stream could not be opened or read.
     Source(String),
+    /// A dataset's H.264 stream is missing or does not match its frames.
+    H264 { file: PathBuf, message: String },
 }
 
 impl fmt::Display for ReplayError {
@@ -175,7 +227,9 @@ impl fmt::Display for ReplayError {
         match self {
             Self::Dataset(e) => write!(f, "{e}"),
             Self::Vectors { file, error } => write!(f, "{}: {error}", file.display()),
-            Self::Luma { file, message } => write!(f, "{}: {message}", file.display()),
+            Self::Luma { file, message } | Self::H264 { file, message } => {
+                write!(f, "{}: {message}", file.display())
+            }
             Self::FrameCount {
                 file,
                 imv_frames,
@@ -237,6 +291,8 @@ enum Reader<'a> {
     Cme(CmeFlow, &'a [u8]),
     /// Luma planes, read by a CPU estimator.
     Luma(Box<dyn FlowEstimator>, &'a [u8]),
+    /// An H.264 stream and the byte range of each frame's picture.
+    H264(Box<H264Flow>, Vec<u8>, Vec<(usize, usize)>),
 }
 
 impl<'a> Reader<'a> {
@@ -272,16 +328,46 @@ impl<'a> Reader<'a> {
         Ok(Self::Luma(estimator, rec.luma))
     }
 
-    /// A frame without motion information came: the estimator forgets its
-    /// previous frame; the selection to report.
-    fn reset(&mut self) -> Option<Selection> {
+    /// The vectors of `stream` (frame `i` is its `i`-th picture), for a
+    /// recording of `frames` frames of `width`×`height`; `file` names it.
+    fn h264(stream: Vec<u8>, rec: &Recording<'_>, file: &Path) -> Result<Self, ReplayError> {
+        let bad = |message: String| ReplayError::H264 {
+            file: file.to_path_buf(),
+            message,
+        };
+        let (units, size) = h264file::pictures(&stream).map_err(bad)?;
+        if units.len() != rec.frame_times.len() || size != (rec.width, rec.height) {
+            return Err(bad(format!(
+                "{} pictures of {}×{}, expected {} frames of {}×{}",
+                units.len(),
+                size.0,
+                size.1,
+                rec.frame_times.len(),
+                rec.width,
+                rec.height
+            )));
+        }
+        Ok(Self::H264(Box::default(), stream, units))
+    }
+
+    /// Frame `index` carries no motion information: the estimator forgets
+    /// its previous frame (an H.264 decoder still reads the picture, into
+    /// `field`, which is cleared); the selection to report.
+    fn reset(
+        &mut self,
+        index: usize,
+        field: &mut MotionField,
+    ) -> Result<Option<Selection>, FlowError> {
         match self {
-            Self::Cme(..) => Some(Selection::NoMotionInfo),
-            Self::Luma(flow, _) => {
-                flow.reset();
-                None
+            Self::Cme(..) => return Ok(Some(Selection::NoMotionInfo)),
+            Self::Luma(flow, _) => flow.reset(),
+            Self::H264(flow, stream, units) => {
+                let (start, end) = units[index];
+                flow.estimate(Payload::H264(&stream[start..end]), field)?;
+                field.clear();
             }
         }
+        Ok(None)
     }
 
     /// Frame `index`'s payload into `field`.
@@ -319,6 +405,11 @@ impl<'a> Reader<'a> {
                 )?;
                 Ok(None)
             }
+            Self::H264(flow, stream, units) => {
+                let (start, end) = units[index];
+                flow.estimate(Payload::H264(&stream[start..end]), field)?;
+                Ok(None)
+            }
         }
     }
 }
@@ -330,11 +421,39 @@ pub fn replay_with(
     config: &ProcessorConfig,
     flow: FlowKind,
     dir: &Path,
+    progress: impl FnMut(usize),
+) -> Result<Vec<ReplayRow>, ReplayError> {
+    check_recording(rec, dir)?;
+    let reader = Reader::new(rec, config, flow, dir)?;
+    replay_reader(rec, config, reader, dir, progress)
+}
+
+/// Runs the pipeline over every frame interval of `rec` with the vectors
+/// of `stream`, an H.264 stream of its frames (one picture per frame).
+pub fn replay_stream(
+    rec: &Recording<'_>,
+    config: &ProcessorConfig,
+    stream: Vec<u8>,
+    dir: &Path,
+    progress: impl FnMut(usize),
+) -> Result<Vec<ReplayRow>, ReplayError> {
+    check_recording(rec, dir)?;
+    let reader = Reader::h264(stream, rec, &dir.join(H264_FILE))?;
+    replay_reader(rec, config, reader, dir, progress)
+}
+
+/// The frame loop of a replay, reading the fields from `reader`.
+fn replay_reader(
+    rec: &Recording<'_>,
+    config: &ProcessorConfig,
+    mut reader: Reader<'_>,
+    dir: &Path,
     mut progress: impl FnMut(usize),
 ) -> Result<Vec<ReplayRow>, ReplayError> {
-    let imv_file = dir.join("vectors.imv");
-    check_recording(rec, dir)?;
-    let mut reader = Reader::new(rec, config, flow, dir)?;
+    let imv_file = match reader {
+        Reader::H264(..) => dir.join(H264_FILE),
+        _ => dir.join("vectors.imv"),
+    };
     let mut processor = Box::new(FrameProcessor::new(*config));
     let mut frame = SensorFrame::boxed();
     let mut rows = Vec::with_capacity(rec.frame_times.len());
@@ -345,19 +464,18 @@ pub fn replay_with(
         frame.t_us = t;
         let start = Instant::now();
         let selection = if rec.motion.get(index).copied().unwrap_or(true) {
-            reader
-                .estimate(rec, index, &mut frame.field)
-                .map_err(|error| ReplayError::Flow {
-                    file: imv_file.clone(),
-                    frame: index,
-                    error,
-                })?
+            reader.estimate(rec, index, &mut frame.field)
         } else {
             // As the daemon does: no estimate from the frame, and the next
             // one does not pair with the one before.
             frame.field.clear();
-            reader.reset()
-        };
+            reader.reset(index, &mut frame.field)
+        }
+        .map_err(|error| ReplayError::Flow {
+            file: imv_file.clone(),
+            frame: index,
+            error,
+        })?;
         let estimate = processor.process(&frame);
         let elapsed_us = start.elapsed().as_secs_f64() * 1e6;
         if let Some(estimate) = estimate {
@@ -464,7 +582,17 @@ pub fn load_and_replay(
     let rec = Recording::from_dataset(&ds);
     let bar = progress_bar(ds.frame_times.len().saturating_sub(1));
     let config = args.config(rec.camera);
-    let rows = replay_with(&rec, &config, args.flow, dir, |_| bar.inc(1))?;
+    let rows = match args.flow {
+        FlowSource::Estimator(kind) => replay_with(&rec, &config, kind, dir, |_| bar.inc(1))?,
+        FlowSource::H264 => {
+            let file = dir.join(H264_FILE);
+            let stream = std::fs::read(&file).map_err(|e| ReplayError::H264 {
+                message: format!("{e} (`--flow h264` reads an H.264 stream of the frames there)"),
+                file,
+            })?;
+            replay_stream(&rec, &config, stream, dir, |_| bar.inc(1))?
+        }
+    };
     bar.finish_and_clear();
     Ok((ds, rows))
 }
@@ -551,7 +679,7 @@ mod tests {
             max_sad: None,
             threshold: None,
             seed: None,
-            flow: FlowKind::Cme,
+            flow: FlowSource::Estimator(FlowKind::Cme),
         };
         let rows = replay_h264(&stream, &args).unwrap();
         assert!(rows.len() >= 22, "{} rows", rows.len());
@@ -574,6 +702,40 @@ mod tests {
         assert!(moving.iter().all(|r| r.estimate.quality > 0));
         let missing = replay_h264(&dir.path().join("none.h264"), &args).unwrap_err();
         assert!(missing.to_string().contains("none.h264"), "{missing}");
+    }
+
+    #[test]
+    fn a_datasets_h264_stream_replays_against_its_frames() {
+        let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/h264");
+        let stream = std::fs::read(fixtures.join("translate.h264")).unwrap();
+        let times: Vec<Micros> = (0..24).map(|i| i * 33_333).collect();
+        let imv = vec![0u8; cme::frame_bytes(256, 192) * 24];
+        let mut rec = recording(&times, &imv);
+        (rec.width, rec.height, rec.camera) = (256, 192, CameraModel::camera_v2(256, 192));
+        let config = default_processor(rec.camera);
+        let rows = replay_stream(&rec, &config, stream.clone(), Path::new("/d"), |_| {}).unwrap();
+        assert_eq!(rows.len(), 23);
+        // The camera moves by (1.3, −0.7) px per frame (see above).
+        let fx = rec.camera.intrinsics.fx;
+        let mean_y = rows[1..]
+            .iter()
+            .map(|r| r.estimate.flow_rad[1].abs())
+            .sum::<f32>()
+            / 22.0;
+        assert!((mean_y - 1.3 / fx).abs() < 0.05 * 1.3 / fx, "{mean_y}");
+        // A stream of other frames is refused, naming it.
+        let err = replay_stream(
+            &rec,
+            &config,
+            stream[..stream.len() / 2].to_vec(),
+            Path::new("/d"),
+            |_| {},
+        )
+        .unwrap_err();
+        assert!(err.to_string().starts_with("/d/stream.h264:"), "{err}");
+        assert!("h264".parse::<FlowSource>() == Ok(FlowSource::H264));
+        assert!("lk".parse::<FlowSource>() == Ok(FlowSource::Estimator(FlowKind::Lk)));
+        assert!("x".parse::<FlowSource>().unwrap_err().contains("h264"));
     }
 
     fn recording<'a>(times: &'a [Micros], imv: &'a [u8]) -> Recording<'a> {

@@ -495,11 +495,13 @@ def heat(ax, lines, rows, cols, row_key, col_key, metric, bar_of, title):
                   fontsize=6, rotation=45)
     ax.set_yticks(range(len(rows)), [f"{r:g}" if isinstance(r, float) else str(r) for r in rows],
                   fontsize=6)
-    ax.set_title(title, fontsize=7)
+    ax.set_title(title, fontsize=9)
     return im
 
 
 def plot(lines, file):
+    """Heatmaps, one row per flow source: the median error / bar of the
+    velocity, yaw and drift by altitude x texture, then by fps x noise."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -509,17 +511,22 @@ def plot(lines, file):
     metrics = [("vel_err_mean_mps", lambda l: VEL_BAR, "velocity"),
                ("yaw_err_mean_deg", lambda l: YAW_BAR[l["noise"]], "yaw"),
                ("drift_pct", lambda l: DRIFT_BAR[l["trajectory"]], "drift")]
-    fig, axes = plt.subplots(len(flows), 6, figsize=(22, 3.2 * len(flows)), squeeze=False)
+    fig, axes = plt.subplots(len(flows), 6, figsize=(19, 2.9 * len(flows)), squeeze=False,
+                             gridspec_kw={"width_ratios": [7, 7, 7, 2.6, 2.6, 2.6]},
+                             constrained_layout=True)
     im = None
     for r, flow in enumerate(flows):
         sel = [l for l in lines if l["flow"] == flow]
         for c, (metric, bar_of, name) in enumerate(metrics):
+            top = r == 0
             im = heat(axes[r][c], sel, ALTITUDES, TEXTURES, "altitude", "texture", metric, bar_of,
-                      f"{flow}: {name} / bar, altitude m × texture")
+                      f"{name}: altitude m × texture" if top else "")
             heat(axes[r][c + 3], sel, FPS, NOISES, "fps", "noise", metric, bar_of,
-                 f"{flow}: {name} / bar, fps × noise")
-    fig.colorbar(im, ax=axes, shrink=0.6, label="median error / bar (>1 fails; cells counted)")
-    fig.savefig(file, dpi=90)
+                 f"{name}: fps × noise" if top else "")
+        axes[r][0].set_ylabel(f"{flow}\naltitude m", fontsize=9)
+        axes[r][3].set_ylabel("fps", fontsize=7)
+    fig.colorbar(im, ax=axes, shrink=0.5, label="median error / bar (> 1 fails); (n) cells")
+    fig.savefig(file, dpi=80)
 
 
 def report(args):

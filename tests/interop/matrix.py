@@ -10,9 +10,12 @@ seeds x flow sources, through `piflow sim` and `piflow eval`.
 through PyAV into the dataset's `stream.h264`, evaluates it with every flow
 source (`piflow eval --flow cme|sad|lk|h264 --json --per-frame`), appends
 one JSON line per scenario and flow source to the results file and deletes
-the dataset. A scenario whose lines are all in the results file is not run
-again, so an interrupted run resumes where it stopped; each line is written
-and flushed as soon as it is known.
+the dataset. A scenario whose lines are all in the results file, made by
+the same piflow binary (each line names its build: the first 12 hex digits
+of the binary's SHA-256), is not run again, so an interrupted run resumes
+where it stopped, and a rebuilt binary starts afresh in the same file;
+each line is written and flushed as soon as it is known. `report` reads
+the lines of one build (by default that of the last line).
 
 The full product (4 x 7 x 2 x 5 x 3 x seeds x 4) is too big for a small
 machine, so the cells are:
@@ -37,6 +40,7 @@ results into the Markdown tables of the README and a PNG of where it fails.
 
 import argparse
 import concurrent.futures
+import hashlib
 import itertools
 import json
 import os
@@ -276,13 +280,21 @@ def run_scenario(args, s, flows):
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def done_keys(results):
+def build_id(piflow):
+    """The first 12 hex digits of the binary's SHA-256: which build made a line."""
+    return hashlib.sha256(Path(piflow).read_bytes()).hexdigest()[:12]
+
+
+def done_keys(results, build):
+    """The flow sources done per scenario key by `build` (lines of other
+    builds do not count: a changed binary runs everything again)."""
     done = {}
     if results.exists():
         for text in results.read_text().splitlines():
             if text.strip():
                 line = json.loads(text)
-                done.setdefault(line["key"], set()).add(line["flow"])
+                if line.get("build") == build:
+                    done.setdefault(line["key"], set()).add(line["flow"])
     return done
 
 
@@ -290,10 +302,11 @@ def run(args):
     results = Path(args.results)
     results.parent.mkdir(parents=True, exist_ok=True)
     flows = args.flows.split(",")
-    done = done_keys(results)
+    build = build_id(args.piflow)
+    done = done_keys(results, build)
     todo = [s for s in design(args) if not set(flows) <= done.get(key(s), set())]
-    print(f"{len(todo)} scenarios to run ({len(design(args)) - len(todo)} already in {results})",
-          flush=True)
+    print(f"{len(todo)} scenarios to run ({len(design(args)) - len(todo)} already in {results}"
+          f" from build {build})", flush=True)
     lock = threading.Lock()
     failures = 0
     with concurrent.futures.ThreadPoolExecutor(max_workers=args.jobs) as pool:
@@ -310,7 +323,7 @@ def run(args):
                 continue
             with lock, results.open("a") as f:
                 for line in lines:
-                    f.write(json.dumps(line) + "\n")
+                    f.write(json.dumps({**line, "build": build}) + "\n")
                 f.flush()
                 os.fsync(f.fileno())
             summary = " ".join(f"{l['flow']}:{'ok' if l['pass'] else 'FAIL'}" for l in lines)
@@ -321,9 +334,12 @@ def run(args):
 # ---------------------------------------------------------------- report
 
 
-def load(results):
+def load(results, build=None):
+    """The lines of `build` (default: the build that made the last line);
+    of a key and flow source, the last line wins."""
     lines = [json.loads(t) for t in Path(results).read_text().splitlines() if t.strip()]
-    # The last line of a key and flow wins (a re-run replaces).
+    build = build or (lines[-1].get("build") if lines else None)
+    lines = [l for l in lines if l.get("build") == build]
     return list({(l["key"], l["flow"]): l for l in lines}.values())
 
 
@@ -384,9 +400,10 @@ def failing(lines):
 
 
 def quality_table(lines, flows):
-    out = ["| flow | cells | Spearman(quality, vel. err) median [range] | Pearson median "
+    out = ["| flow | cells | per frame: Spearman(quality, vel. err) median [range] | Pearson median "
+           "| across cells: Spearman(mean quality, vel. err mean) "
            "| quality of passing cells | quality of failing cells | valid % of failing cells |",
-           "|---|---|---|---|---|---|---|"]
+           "|---|---|---|---|---|---|---|---|"]
     for flow in flows:
         sel = [l for l in lines if l["flow"] == flow]
         if not sel:
@@ -396,7 +413,11 @@ def quality_table(lines, flows):
         ok = [l["quality_mean"] for l in sel if l["pass"]]
         bad = [l for l in sel if not l["pass"]]
         rng = f" [{min(sp):.2f}, {max(sp):.2f}]" if sp else ""
+        q = np.array([l["quality_mean"] for l in sel])
+        e = np.array([l["vel_err_mean_mps"] for l in sel])
+        across = correlation(ranks(q), ranks(e))
         out.append(f"| {flow} | {len(sel)} | {fmt(median(sp), 2)}{rng} | {fmt(median(pe), 2)} "
+                   f"| {fmt(across, 2)} "
                    f"| {fmt(np.mean(ok) if ok else None, 0)} "
                    f"| {fmt(np.mean([l['quality_mean'] for l in bad]) if bad else None, 0)} "
                    f"| {fmt(np.mean([100 * l['valid_frac'] for l in bad]) if bad else None, 0)} |")
@@ -455,11 +476,14 @@ def markdown(lines):
     flows = [f for f in FLOWS if any(l["flow"] == f for l in lines)]
     scenarios = {l["key"] for l in lines}
     passed = sum(l["pass"] for l in lines)
+    builds = sorted({l.get("build") for l in lines})
     md = [f"{len(scenarios)} scenarios, {len(lines)} cells (scenario × flow source), "
-          f"{passed} pass every bar, {len(lines) - passed} fail.", "",
+          f"{passed} pass every bar, {len(lines) - passed} fail (piflow build "
+          f"{', '.join(map(str, builds))}).", "",
           "By factor level (medians over the cells at that level):", ""]
     md += level_summary(lines, flows)
-    md += ["", "Quality against the velocity error (per frame, scored frames with a velocity):", ""]
+    md += ["", "Quality against the velocity error (per frame: over each cell's scored frames "
+           "with a velocity, one coefficient per cell; across cells: one point per cell):", ""]
     md += quality_table(lines, flows)
     md += ["", "H.264 (x264 Baseline, quarter-pel vectors) beside CME on the same datasets "
            "(squares and circles at 0.46 m, 30 fps):", ""]
@@ -530,7 +554,7 @@ def plot(lines, file):
 
 
 def report(args):
-    lines = load(args.results)
+    lines = load(args.results, args.build)
     text = markdown(lines)
     if args.markdown:
         Path(args.markdown).write_text(text)
@@ -560,6 +584,7 @@ def main():
     p.add_argument("--results", default=str(DEFAULT_RESULTS))
     p.add_argument("--markdown", help="write the tables here (stdout otherwise)")
     p.add_argument("--plot", help="write the heatmaps here (PNG)")
+    p.add_argument("--build", help="the lines of this build (default: that of the last line)")
     e = sub.add_parser("encode", help="(internal) encode DIR/luma.raw into DIR/stream.h264")
     e.add_argument("dir", type=Path)
     args = ap.parse_args()

@@ -1,7 +1,8 @@
 //! Frame sources for the daemon: a video backend (dataset replay, a
-//! recorded H.264 stream, the simulated rig with the `sim` feature, the
-//! Raspberry Pi camera with the `mmal` feature) combined with the flow
-//! estimator of what it captures (CME buffers or H.264 access units).
+//! recorded H.264 stream, the simulated rig with the `sim` feature, a V4L2
+//! camera, a V4L2 camera through a V4L2 H.264 encoder, the Raspberry Pi
+//! camera with the `mmal` feature) combined with the flow estimator of
+//! what it captures (CME buffers, H.264 access units or luma planes).
 //!
 //! A [`FrameSource`] delivers one [`SensorFrame`] per camera frame: the
 //! motion field, and the gyro samples and range readings recorded with it
@@ -16,10 +17,11 @@ use std::time::Duration;
 use crate::camera::mmal::MmalBackend;
 use crate::camera::mmal::MmalOptions;
 use crate::camera::v4l2::{V4l2Backend, V4l2Config};
+use crate::camera::v4l2m2m::{M2mBackend, M2mConfig};
 pub use crate::camera::SourceError;
 use crate::camera::{
     CameraControls, CameraCounters, CameraNotice, CameraSpec, H264FileBackend, PayloadKind,
-    ReplayBackend, VideoBackend, VideoFrame,
+    ReplayBackend, StreamStats, VideoBackend, VideoFrame,
 };
 use crate::estimation::flow::h264::H264Flow;
 use crate::estimation::flow::{FlowEstimator, FlowKind};
@@ -74,6 +76,12 @@ pub trait FrameSource: Send {
     /// later starts); other sources ignore them.
     fn set_controls(&mut self, _controls: &CameraControls) -> Result<(), SourceError> {
         Ok(())
+    }
+
+    /// What the bitstream estimator and a hardware encoder counted (any
+    /// source, live or not).
+    fn stream_stats(&self) -> StreamStats {
+        StreamStats::default()
     }
 }
 
@@ -141,6 +149,13 @@ impl FrameSource for CameraSource {
     fn set_controls(&mut self, controls: &CameraControls) -> Result<(), SourceError> {
         self.backend.set_controls(controls)
     }
+
+    fn stream_stats(&self) -> StreamStats {
+        StreamStats {
+            h264: self.flow.h264_stats(),
+            m2m: self.backend.encoder_counters(),
+        }
+    }
 }
 
 /// The camera parameters a PARAM_SET of which is checked against the
@@ -199,6 +214,10 @@ pub enum SourceSpec {
     /// planes, read by a CPU flow estimator (see [`V4l2Config::parse`]);
     /// unset size and rate come from the camera settings.
     V4l2(String),
+    /// `v4l2m2m:/dev/videoN[,capture=/dev/videoM,key=value...]` — a V4L2
+    /// capture device's frames through a V4L2 H.264 encoder, read by the
+    /// bitstream-vector estimator (see [`M2mConfig::parse`]).
+    V4l2m2m(String),
     /// `mmal[:width=W,height=H,fps=F]` — the Raspberry Pi camera; unset
     /// options come from the camera settings. Only in builds with the
     /// `mmal` feature.
@@ -208,10 +227,11 @@ pub enum SourceSpec {
 
 /// What `--source` accepts, for error messages.
 const SOURCES: &str = if cfg!(feature = "sim") {
-    "sim:TRAJECTORY[,key=value...], replay:DIR, h264:FILE, v4l2:/dev/videoN[,key=value...] \
-     or mmal[:width=W,height=H,fps=F]"
+    "sim:TRAJECTORY[,key=value...], replay:DIR, h264:FILE, v4l2:/dev/videoN[,key=value...], \
+     v4l2m2m:/dev/videoN[,key=value...] or mmal[:width=W,height=H,fps=F]"
 } else {
-    "replay:DIR, h264:FILE, v4l2:/dev/videoN[,key=value...] or mmal[:width=W,height=H,fps=F]"
+    "replay:DIR, h264:FILE, v4l2:/dev/videoN[,key=value...], v4l2m2m:/dev/videoN[,key=value...] \
+     or mmal[:width=W,height=H,fps=F]"
 };
 
 /// Parses the options of an `mmal` source (after `mmal:`).
@@ -235,6 +255,11 @@ impl std::str::FromStr for SourceSpec {
                 return Err("replay: needs a dataset directory".into());
             }
             return Ok(Self::Replay(PathBuf::from(dir)));
+        }
+        if let Some(spec) = s.strip_prefix("v4l2m2m:") {
+            // The syntax now; size and rate against the settings at open.
+            M2mConfig::parse(spec, 480, 480, 30.0)?;
+            return Ok(Self::V4l2m2m(spec.to_string()));
         }
         if let Some(spec) = s.strip_prefix("v4l2:") {
             // The syntax now; size and rate against the settings at open.
@@ -368,6 +393,18 @@ pub fn open(
             let size = (config.width, config.height);
             (Box::new(V4l2Backend::new(config)), size)
         }
+        SourceSpec::V4l2m2m(spec) => {
+            if luma {
+                return Err(SourceError(format!(
+                    "v4l2m2m: the encoder's stream is read by its own motion vectors, not by \
+                     the {flow} estimator (use --flow cme)"
+                )));
+            }
+            let config = M2mConfig::parse(spec, camera.width, camera.height, camera.fps)
+                .map_err(SourceError)?;
+            let size = (config.capture.width, config.capture.height);
+            (Box::new(M2mBackend::new(config)), size)
+        }
         #[cfg(feature = "mmal")]
         SourceSpec::Mmal(options) => {
             if luma {
@@ -473,6 +510,29 @@ mod tests {
         let mut frame = SensorFrame::boxed();
         let e = source.next_frame(&mut frame).unwrap_err();
         assert!(e.0.contains("/dev/no-such-video"), "{e}");
+    }
+
+    #[test]
+    fn v4l2m2m_sources_are_read_by_their_vectors_and_opened_at_the_first_frame() {
+        let spec: SourceSpec = "v4l2m2m:/dev/no-such-encoder,capture=/dev/no-such-video"
+            .parse()
+            .unwrap();
+        let SourceSpec::V4l2m2m(text) = &spec else {
+            panic!("{spec:?}");
+        };
+        assert_eq!(text, "/dev/no-such-encoder,capture=/dev/no-such-video");
+        let e = "v4l2m2m:/dev/video11,gop=0"
+            .parse::<SourceSpec>()
+            .unwrap_err();
+        assert!(e.contains("gop"), "{e}");
+        let camera = crate::app::settings::Settings::from_params(&Default::default()).camera;
+        let e = open(&spec, FlowKind::Sad, &camera).err().unwrap();
+        assert!(e.0.contains("--flow cme"), "{e}");
+        let mut source = open(&spec, FlowKind::Cme, &camera).expect("opened lazily");
+        assert!(source.live());
+        let mut frame = SensorFrame::boxed();
+        let e = source.next_frame(&mut frame).unwrap_err();
+        assert!(e.0.contains("/dev/no-such-encoder"), "{e}");
     }
 
     #[test]

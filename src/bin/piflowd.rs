@@ -40,7 +40,11 @@ struct Cli {
     /// IMAGE_WIDTH, IMAGE_HEIGHT and CAM_FPS);
     /// `v4l2:/dev/videoN[,width=W,height=H,fps=F,format=GREY|YUYV|NV12|YU12,exposure=US,ctrl.NAME=V]`
     /// is a V4L2 capture device (USB cameras too) read with `--flow sad`
-    /// or `--flow lk`.
+    /// or `--flow lk`;
+    /// `v4l2m2m:/dev/videoN[,capture=/dev/videoM,input=NV12|YU12,gop=N,level=L,bitrate=BPS,…]`
+    /// feeds that capture device (default /dev/video0, with its options)
+    /// into a V4L2 H.264 encoder (the Pi's is /dev/video11) and reads the
+    /// encoder's motion vectors.
     #[arg(long, value_name = "SOURCE")]
     source: Option<String>,
     /// Flow estimator: `cme` (the encoder's vectors, the default), `sad`

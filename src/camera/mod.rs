@@ -12,9 +12,11 @@ pub mod h264file;
 pub mod mmal;
 pub mod replay;
 pub mod v4l2;
+pub mod v4l2m2m;
 
 use std::fmt;
 
+use crate::estimation::flow::h264::H264Stats;
 use crate::estimation::flow::Payload;
 use crate::estimation::frame::SensorFrame;
 use crate::estimation::motion::camera::{CameraModel, Intrinsics};
@@ -203,6 +205,22 @@ pub trait VideoBackend: Send {
     fn set_controls(&mut self, _controls: &CameraControls) -> Result<(), SourceError> {
         Ok(())
     }
+
+    /// A hardware encoder's counters, for backends that feed one.
+    fn encoder_counters(&self) -> Option<v4l2m2m::M2mCounters> {
+        None
+    }
+}
+
+/// What the bitstream estimator and a hardware encoder counted, for the
+/// sources that have them (sent as NAMED_VALUE_INT with the link
+/// statistics).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct StreamStats {
+    /// The H.264 decoder's counts (`h264:` and `v4l2m2m:` sources).
+    pub h264: Option<H264Stats>,
+    /// The encoder's counts (`v4l2m2m:` sources).
+    pub m2m: Option<v4l2m2m::M2mCounters>,
 }
 
 /// Puts the samples of `gyro` and `range` taken in (`t_prev`, `t`] into

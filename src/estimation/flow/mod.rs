@@ -140,6 +140,12 @@ pub trait FlowEstimator: Send {
     /// Forgets the previous frame (a frame without motion information came
     /// in between): the next payload starts a new pair.
     fn reset(&mut self) {}
+
+    /// What the bitstream decoder counted, for estimators that read H.264.
+    #[cfg(feature = "std")]
+    fn h264_stats(&self) -> Option<h264::H264Stats> {
+        None
+    }
 }
 
 /// The flow estimators a frame source can run (`--flow`).

@@ -682,6 +682,10 @@ impl H264Flow {
 }
 
 impl FlowEstimator for H264Flow {
+    fn h264_stats(&self) -> Option<H264Stats> {
+        Some(self.decoder.stats())
+    }
+
     fn estimate(&mut self, payload: Payload<'_>, field: &mut MotionField) -> Result<(), FlowError> {
         let Payload::H264(bytes) = payload else {
             return Err(FlowError::Unsupported {
@@ -706,4 +710,27 @@ impl FlowEstimator for H264Flow {
 /// sets, SEI or access unit delimiter before it.
 pub fn access_units(stream: &[u8]) -> impl Iterator<Item = &[u8]> {
     nal::access_units(stream)
+}
+
+/// Whether an access unit holds a coded picture (a slice NAL unit), not
+/// only parameter sets, SEI or delimiters (the header some encoders send
+/// in a buffer of its own).
+pub fn holds_picture(access_unit: &[u8]) -> bool {
+    nal::units(access_unit).any(|unit| unit.first().is_some_and(|b| matches!(b & 0x1f, 1..=5)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parameter_sets_alone_hold_no_picture() {
+        let sps_pps = [0, 0, 0, 1, 0x67, 0x42, 0, 0, 0, 1, 0x68, 0xce];
+        assert!(!holds_picture(&sps_pps));
+        assert!(!holds_picture(&[]));
+        let mut idr = sps_pps.to_vec();
+        idr.extend_from_slice(&[0, 0, 1, 0x65, 0x88]);
+        assert!(holds_picture(&idr));
+        assert!(holds_picture(&[0, 0, 1, 0x41, 0x9a]), "a non-IDR slice");
+    }
 }

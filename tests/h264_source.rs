@@ -117,3 +117,23 @@ fn a_cabac_recording_is_refused_when_opened() {
         .expect("refused");
     assert!(e.0.contains("CABAC"), "{e}");
 }
+
+#[path = "common/named.rs"]
+mod named;
+
+#[test]
+fn the_decoders_counters_reach_the_link() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let stream = recording(dir.path(), 24);
+    let source = open(&SourceSpec::H264(stream), FlowKind::Cme, &camera()).expect("source");
+    let sent = named::named_values(Box::new(source), 3);
+    for (name, value) in [
+        ("H264_AU", 24),
+        ("H264_INTER", 23),
+        ("H264_INTRA", 1),
+        ("H264_ERR", 0),
+    ] {
+        assert_eq!(named::last(&sent, name), Some(value), "{name}: {sent:?}");
+    }
+    assert_eq!(named::last(&sent, "M2M_IN"), None, "no encoder: {sent:?}");
+}

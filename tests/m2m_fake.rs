@@ -794,3 +794,30 @@ fn an_input_format_the_encoder_lacks_is_refused_naming_its_own() {
         "{error}"
     );
 }
+
+#[path = "common/named.rs"]
+mod named;
+
+#[test]
+fn the_encoders_and_the_decoders_counters_reach_the_link() {
+    let model = Model {
+        fault: Fault::ErrorFlag(5),
+        ..Model::default()
+    };
+    let (backend, _) = encoder_backend(model, 20);
+    let sent = named::named_values(Box::new(camera_source(backend)), 3);
+    for (name, value) in [
+        ("M2M_OPENS", 1),
+        ("M2M_IN", 20),
+        ("M2M_OUT", 19),
+        ("M2M_BUFERR", 1),
+        ("M2M_LOST", 0),
+        ("M2M_STALL", 0),
+        ("H264_AU", 19),
+        ("H264_INTER", 18),
+        ("H264_INTRA", 1),
+        ("H264_ERR", 0),
+    ] {
+        assert_eq!(named::last(&sent, name), Some(value), "{name}: {sent:?}");
+    }
+}

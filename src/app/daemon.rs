@@ -39,7 +39,9 @@ use crate::app::output::{FlowOutput, Latencies, LatencySummary, LiveOutput};
 use crate::app::record::{RecordHook, RecordStats};
 use crate::app::settings::{camera_controls, OutputPlan, OutputSettings, Settings};
 use crate::app::source::{self, FrameSource, SensorFrame};
-use crate::camera::{CameraControls, CameraCounters, CameraSpec};
+use crate::camera::v4l2m2m::M2mCounters;
+use crate::camera::{CameraControls, CameraCounters, CameraSpec, StreamStats};
+use crate::estimation::flow::h264::H264Stats;
 use crate::estimation::frame::{FrameProcessor, ProcessorConfig};
 use crate::estimation::time::Micros;
 use crate::link::autopilot::AutopilotDetector;
@@ -179,6 +181,7 @@ pub fn run_with_source(
     let frames_stop = Arc::new(AtomicBool::new(false));
     let camera_alive = Arc::new(AtomicBool::new(source.is_some()));
     let camera_counters = Arc::new(Mutex::new(None));
+    let stream_stats = Arc::new(Mutex::new(StreamStats::default()));
     // Real sensors report their own state changes; the data watch covers
     // the sensors that come with the frame source.
     let data_watch = (
@@ -223,6 +226,7 @@ pub fn run_with_source(
                 stop: Arc::clone(&frames_stop),
                 alive: Arc::clone(&camera_alive),
                 counters: Arc::clone(&camera_counters),
+                stream_stats: Arc::clone(&stream_stats),
                 found: Arc::clone(&camera_found),
                 camera_focal: None,
                 applied: live.camera,
@@ -250,6 +254,7 @@ pub fn run_with_source(
             .map(|d| monotonic_us() + d.as_micros() as Micros),
         camera_alive,
         camera_counters,
+        stream_stats,
         sensors: sensor_monitor,
         live,
         shared_live,
@@ -292,6 +297,9 @@ struct ServiceLoop {
     camera_alive: Arc<AtomicBool>,
     /// A live camera's counters, as the frame thread last saw them.
     camera_counters: Arc<Mutex<Option<CameraCounters>>>,
+    /// The bitstream estimator's and the encoder's counters, as the frame
+    /// thread last saw them.
+    stream_stats: Arc<Mutex<StreamStats>>,
     /// The real sensors: their changes are reported, a missing one makes
     /// HEARTBEAT CRITICAL.
     sensors: SensorMonitor,
@@ -495,7 +503,40 @@ impl ServiceLoop {
         for (name, value) in camera.iter().flat_map(camera_counters) {
             outbox.broadcast(&messages::named_int(ms, name, value));
         }
+        let stream = self.stream_stats.lock().map(|s| *s).unwrap_or_default();
+        let h264 = stream.h264.iter().flat_map(h264_counters);
+        for (name, value) in h264.chain(stream.m2m.iter().flat_map(m2m_counters)) {
+            outbox.broadcast(&messages::named_int(ms, name, value));
+        }
     }
+}
+
+/// The H.264 decoder's counters as NAMED_VALUE_INT names and values.
+fn h264_counters(s: &H264Stats) -> [(&'static str, i64); 4] {
+    let n = |v: u64| i64::try_from(v).unwrap_or(i64::MAX);
+    [
+        ("H264_AU", n(s.access_units)),
+        ("H264_INTER", n(s.inter)),
+        ("H264_INTRA", n(s.intra)),
+        ("H264_ERR", n(s.errors)),
+    ]
+}
+
+/// A hardware encoder's counters as NAMED_VALUE_INT names and values.
+fn m2m_counters(c: &M2mCounters) -> [(&'static str, i64); 10] {
+    let n = |v: u64| i64::try_from(v).unwrap_or(i64::MAX);
+    [
+        ("M2M_OPENS", n(c.opens)),
+        ("M2M_IN", n(c.frames_in)),
+        ("M2M_OUT", n(c.frames_out)),
+        ("M2M_LOST", n(c.lost)),
+        ("M2M_NOPTS", n(c.unpaired)),
+        ("M2M_BUFERR", n(c.buffer_errors)),
+        ("M2M_BIG", n(c.oversize)),
+        ("M2M_HDR", n(c.headers)),
+        ("M2M_STALL", n(c.stalls)),
+        ("M2M_FAIL", n(c.failures)),
+    ]
 }
 
 /// A live camera's counters as NAMED_VALUE_INT names (≤ 10 characters)
@@ -533,6 +574,8 @@ struct FrameWorker {
     alive: Arc<AtomicBool>,
     /// Where the camera's counters go for the service thread.
     counters: Arc<Mutex<Option<CameraCounters>>>,
+    /// Where the bitstream estimator's and encoder's counters go.
+    stream_stats: Arc<Mutex<StreamStats>>,
     /// The camera found, for the service thread's PARAM_SET check.
     found: Arc<Mutex<Option<&'static CameraSpec>>>,
     /// A live camera's own focal lengths (px), which OPTICAL_FLOW's
@@ -560,6 +603,7 @@ impl FrameWorker {
         while !self.stop.load(Ordering::Relaxed) {
             let next = self.source.next_frame(&mut frame);
             self.camera_news(&mut processor);
+            self.publish_stream_stats();
             match next {
                 Ok(true) => self.back(&mut backoff),
                 Ok(false) => {
@@ -665,6 +709,18 @@ impl FrameWorker {
         }
         if let (Some(spec), Ok(mut found)) = (self.source.spec(), self.found.lock()) {
             *found = Some(spec);
+        }
+    }
+
+    /// Hands the source's stream counters to the service thread, when it
+    /// has any.
+    fn publish_stream_stats(&mut self) {
+        let stats = self.source.stream_stats();
+        if stats == StreamStats::default() {
+            return;
+        }
+        if let Ok(mut shared) = self.stream_stats.lock() {
+            *shared = stats;
         }
     }
 
@@ -866,6 +922,42 @@ mod tests {
             assert!(name.len() <= 10, "{name}");
             assert!(named[..i].iter().all(|(n, _)| n != name), "{name} twice");
         }
+    }
+
+    #[test]
+    fn stream_counters_have_short_names_distinct_from_the_others() {
+        let h = H264Stats {
+            access_units: 1,
+            inter: 2,
+            intra: 3,
+            errors: 4,
+        };
+        let m = M2mCounters {
+            opens: 5,
+            frames_in: 6,
+            frames_out: 7,
+            lost: 8,
+            unpaired: 9,
+            buffer_errors: 10,
+            oversize: 11,
+            headers: 12,
+            stalls: 13,
+            failures: 14,
+        };
+        let mut named: Vec<(&str, i64)> = h264_counters(&h).to_vec();
+        named.extend(m2m_counters(&m));
+        let values: Vec<i64> = named.iter().map(|&(_, v)| v).collect();
+        assert_eq!(values, (1..=14).collect::<Vec<i64>>());
+        named.extend(camera_counters(&CameraCounters::default()));
+        for (i, (name, _)) in named.iter().enumerate() {
+            assert!(name.len() <= 10, "{name}");
+            assert!(named[..i].iter().all(|(n, _)| n != name), "{name} twice");
+        }
+        let huge = H264Stats {
+            access_units: u64::MAX,
+            ..H264Stats::default()
+        };
+        assert_eq!(h264_counters(&huge)[0].1, i64::MAX);
     }
 
     #[test]

@@ -31,6 +31,9 @@ use piflow::estimation::flow::{FlowEstimator, MotionField, Payload};
 use piflow::estimation::frame::SensorFrame;
 use piflow::estimation::motion::camera::CameraModel;
 
+mod common;
+use common::alloc_counter::allocations;
+
 const W: u32 = 256;
 const H: u32 = 192;
 /// The model's row pitch: wider than a row, as real encoders align it.
@@ -253,13 +256,13 @@ impl FakeEncoder {
                 continue;
             }
             let raw = self.queued[0].pop_front().unwrap();
-            self.check_raw(&self.buffers[0][raw as usize].clone());
+            self.check_raw(&self.buffers[0][raw as usize]);
             self.done[0].push_back(raw);
             let stamp = self.buffers[0][raw as usize].timestamp;
-            let unit = self.units[self.coded % self.units.len()].clone();
+            let unit = &self.units[self.coded % self.units.len()];
             let out = self.queued[1].pop_front().unwrap();
             let b = &mut self.buffers[1][out as usize];
-            b.planes[0][..unit.len()].copy_from_slice(&unit);
+            b.planes[0][..unit.len()].copy_from_slice(unit);
             b.bytesused = unit.len() as u32;
             b.timestamp = stamp;
             b.flags = if self.coded == 0 {
@@ -793,6 +796,22 @@ fn an_input_format_the_encoder_lacks_is_refused_naming_its_own() {
         error.contains("takes RGB3 as input, not NV12 or YU12"),
         "{error}"
     );
+}
+
+#[test]
+fn the_frame_path_allocates_nothing_once_warm() {
+    let (backend, _) = encoder_backend(Model::default(), 24);
+    let mut source = camera_source(backend);
+    let mut frame = SensorFrame::boxed();
+    for _ in 0..8 {
+        assert!(source.next_frame(&mut frame).expect("frame"));
+    }
+    let before = allocations();
+    for _ in 8..24 {
+        assert!(source.next_frame(&mut frame).expect("frame"));
+        assert!(!frame.field.vectors.is_empty());
+    }
+    assert_eq!(allocations() - before, 0, "allocations over 16 frames");
 }
 
 #[path = "common/named.rs"]

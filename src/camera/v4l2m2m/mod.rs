@@ -434,6 +434,27 @@ mod tests {
     }
 
     #[test]
+    fn a_missing_encoder_or_a_file_that_is_none_is_named_and_retried() {
+        let dir = tempfile::tempdir().unwrap();
+        let plain = dir.path().join("video11");
+        std::fs::write(&plain, b"").unwrap();
+        for (node, words) in [
+            ("/dev/no-such-encoder".to_string(), "No such file"),
+            (plain.display().to_string(), "not a V4L2 device (QUERYCAP)"),
+        ] {
+            let config = M2mConfig::parse(&node, 64, 64, 30.0).unwrap();
+            let mut backend = M2mBackend::new(config);
+            let mut video = VideoFrame::with_capacity(backend.kind(), backend.max_frame_bytes());
+            let mut samples = SensorFrame::boxed();
+            for _ in 0..2 {
+                let e = backend.next(&mut video, &mut samples).unwrap_err();
+                assert!(e.0.contains(&node) && e.0.contains(words), "{e}");
+            }
+            assert_eq!(backend.m2m_counters().opens, 0);
+        }
+    }
+
+    #[test]
     fn bad_options_are_named() {
         for (bad, word) in [
             ("", "no encoder"),

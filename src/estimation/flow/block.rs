@@ -16,7 +16,7 @@
 use alloc::vec;
 use alloc::vec::Vec;
 
-use super::luma::{sad, FramePair, Image, LumaError, Pyramid};
+use super::luma::{sad, Block8, FramePair, Image, LumaError, Pyramid};
 use super::{FlowError, FlowEstimator, FlowVector, MotionField, Payload};
 
 /// Settings of [`BlockFlow`].
@@ -206,7 +206,8 @@ fn search_tiles(config: &BlockConfig, cur: &Image, prev: &Image, top: &mut [[i32
     let n = (cols * rows).min(top.len());
     for (i, slot) in top.iter_mut().enumerate().take(n) {
         let t = [(i % cols) * b, (i / cols) * b];
-        *slot = search(cur, prev, t, [0, 0], config.radius as i32, b).map_or([0, 0], |(o, _)| o);
+        let tpl = Template::new(cur, t, b);
+        *slot = search(&tpl, prev, [0, 0], config.radius as i32).map_or([0, 0], |(o, _)| o);
     }
     n
 }
@@ -228,33 +229,48 @@ fn corner(image: &Image, anchor: [usize; 2], level: usize, b: usize) -> Option<[
     Some([x.min(image.width - b), y.min(image.height - b)])
 }
 
-/// SAD of the template at `t` against `prev` at `t + o`; `None` outside.
-#[inline]
-fn sad_at(cur: &Image, prev: &Image, t: [usize; 2], o: [i32; 2], b: usize) -> Option<u32> {
-    let x = t[0] as i64 + i64::from(o[0]);
-    let y = t[1] as i64 + i64::from(o[1]);
-    if x < 0 || y < 0 || x as usize + b > prev.width || y as usize + b > prev.height {
-        return None;
+/// The block being matched: its corner in the current frame's level and,
+/// for 8×8 blocks, its pixels packed once for all the offsets tried.
+#[derive(Clone, Copy, Debug)]
+struct Template<'a> {
+    cur: &'a Image,
+    t: [usize; 2],
+    b: usize,
+    packed: Option<Block8>,
+}
+
+impl<'a> Template<'a> {
+    fn new(cur: &'a Image, t: [usize; 2], b: usize) -> Self {
+        let packed = (b == 8).then(|| Block8::load(cur, t[0], t[1])).flatten();
+        Self { cur, t, b, packed }
     }
-    Some(sad(cur, t[0], t[1], prev, x as usize, y as usize, b))
+
+    /// SAD of the template against `prev` at `t + o`; `None` outside.
+    #[inline]
+    fn sad_at(&self, prev: &Image, o: [i32; 2]) -> Option<u32> {
+        let (t, b) = (self.t, self.b);
+        let x = t[0] as i64 + i64::from(o[0]);
+        let y = t[1] as i64 + i64::from(o[1]);
+        if x < 0 || y < 0 || x as usize + b > prev.width || y as usize + b > prev.height {
+            return None;
+        }
+        let (x, y) = (x as usize, y as usize);
+        match &self.packed {
+            Some(block) => block.sad(prev, x, y),
+            None => Some(sad(self.cur, t[0], t[1], prev, x, y, b)),
+        }
+    }
 }
 
 /// The best offset within ±`r` of `centre` (the centre wins ties, then
 /// raster order).
-fn search(
-    cur: &Image,
-    prev: &Image,
-    t: [usize; 2],
-    centre: [i32; 2],
-    r: i32,
-    b: usize,
-) -> Option<([i32; 2], u32)> {
+fn search(tpl: &Template<'_>, prev: &Image, centre: [i32; 2], r: i32) -> Option<([i32; 2], u32)> {
     // The centre first: ties (flat blocks) keep the predicted offset.
-    let mut best = sad_at(cur, prev, t, centre, b).map(|s| (centre, s));
+    let mut best = tpl.sad_at(prev, centre).map(|s| (centre, s));
     for dy in -r..=r {
         for dx in -r..=r {
             let o = [centre[0] + dx, centre[1] + dy];
-            if let Some(s) = sad_at(cur, prev, t, o, b) {
+            if let Some(s) = tpl.sad_at(prev, o) {
                 if best.is_none_or(|(_, bs)| s < bs) {
                     best = Some((o, s));
                 }
@@ -267,41 +283,43 @@ fn search(
 /// The SADs one pixel left, right, up and down of an offset.
 type Cross = [Option<u32>; 4];
 
+/// The four steps of the cross, in [`Cross`] order.
+const STEPS: [[i32; 2]; 4] = [[-1, 0], [1, 0], [0, -1], [0, 1]];
+
+/// The cross about `at`; `known` is the arm (index, SAD) already
+/// measured (the offset the search just came from).
+fn cross_of(tpl: &Template<'_>, prev: &Image, at: [i32; 2], known: Option<(usize, u32)>) -> Cross {
+    core::array::from_fn(|k| match known {
+        Some((arm, s)) if arm == k => Some(s),
+        _ => tpl.sad_at(prev, [at[0] + STEPS[k][0], at[1] + STEPS[k][1]]),
+    })
+}
+
 /// Cross search from `start`: the SADs at ±1 in x and y; moves to the
 /// best of them while one is lower than the centre (at most 8 moves).
 /// The final offset, its SAD and its cross.
-fn descend(
-    cur: &Image,
-    prev: &Image,
-    t: [usize; 2],
-    start: [i32; 2],
-    b: usize,
-) -> Option<([i32; 2], u32, Cross)> {
-    const STEPS: [[i32; 2]; 4] = [[-1, 0], [1, 0], [0, -1], [0, 1]];
+fn descend(tpl: &Template<'_>, prev: &Image, start: [i32; 2]) -> Option<([i32; 2], u32, Cross)> {
     let mut at = start;
-    let mut best = sad_at(cur, prev, t, at, b)?;
+    let mut best = tpl.sad_at(prev, at)?;
+    let mut known = None;
     for _ in 0..8 {
-        let mut cross = [None; 4];
-        let mut next: Option<([i32; 2], u32)> = None;
-        for (k, d) in STEPS.iter().enumerate() {
-            let o = [at[0] + d[0], at[1] + d[1]];
-            cross[k] = sad_at(cur, prev, t, o, b);
-            if let Some(s) = cross[k] {
+        let cross = cross_of(tpl, prev, at, known);
+        let mut next: Option<(usize, u32)> = None;
+        for (k, s) in cross.iter().enumerate() {
+            if let Some(s) = *s {
                 if s < best && next.is_none_or(|(_, n)| s < n) {
-                    next = Some((o, s));
+                    next = Some((k, s));
                 }
             }
         }
-        match next {
-            Some((o, s)) => (at, best) = (o, s),
-            None => return Some((at, best, cross)),
-        }
+        let Some((k, s)) = next else {
+            return Some((at, best, cross));
+        };
+        // The arm back (left ↔ right, up ↔ down) is the offset just left.
+        known = Some((k ^ 1, best));
+        (at, best) = ([at[0] + STEPS[k][0], at[1] + STEPS[k][1]], s);
     }
-    let mut cross = [None; 4];
-    for (k, d) in STEPS.iter().enumerate() {
-        cross[k] = sad_at(cur, prev, t, [at[0] + d[0], at[1] + d[1]], b);
-    }
-    Some((at, best, cross))
+    Some((at, best, cross_of(tpl, prev, at, known)))
 }
 
 /// Offset (sub-pixel, full size) and SAD of one block: from the tile's
@@ -318,11 +336,9 @@ fn match_block(
     let (offset, best, cross) = match start {
         None => {
             let (c, p) = (cur.level(0), prev.level(0));
-            let t = corner(c, anchor, 0, b)?;
-            let (o, s) = search(c, p, t, [0, 0], config.radius as i32, b)?;
-            let cross = [[-1, 0], [1, 0], [0, -1], [0, 1]]
-                .map(|d| sad_at(c, p, t, [o[0] + d[0], o[1] + d[1]], b));
-            (o, s, cross)
+            let tpl = Template::new(c, corner(c, anchor, 0, b)?, b);
+            let (o, s) = search(&tpl, p, [0, 0], config.radius as i32)?;
+            (o, s, cross_of(&tpl, p, o, None))
         }
         Some(top) => {
             let mut offset = top;
@@ -330,8 +346,8 @@ fn match_block(
             for level in (0..config.levels - 1).rev() {
                 offset = [offset[0] * 2, offset[1] * 2];
                 let (c, p) = (cur.level(level), prev.level(level));
-                let t = corner(c, anchor, level, b)?;
-                let (o, s, cross) = descend(c, p, t, offset, b)?;
+                let tpl = Template::new(c, corner(c, anchor, level, b)?, b);
+                let (o, s, cross) = descend(&tpl, p, offset)?;
                 offset = o;
                 last = Some((s, cross));
             }
@@ -460,6 +476,36 @@ mod tests {
             },
         ] {
             assert!(BlockFlow::new(640, 480, config).is_err(), "{config:?}");
+        }
+    }
+
+    #[test]
+    fn packed_and_generic_templates_give_the_same_sads() {
+        let (w, h) = (96, 64);
+        let (prev, cur) = shifted_pair(w, h, Motion::shift([1.3, -0.7]));
+        let image = |pixels: Vec<u8>| Image {
+            width: w,
+            height: h,
+            data: pixels,
+        };
+        let (prev, cur) = (image(prev), image(cur));
+        for t in [[0, 0], [40, 30], [w - 8, h - 8]] {
+            let packed = Template::new(&cur, t, 8);
+            assert!(packed.packed.is_some());
+            let generic = Template {
+                packed: None,
+                ..packed
+            };
+            for dy in -10..=10 {
+                for dx in -10..=10 {
+                    let o = [dx, dy];
+                    assert_eq!(
+                        packed.sad_at(&prev, o),
+                        generic.sad_at(&prev, o),
+                        "{t:?} {o:?}"
+                    );
+                }
+            }
         }
     }
 

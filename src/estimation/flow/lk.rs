@@ -89,31 +89,54 @@ impl LkConfig {
     }
 }
 
+/// Window rows of the default 15×15 window are kept 16 wide (a zero
+/// column after the window): whole vectors of 8 or 16 lanes per row,
+/// without a scalar tail, on every target.
+const FAST_PITCH: usize = 16;
+
 /// Window buffers, allocated once. Gray ×32 and its differences fit
 /// `i16` (|·| ≤ 8160 and ≤ 16320), which halves the memory traffic and
-/// lets the products run as `i16 × i16 → i32` lanes.
+/// lets the products run as `i16 × i16 → i32` lanes. The window arrays
+/// have `pitch` elements a row; the columns past the window hold zeros
+/// (no gradient, no mismatch), so that the sums are those of the window.
 #[derive(Clone, Debug)]
 struct Scratch {
+    /// Elements per row of `t`, `ix`, `iy`, `j` (≥ the window's `n`).
+    pitch: usize,
     /// Template with a one-pixel border, `(n+2)²`.
     template: Vec<i16>,
-    /// Template interior, `n²`.
+    /// Template interior, `n × pitch`.
     t: Vec<i16>,
-    /// Its x and y differences (2·gradient), `n²` each.
+    /// Its x and y differences (2·gradient), `n × pitch` each.
     ix: Vec<i16>,
     iy: Vec<i16>,
-    /// The sampled target window, `n²`.
+    /// The sampled target window, `n × pitch`.
     j: Vec<i16>,
 }
 
 impl Scratch {
-    fn new(radius: usize) -> Self {
+    /// Buffers for windows of `radius`, rows `pitch` wide.
+    fn new(radius: usize, pitch: usize) -> Self {
         let n = 2 * radius + 1;
+        let pitch = pitch.max(n);
         Self {
+            pitch,
             template: vec![0; (n + 2) * (n + 2)],
-            t: vec![0; n * n],
-            ix: vec![0; n * n],
-            iy: vec![0; n * n],
-            j: vec![0; n * n],
+            t: vec![0; n * pitch],
+            ix: vec![0; n * pitch],
+            iy: vec![0; n * pitch],
+            j: vec![0; n * pitch],
+        }
+    }
+
+    /// The row width for windows of `radius`: [`FAST_PITCH`] for the
+    /// 15×15 window, the window's own width otherwise.
+    fn pitch_for(radius: usize) -> usize {
+        let n = 2 * radius + 1;
+        if n == FAST_PITCH - 1 {
+            FAST_PITCH
+        } else {
+            n
         }
     }
 }
@@ -136,7 +159,7 @@ impl LkFlow {
         Ok(Self {
             config,
             frames,
-            scratch: Scratch::new(config.radius),
+            scratch: Scratch::new(config.radius, Scratch::pitch_for(config.radius)),
             fb_rejected: 0,
         })
     }
@@ -292,7 +315,7 @@ fn track_level(
     let mut cost = 0;
     for _ in 0..cfg.iterations {
         let corner = [pl[0] + offset[0] - r, pl[1] + offset[1] - r];
-        if !sample(to, corner, n, &mut s.j) {
+        if !sample_window(to, corner, n, s.pitch, &mut s.j) {
             return None;
         }
         let (bx, by, sad) = mismatch(s);
@@ -334,25 +357,40 @@ impl Structure {
     }
 }
 
-/// Splits the bordered template into interior and differences; the sums.
+/// Splits the bordered template into interior and differences (rows of
+/// `s.pitch`, zeros past the window); the sums.
 fn gradients(s: &mut Scratch, n: usize) -> Structure {
-    let m = n + 2;
+    if s.pitch == FAST_PITCH && n + 1 == FAST_PITCH {
+        return gradients_fast(s);
+    }
+    let (m, pitch) = (n + 2, s.pitch);
     let (mut xx, mut xy, mut yy) = (0i64, 0i64, 0i64);
     for r in 0..n {
         let above = &s.template[r * m..][..m];
         let row = &s.template[(r + 1) * m..][..m];
         let below = &s.template[(r + 2) * m..][..m];
-        let at = r * n;
+        let at = r * pitch;
+        let (t, ix, iy) = (
+            &mut s.t[at..at + pitch],
+            &mut s.ix[at..at + pitch],
+            &mut s.iy[at..at + pitch],
+        );
         for c in 0..n {
-            let gx = row[c + 2] - row[c];
-            let gy = below[c + 1] - above[c + 1];
-            s.t[at + c] = row[c + 1];
-            s.ix[at + c] = gx;
-            s.iy[at + c] = gy;
-            let (gx, gy) = (i32::from(gx), i32::from(gy));
-            xx += i64::from(gx * gx);
-            xy += i64::from(gx * gy);
-            yy += i64::from(gy * gy);
+            t[c] = row[c + 1];
+            ix[c] = row[c + 2] - row[c];
+            iy[c] = below[c + 1] - above[c + 1];
+        }
+        for c in n..pitch {
+            (t[c], ix[c], iy[c]) = (0, 0, 0);
+        }
+        for (gx, gy) in ix[..n]
+            .chunks(GRADIENT_CHUNK)
+            .zip(iy[..n].chunks(GRADIENT_CHUNK))
+        {
+            let (cxx, cxy, cyy) = structure_sums(gx, gy);
+            xx += i64::from(cxx);
+            xy += i64::from(cxy);
+            yy += i64::from(cyy);
         }
     }
     Structure {
@@ -362,24 +400,82 @@ fn gradients(s: &mut Scratch, n: usize) -> Structure {
     }
 }
 
+/// [`gradients`] of the 15×15 window: fixed-width rows, no bounds checks
+/// in the loops (the same values).
+fn gradients_fast(s: &mut Scratch) -> Structure {
+    const N: usize = FAST_PITCH - 1;
+    const M: usize = N + 2;
+    let (mut xx, mut xy, mut yy) = (0i64, 0i64, 0i64);
+    let rows = s.t.chunks_exact_mut(FAST_PITCH);
+    let grads =
+        s.ix.chunks_exact_mut(FAST_PITCH)
+            .zip(s.iy.chunks_exact_mut(FAST_PITCH));
+    for (r, (t, (ix, iy))) in rows.zip(grads).enumerate().take(N) {
+        let bordered = |k: usize| s.template.get(k * M..).and_then(|v| v.first_chunk::<M>());
+        let (Some(above), Some(row), Some(below)) = (bordered(r), bordered(r + 1), bordered(r + 2))
+        else {
+            continue;
+        };
+        let (Some(t), Some(ix), Some(iy)) = (
+            t.first_chunk_mut::<FAST_PITCH>(),
+            ix.first_chunk_mut::<FAST_PITCH>(),
+            iy.first_chunk_mut::<FAST_PITCH>(),
+        ) else {
+            continue;
+        };
+        for c in 0..N {
+            t[c] = row[c + 1];
+            ix[c] = row[c + 2] - row[c];
+            iy[c] = below[c + 1] - above[c + 1];
+        }
+        (t[N], ix[N], iy[N]) = (0, 0, 0);
+        for (gx, gy) in ix
+            .chunks_exact(GRADIENT_CHUNK)
+            .zip(iy.chunks_exact(GRADIENT_CHUNK))
+        {
+            let (cxx, cxy, cyy) = structure_sums(gx, gy);
+            xx += i64::from(cxx);
+            xy += i64::from(cxy);
+            yy += i64::from(cyy);
+        }
+    }
+    Structure {
+        xx: xx as f64,
+        xy: xy as f64,
+        yy: yy as f64,
+    }
+}
+
+/// Differences summed in `i32` before widening: 8 squares of at most
+/// 16320² stay below 2³¹.
+const GRADIENT_CHUNK: usize = 8;
+
+/// Σgx², Σgx·gy, Σgy² of at most [`GRADIENT_CHUNK`] differences.
+#[inline]
+fn structure_sums(gx: &[i16], gy: &[i16]) -> (i32, i32, i32) {
+    let (mut xx, mut xy, mut yy) = (0i32, 0i32, 0i32);
+    for (&x, &y) in gx.iter().zip(gy) {
+        let (x, y) = (i32::from(x), i32::from(y));
+        xx += x * x;
+        xy += x * y;
+        yy += y * y;
+    }
+    (xx, xy, yy)
+}
+
 /// Elements summed in `i32` before widening: 16 products of at most
 /// 8160 × 16320 stay below 2³¹.
 const CHUNK: usize = 16;
 
 /// Σ(J − T)·Ix, Σ(J − T)·Iy and Σ|J − T| in gray levels.
 fn mismatch(s: &Scratch) -> (i64, i64, u32) {
+    if s.pitch == FAST_PITCH {
+        return mismatch_rows::<FAST_PITCH>(s);
+    }
     let (mut bx, mut by, mut sad) = (0i64, 0i64, 0u64);
     let chunks = s.j.chunks(CHUNK).zip(s.t.chunks(CHUNK));
     for ((j, t), (gx, gy)) in chunks.zip(s.ix.chunks(CHUNK).zip(s.iy.chunks(CHUNK))) {
-        let (mut cx, mut cy, mut ca) = (0i32, 0i32, 0u32);
-        for i in 0..j.len().min(t.len()).min(gx.len()).min(gy.len()) {
-            // Both in 0..=8160: the difference fits i16, and i16 × i16
-            // products map onto the vector units' 16-bit multiplies.
-            let d = j[i] - t[i];
-            cx += i32::from(d) * i32::from(gx[i]);
-            cy += i32::from(d) * i32::from(gy[i]);
-            ca += u32::from(d.unsigned_abs());
-        }
+        let (cx, cy, ca) = mismatch_chunk(j, t, gx, gy);
         bx += i64::from(cx);
         by += i64::from(cy);
         sad += u64::from(ca);
@@ -387,16 +483,50 @@ fn mismatch(s: &Scratch) -> (i64, i64, u32) {
     (bx, by, (sad >> VALUE_BITS).min(u64::from(u32::MAX)) as u32)
 }
 
-/// Bilinear samples of `image` on the `m × m` grid with top-left `corner`
-/// (px), gray ×32, into `out`; `false` when the grid leaves the image.
-fn sample(image: &Image, corner: [f32; 2], m: usize, out: &mut [i16]) -> bool {
+/// [`mismatch`] over rows of exactly `P` ≤ [`CHUNK`] elements: fixed-width
+/// loops the compiler turns into whole vectors.
+fn mismatch_rows<const P: usize>(s: &Scratch) -> (i64, i64, u32) {
+    let (mut bx, mut by, mut sad) = (0i64, 0i64, 0u64);
+    let rows = s.j.chunks_exact(P).zip(s.t.chunks_exact(P));
+    let grads = s.ix.chunks_exact(P).zip(s.iy.chunks_exact(P));
+    for ((j, t), (gx, gy)) in rows.zip(grads) {
+        let (Some(j), Some(t), Some(gx), Some(gy)) = (
+            j.first_chunk::<P>(),
+            t.first_chunk::<P>(),
+            gx.first_chunk::<P>(),
+            gy.first_chunk::<P>(),
+        ) else {
+            continue;
+        };
+        let (cx, cy, ca) = mismatch_chunk(j, t, gx, gy);
+        bx += i64::from(cx);
+        by += i64::from(cy);
+        sad += u64::from(ca);
+    }
+    (bx, by, (sad >> VALUE_BITS).min(u64::from(u32::MAX)) as u32)
+}
+
+/// Σ(J − T)·Ix, Σ(J − T)·Iy and Σ|J − T| of at most [`CHUNK`] elements.
+#[inline(always)]
+fn mismatch_chunk(j: &[i16], t: &[i16], gx: &[i16], gy: &[i16]) -> (i32, i32, u32) {
+    let (mut cx, mut cy, mut ca) = (0i32, 0i32, 0u32);
+    for i in 0..j.len().min(t.len()).min(gx.len()).min(gy.len()) {
+        // Both in 0..=8160: the difference fits i16, and i16 × i16
+        // products map onto the vector units' 16-bit multiplies.
+        let d = j[i] - t[i];
+        cx += i32::from(d) * i32::from(gx[i]);
+        cy += i32::from(d) * i32::from(gy[i]);
+        ca += u32::from(d.unsigned_abs());
+    }
+    (cx, cy, ca)
+}
+
+/// Bilinear weights (sum 2⁷) and the integer corner of a sampling grid
+/// at `corner`; `None` when it starts left of or above the image.
+fn weights(corner: [f32; 2]) -> Option<([usize; 2], [u16; 4])> {
     let (fx, fy) = (libm::floorf(corner[0]), libm::floorf(corner[1]));
     if !(fx >= 0.0 && fy >= 0.0) {
-        return false;
-    }
-    let (x0, y0) = (fx as usize, fy as usize);
-    if x0 + m >= image.width || y0 + m >= image.height {
-        return false;
+        return None;
     }
     let (a, b) = (corner[0] - fx, corner[1] - fy);
     let one = f32::from(1u16 << W_BITS);
@@ -404,22 +534,69 @@ fn sample(image: &Image, corner: [f32; 2], m: usize, out: &mut [i16]) -> bool {
     let w01 = libm::roundf(a * (1.0 - b) * one) as u16;
     let w10 = libm::roundf((1.0 - a) * b * one) as u16;
     let w11 = (1 << W_BITS) - w00 - w01 - w10;
+    Some(([fx as usize, fy as usize], [w00, w01, w10, w11]))
+}
+
+/// One bilinear sample, gray ×32, of the pixels `top[c]`, `top[c+1]`,
+/// `bottom[c]`, `bottom[c+1]` (at most 255 × 2⁷: 16-bit lanes throughout).
+#[inline(always)]
+fn blend(w: [u16; 4], t0: u8, t1: u8, b0: u8, b1: u8) -> i16 {
     let shift = W_BITS - VALUE_BITS;
     let half = 1 << (shift - 1);
-    for r in 0..m {
-        let top = &image.row(x0, y0 + r)[..m + 1];
-        let bottom = &image.row(x0, y0 + r + 1)[..m + 1];
-        let o = &mut out[r * m..][..m];
-        for c in 0..m {
-            // At most 255 × 2⁷: 16-bit lanes throughout.
-            let v = w00 * u16::from(top[c])
-                + w01 * u16::from(top[c + 1])
-                + w10 * u16::from(bottom[c])
-                + w11 * u16::from(bottom[c + 1]);
-            o[c] = ((v + half) >> shift) as i16;
+    let v =
+        w[0] * u16::from(t0) + w[1] * u16::from(t1) + w[2] * u16::from(b0) + w[3] * u16::from(b1);
+    ((v + half) >> shift) as i16
+}
+
+/// Bilinear samples of `image` on the `n × n` grid with top-left `corner`
+/// into rows of `pitch` (zeros past `n`); `false` when the grid leaves the
+/// image. Rows of [`FAST_PITCH`] are sampled whole where the image has
+/// the pixels, with the same values.
+fn sample_window(image: &Image, corner: [f32; 2], n: usize, pitch: usize, out: &mut [i16]) -> bool {
+    let Some(([x0, y0], w)) = weights(corner) else {
+        return false;
+    };
+    if x0 + n >= image.width || y0 + n >= image.height {
+        return false;
+    }
+    if pitch == FAST_PITCH && x0 + FAST_PITCH < image.width {
+        sample_rows(image, [x0, y0], w, n, out);
+        return true;
+    }
+    for r in 0..n {
+        let top = &image.row(x0, y0 + r)[..n + 1];
+        let bottom = &image.row(x0, y0 + r + 1)[..n + 1];
+        let o = &mut out[r * pitch..][..pitch];
+        for c in 0..n {
+            o[c] = blend(w, top[c], top[c + 1], bottom[c], bottom[c + 1]);
         }
+        o[n..].fill(0);
     }
     true
+}
+
+/// [`sample_window`] with rows of [`FAST_PITCH`] samples (one pixel more
+/// inside the image), the columns from `n` on zeroed.
+fn sample_rows(image: &Image, at: [usize; 2], w: [u16; 4], n: usize, out: &mut [i16]) {
+    const P: usize = FAST_PITCH;
+    for (r, o) in out.chunks_exact_mut(P).take(n).enumerate() {
+        let (Some(top), Some(bottom)) = (
+            image.row(at[0], at[1] + r).first_chunk::<{ P + 1 }>(),
+            image.row(at[0], at[1] + r + 1).first_chunk::<{ P + 1 }>(),
+        ) else {
+            continue;
+        };
+        for c in 0..P {
+            o[c] = blend(w, top[c], top[c + 1], bottom[c], bottom[c + 1]);
+        }
+        o[n.min(P)..].fill(0);
+    }
+}
+
+/// Bilinear samples of `image` on the `m × m` grid with top-left `corner`
+/// (px), gray ×32, into `out`; `false` when the grid leaves the image.
+fn sample(image: &Image, corner: [f32; 2], m: usize, out: &mut [i16]) -> bool {
+    sample_window(image, corner, m, m, out)
 }
 
 #[cfg(test)]
@@ -468,6 +645,46 @@ mod tests {
                 "{motion:?}: median error {median} px, {within} within 0.1 px"
             );
         }
+    }
+
+    #[test]
+    fn padded_rows_give_the_same_field_as_window_wide_rows() {
+        let (w, h) = (320, 256);
+        for motion in [
+            Motion::shift([0.37, -0.81]),
+            // Windows at the edges take the window-wide path.
+            Motion::shift([-14.3, 9.1]),
+            Motion::shift([14.3, -9.1]),
+            Motion::rotation(0.02, [1.5, -0.5]),
+        ] {
+            let (prev, cur) = shifted_pair(w, h, motion);
+            let fields = [FAST_PITCH, 15].map(|pitch| {
+                let mut flow = LkFlow::new(w as u32, h as u32, LkConfig::default()).unwrap();
+                flow.scratch = Scratch::new(flow.config.radius, pitch);
+                let mut field = MotionField::new(0, 0);
+                for frame in [&prev, &cur] {
+                    let payload = Payload::Luma {
+                        pixels: frame,
+                        width: w as u32,
+                        height: h as u32,
+                    };
+                    flow.estimate(payload, &mut field).unwrap();
+                }
+                field
+            });
+            assert_eq!(
+                fields[0].vectors.len(),
+                fields[1].vectors.len(),
+                "{motion:?}"
+            );
+            assert!(!fields[0].vectors.is_empty());
+            assert!(
+                fields[0].vectors.iter().eq(fields[1].vectors.iter()),
+                "{motion:?}"
+            );
+        }
+        assert_eq!(Scratch::pitch_for(7), FAST_PITCH);
+        assert_eq!(Scratch::pitch_for(5), 11);
     }
 
     #[test]

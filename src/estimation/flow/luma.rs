@@ -342,6 +342,95 @@ fn row_sad(a: &[u8], b: &[u8]) -> u32 {
     s
 }
 
+/// An 8×8 block of one image, its rows packed into words: loaded once,
+/// then matched against many positions of another image without
+/// re-reading it (the block matcher's and PX4Flow's inner loop).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Block8 {
+    rows: [u64; 8],
+}
+
+impl Block8 {
+    /// The block of `image` with top-left corner (`x`, `y`); `None` when it
+    /// does not fit inside.
+    #[inline]
+    pub fn load(image: &Image, x: usize, y: usize) -> Option<Self> {
+        Some(Self {
+            rows: block_rows(image, x, y)?,
+        })
+    }
+
+    /// SAD of this block against `image`'s block at (`x`, `y`); `None`
+    /// when that block does not fit inside. Equal to [`sad`].
+    #[inline]
+    pub fn sad(&self, image: &Image, x: usize, y: usize) -> Option<u32> {
+        Some(sad_words(&self.rows, &block_rows(image, x, y)?))
+    }
+}
+
+/// The eight rows of the 8×8 block at (`x`, `y`), eight pixels a word
+/// (little-endian); `None` outside. One bounds check for the block.
+#[inline]
+fn block_rows(image: &Image, x: usize, y: usize) -> Option<[u64; 8]> {
+    if x + 8 > image.width || y + 8 > image.height {
+        return None;
+    }
+    let w = image.width;
+    let start = y * w + x;
+    let span = image.data.get(start..start + 7 * w + 8)?;
+    let mut rows = [0; 8];
+    for (r, word) in rows.iter_mut().enumerate() {
+        *word = u64::from_le_bytes(*span.get(r * w..)?.first_chunk::<8>()?);
+    }
+    Some(rows)
+}
+
+/// SAD of two 8×8 blocks in words: two rows per `psadbw` (SSE2, part of
+/// the x86-64 baseline).
+#[cfg(target_arch = "x86_64")]
+#[inline]
+fn sad_words(a: &[u64; 8], b: &[u64; 8]) -> u32 {
+    use core::arch::x86_64::{
+        _mm_add_epi64, _mm_cvtsi128_si32, _mm_sad_epu8, _mm_set_epi64x, _mm_setzero_si128,
+        _mm_srli_si128,
+    };
+    // SAFETY: the intrinsics need SSE2 only, which every x86-64 CPU has
+    // (the target's baseline), and touch no memory.
+    unsafe {
+        let mut acc = _mm_setzero_si128();
+        for r in (0..8).step_by(2) {
+            let x = _mm_set_epi64x(a[r + 1] as i64, a[r] as i64);
+            let y = _mm_set_epi64x(b[r + 1] as i64, b[r] as i64);
+            acc = _mm_add_epi64(acc, _mm_sad_epu8(x, y));
+        }
+        let total = _mm_add_epi64(acc, _mm_srli_si128::<8>(acc));
+        _mm_cvtsi128_si32(total) as u32
+    }
+}
+
+/// SAD of two 8×8 blocks in words (plain loops elsewhere; `+neon`
+/// vectorises them).
+#[cfg(not(target_arch = "x86_64"))]
+#[inline]
+fn sad_words(a: &[u64; 8], b: &[u64; 8]) -> u32 {
+    sad_words_portable(a, b)
+}
+
+/// [`sad_words`] one pixel at a time: the other targets' path, and what
+/// the SIMD one is tested against.
+#[cfg_attr(target_arch = "x86_64", allow(dead_code))]
+#[inline]
+fn sad_words_portable(a: &[u64; 8], b: &[u64; 8]) -> u32 {
+    let mut total = 0;
+    for (x, y) in a.iter().zip(b) {
+        let (x, y) = (x.to_le_bytes(), y.to_le_bytes());
+        for i in 0..8 {
+            total += u32::from(x[i].abs_diff(y[i]));
+        }
+    }
+    total
+}
+
 /// The same SAD one pixel at a time, without slices: the reference the
 /// vectorised path is tested against.
 pub fn sad_reference(
@@ -392,6 +481,48 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn packed_block_sad_equals_the_reference() {
+        let (a, b) = (noise(64, 48, 3), noise(64, 48, 4));
+        for (ax, ay, bx, by) in [
+            (0, 0, 3, 5),
+            (17, 9, 30, 20),
+            (56, 40, 1, 2),
+            (5, 3, 56, 40),
+        ] {
+            let block = Block8::load(&a, ax, ay).unwrap();
+            assert_eq!(
+                block.sad(&b, bx, by),
+                Some(sad_reference(&a, ax, ay, &b, bx, by, 8)),
+                "at {ax},{ay} / {bx},{by}"
+            );
+        }
+        assert!(Block8::load(&a, 57, 0).is_none());
+        assert!(Block8::load(&a, 0, 41).is_none());
+        let block = Block8::load(&a, 0, 0).unwrap();
+        assert_eq!(block.sad(&b, 0, 41), None);
+        assert_eq!(block.sad(&b, 57, 0), None);
+    }
+
+    #[test]
+    fn simd_block_sad_equals_the_portable_one() {
+        let mut s = 0x9e37_79b9_7f4a_7c15u64;
+        let mut word = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            s
+        };
+        for _ in 0..500 {
+            let a: [u64; 8] = core::array::from_fn(|_| word());
+            let b: [u64; 8] = core::array::from_fn(|_| word());
+            assert_eq!(sad_words(&a, &b), sad_words_portable(&a, &b));
+        }
+        let (zero, full) = ([0u64; 8], [u64::MAX; 8]);
+        assert_eq!(sad_words(&zero, &full), 64 * 255);
+        assert_eq!(sad_words_portable(&full, &zero), 64 * 255);
     }
 
     #[test]

@@ -17,7 +17,7 @@
 //! sub-pixel direction of an unrelated tile (`subdirs[i]`, `i` being the
 //! tile's x coordinate); here each tile votes with its own.
 
-use super::luma::{FramePair, Image, LumaError};
+use super::luma::{Block8, FramePair, Image, LumaError};
 use super::{FlowError, FlowEstimator, FlowVector, MotionField, Payload};
 
 /// Tile edge, px.
@@ -180,10 +180,14 @@ fn subpixel_sads(prev: &Image, cur: &Image, x: usize, y: usize, o: [i32; 2]) -> 
 fn search(prev: &Image, cur: &Image, x: usize, y: usize, radius: usize) -> ([i32; 2], u32) {
     let r = radius as i32;
     let mut best = ([0, 0], u32::MAX);
+    // The same packed SAD as the block matcher's (the tile stays inside).
+    let Some(tile) = Block8::load(prev, x, y) else {
+        return best;
+    };
     for dy in -r..=r {
         for dx in -r..=r {
             let (cx, cy) = ((x as i32 + dx) as usize, (y as i32 + dy) as usize);
-            let s = super::luma::sad(prev, x, y, cur, cx, cy, TILE);
+            let s = tile.sad(cur, cx, cy).unwrap_or(u32::MAX);
             if s < best.1 {
                 best = ([dx, dy], s);
             }

@@ -66,6 +66,17 @@ pub struct BenchArgs {
     /// Write the --flows pairs (and LK points) here, for the OpenCV script.
     #[arg(long)]
     pub write_pairs: Option<PathBuf>,
+    /// Per-stage times on a dataset's own frames instead (flow, vector
+    /// selection, fit, odometry); `--flow` picks the estimator.
+    #[arg(long)]
+    pub dataset: Option<PathBuf>,
+    /// Flow estimator for --dataset: cme, sad or lk.
+    #[arg(long, default_value = "cme")]
+    pub flow: crate::estimation::flow::FlowKind,
+    /// Write the --dataset fields, piflow's fits and inliers here, for
+    /// tests/interop/bench_dataset_fit.py.
+    #[arg(long)]
+    pub write_fits: Option<PathBuf>,
 }
 
 /// `480x480,640x480` → sizes.
@@ -293,12 +304,15 @@ struct BenchReport {
 
 /// Runs the benchmark and prints the result.
 pub fn run(args: &BenchArgs) -> Result<(), std::io::Error> {
-    if args.flows {
+    if args.flows || args.dataset.is_some() {
         #[cfg(feature = "sim")]
-        return run_flows(args);
+        return match &args.dataset {
+            Some(dir) => run_dataset(args, dir),
+            None => run_flows(args),
+        };
         #[cfg(not(feature = "sim"))]
         return Err(std::io::Error::other(
-            "--flows needs a build with the `sim` feature",
+            "--flows and --dataset need a build with the `sim` feature",
         ));
     }
     let fields = generate(args.fields.max(1), args.outliers, args.seed);
@@ -361,6 +375,34 @@ fn run_flows(args: &BenchArgs) -> Result<(), std::io::Error> {
         println!("{json}");
     } else {
         crate::tool::flow_bench::print(&reports);
+    }
+    Ok(())
+}
+
+/// `piflow bench --dataset DIR`: each fit is timed over `--passes`
+/// repetitions (at most 20).
+#[cfg(feature = "sim")]
+fn run_dataset(args: &BenchArgs, dir: &Path) -> Result<(), std::io::Error> {
+    use crate::tool::dataset_bench;
+    let pipeline = crate::tool::replay::PipelineArgs {
+        max_sad: None,
+        threshold: None,
+        seed: None,
+        flow: args.flow,
+    };
+    let passes = args.passes.clamp(1, 20);
+    let report = dataset_bench::run(dir, &pipeline, passes)
+        .map_err(|e| std::io::Error::other(format!("{}: {e}", dir.display())))?;
+    if let Some(path) = &args.write_fits {
+        dataset_bench::write_fits(path, &report.fits).map_err(|e| {
+            std::io::Error::new(e.kind(), format!("writing {}: {e}", path.display()))
+        })?;
+    }
+    if args.json {
+        let json = serde_json::to_string(&report).map_err(std::io::Error::other)?;
+        println!("{json}");
+    } else {
+        dataset_bench::print(&report);
     }
     Ok(())
 }

@@ -1,6 +1,8 @@
 //! Subcommands of the host tool `piflow`.
 
 pub mod bench;
+#[cfg(feature = "sim")]
+pub mod dataset_bench;
 pub mod eval;
 #[cfg(feature = "sim")]
 pub mod flow_bench;

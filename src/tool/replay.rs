@@ -232,7 +232,7 @@ pub fn replay(
 }
 
 /// The frames one estimator reads, and the estimator.
-enum Reader<'a> {
+pub(crate) enum Reader<'a> {
     /// CME buffers, read by the CME estimator (whose selection is kept).
     Cme(CmeFlow, &'a [u8]),
     /// Luma planes, read by a CPU estimator.
@@ -241,7 +241,7 @@ enum Reader<'a> {
 
 impl<'a> Reader<'a> {
     /// The estimator `flow` with the recording's matching frames.
-    fn new(
+    pub(crate) fn new(
         rec: &Recording<'a>,
         config: &ProcessorConfig,
         flow: FlowKind,
@@ -274,7 +274,7 @@ impl<'a> Reader<'a> {
 
     /// A frame without motion information came: the estimator forgets its
     /// previous frame; the selection to report.
-    fn reset(&mut self) -> Option<Selection> {
+    pub(crate) fn reset(&mut self) -> Option<Selection> {
         match self {
             Self::Cme(..) => Some(Selection::NoMotionInfo),
             Self::Luma(flow, _) => {
@@ -285,7 +285,7 @@ impl<'a> Reader<'a> {
     }
 
     /// Frame `index`'s payload into `field`.
-    fn estimate(
+    pub(crate) fn estimate(
         &mut self,
         rec: &Recording<'_>,
         index: usize,
@@ -375,7 +375,7 @@ pub fn replay_with(
 }
 
 /// Checks the vectors against the frame list and the time order.
-fn check_recording(rec: &Recording<'_>, dir: &Path) -> Result<(), ReplayError> {
+pub(crate) fn check_recording(rec: &Recording<'_>, dir: &Path) -> Result<(), ReplayError> {
     let imv_file = dir.join("vectors.imv");
     let imv =
         ImvFile::parse(rec.imv, rec.width, rec.height).map_err(|error| ReplayError::Vectors {

@@ -752,3 +752,92 @@ fn readings_outside_the_range_limits_are_no_distance() {
         }
     }
 }
+
+/// Feeds `frames` intervals from `first` on of a camera at rest or turning
+/// at `rate` (about z, rad/s) under a gyro reading `bias` on top;
+/// `field_of` makes each interval's field from its index and the true
+/// poses.
+fn feed(
+    pipeline: &mut Pipeline,
+    first: usize,
+    frames: usize,
+    rate: f32,
+    bias: Vector3<f32>,
+    field_of: impl Fn(usize, &Pose, &Pose) -> MotionField,
+) -> piflow::estimation::odometry::Estimate {
+    let motion = still([0.0; 3], [0.0, 0.0, rate]);
+    let samples = gyro(motion.rate + bias, DT_US * (first + frames) as u64 + DT_US);
+    let dt = DT_US as f32 * 1e-6;
+    let mut pose = Pose::level(0.46, rate * dt * first as f32);
+    let mut last = None;
+    for k in first..first + frames {
+        let next = pose.advance(&motion, dt);
+        let t0 = k as u64 * DT_US;
+        last = Some(pipeline.process(
+            &field_of(k, &pose, &next),
+            t0,
+            t0 + DT_US,
+            &samples,
+            Some(0.46),
+        ));
+        pose = next;
+    }
+    last.unwrap()
+}
+
+#[test]
+fn a_turn_through_lost_frames_follows_the_gyro_before_its_bias_is_known() {
+    let bias = Vector3::new(0.0, 0.0, 0.01);
+    let mut pipeline = Pipeline::new(learning());
+    let exact = |_, a: &Pose, b: &Pose| quantized(field(&camera(), a, b));
+    // No still start: the yaw follows the image, then a second of lost
+    // frames in the middle of a 0.5 rad/s turn.
+    let seen = feed(&mut pipeline, 0, 30, 0.5, bias, exact);
+    assert!(!pipeline.yaw_from_gyro());
+    let lost = feed(&mut pipeline, 30, 30, 0.5, bias, |_, _, _| {
+        MotionField::new(480, 480)
+    });
+    let error = (lost.yaw - seen.yaw) - 0.5 * 30.0 * DT_US as f32 * 1e-6;
+    // The bias (0.01 rad/s) over the second; without the gyro the turn
+    // would stop with the last rate held 0.1 s (0.45 rad short).
+    assert!(error.abs() < 0.02, "yaw error {error} rad");
+}
+
+/// The field of a still camera over weak texture as the encoder reports
+/// it: 40 % of the vectors right (zero), the others one 2-px step
+/// off along x, y or both, in random directions, changing every frame.
+fn scattered_wrong_vectors(frame: usize, a: &Pose, b: &Pose) -> MotionField {
+    let mut f = field(&camera(), a, b);
+    let mut state = frame as u32 ^ 0x2545_f491;
+    for v in f.vectors.iter_mut() {
+        state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+        // Per axis: zero 10 times in 16, a step either way 3 times.
+        let step = |bits: u32| match (state >> bits) & 15 {
+            0..=9 => 0.0,
+            10..=12 => 2.0,
+            _ => -2.0,
+        };
+        v.prev = [v.prev[0] + step(20), v.prev[1] + step(26)];
+    }
+    f
+}
+
+#[test]
+fn scattered_wrong_vectors_do_not_keep_a_standing_vehicle_from_calibrating() {
+    let bias = Vector3::new(0.02, -0.01, 0.03);
+    let mut pipeline = Pipeline::new(learning());
+    feed(&mut pipeline, 0, 60, 0.0, bias, scattered_wrong_vectors);
+    assert!(pipeline.yaw_from_gyro(), "the gyro alone showed the rest");
+    let z = pipeline.gyro_bias()[2];
+    assert!((z - bias.z).abs() < 1e-3, "z bias {z}");
+}
+
+#[test]
+fn a_steady_turn_the_image_sees_is_not_taken_for_bias() {
+    // 0.1 rad/s: 3.3e-3 rad per frame, 1 px at the corners; the gyro
+    // reads it as steady as a bias.
+    let mut pipeline = Pipeline::new(learning());
+    let exact = |_, a: &Pose, b: &Pose| field(&camera(), a, b);
+    feed(&mut pipeline, 0, 60, 0.1, Vector3::zeros(), exact);
+    assert!(!pipeline.yaw_from_gyro(), "bias {:?}", pipeline.gyro_bias());
+}

@@ -12,7 +12,7 @@ pub mod heading;
 
 use nalgebra::{UnitQuaternion, Vector3};
 
-use crate::estimation::flow::{FlowVector, MotionField, MAX_VECTORS};
+use crate::estimation::flow::{MotionField, MAX_VECTORS};
 use crate::estimation::motion::camera::UndistortMap;
 use crate::estimation::motion::gyro::{self, Derotation, IntervalRotation};
 use crate::estimation::motion::{CameraModel, Fit, Ransac, RansacConfig};
@@ -643,8 +643,8 @@ impl Pipeline {
     }
 
     /// A failed frame: quality 0, motion values void, position only bridged
-    /// over a short gap; the yaw follows the gyro if it is trusted, else the
-    /// last yaw rate over a short gap.
+    /// over a short gap; the yaw follows the gyro (with the bias estimate so
+    /// far), without one the last yaw rate over a short gap.
     fn fail(
         &mut self,
         mut est: Estimate,
@@ -658,7 +658,9 @@ impl Pipeline {
                 .last_motion
                 .filter(|last| est.t_us.saturating_sub(last.t_us) <= hold)
                 .map(|last| last.yaw_rate * dt);
-            if let Some(turn) = self.yaw_step(rotation).or(held) {
+            // Even with its bias not yet known the gyro measures a turn
+            // far better than the last rate held or no turn at all.
+            if let Some(turn) = rotation.map(|r| r.angle[2]).or(held) {
                 self.yaw = wrap_angle(self.yaw + turn);
             }
             self.hold_position(est.t_us, dt);
@@ -696,15 +698,31 @@ impl Pipeline {
 /// under one 2-px step of CME.
 const STILL_IMAGE_PX: f32 = 0.5;
 
-/// Whether most vectors of the raw field show no motion. Judged before
-/// derotation, so an unknown gyro bias cannot make a still image move; a
-/// minority of wrong vectors does not count.
+/// Whether the raw field shows the camera still, for the gyro bias
+/// calibration. Judged before derotation, so an unknown gyro bias cannot
+/// make a still image move: the image moves when at least half of the
+/// vectors move by [`STILL_IMAGE_PX`] the same way along x, along y, or
+/// about the frame centre (a turn), i.e. when a median displacement does.
+///
+/// Wrong vectors scattered about the true one do not move a median: a
+/// still image over weak texture reads about half zero vectors and half
+/// one-step errors in every direction, which a count of moving vectors
+/// would take for motion, so that a standing vehicle never calibrated.
 fn image_still(field: &MotionField) -> bool {
-    let moving = |v: &&FlowVector| {
-        (0..2).any(|axis| libm::fabsf(v.prev[axis] - v.cur[axis]) >= STILL_IMAGE_PX)
-    };
-    let moving = field.vectors.iter().filter(moving).count();
-    2 * moving < field.vectors.len()
+    let n = field.vectors.len();
+    let centre = [field.width as f32 * 0.5, field.height as f32 * 0.5];
+    let mut moved = [[0usize; 2]; 3];
+    for v in &field.vectors {
+        let d = [v.prev[0] - v.cur[0], v.prev[1] - v.cur[1]];
+        let r = [v.cur[0] - centre[0], v.cur[1] - centre[1]];
+        let radius = libm::hypotf(r[0], r[1]).max(1.0);
+        let tangential = (r[0] * d[1] - r[1] * d[0]) / radius;
+        for (count, shift) in moved.iter_mut().zip([d[0], d[1], tangential]) {
+            count[0] += usize::from(shift >= STILL_IMAGE_PX);
+            count[1] += usize::from(shift <= -STILL_IMAGE_PX);
+        }
+    }
+    moved.iter().flatten().all(|&count| 2 * count < n)
 }
 
 /// Uncompensated flow angles about x and y: the direction, in the previous

@@ -841,3 +841,33 @@ fn a_steady_turn_the_image_sees_is_not_taken_for_bias() {
     feed(&mut pipeline, 0, 60, 0.1, Vector3::zeros(), exact);
     assert!(!pipeline.yaw_from_gyro(), "bias {:?}", pipeline.gyro_bias());
 }
+
+#[test]
+fn a_gyro_reading_turns_long_is_corrected_by_the_image() {
+    // 1.5 s still, then 4.5 s of a 0.5 rad/s turn; the gyro reads 1.5 %
+    // long.
+    let (bias, scale) = (Vector3::new(0.01, -0.01, 0.02), 1.015);
+    let dt = DT_US as f32 * 1e-6;
+    let mut pipeline = Pipeline::new(learning());
+    let mut pose = Pose::level(0.46, 0.0);
+    let mut true_yaw = 0.0;
+    let mut last = None;
+    for k in 0..180u64 {
+        let rate = if k < 45 { 0.0 } else { 0.5 };
+        let motion = still([0.0; 3], [0.0, 0.0, rate]);
+        let samples = gyro(motion.rate * scale + bias, (k + 2) * DT_US);
+        let next = pose.advance(&motion, dt);
+        let f = field(&camera(), &pose, &next);
+        last = Some(pipeline.process(&f, k * DT_US, (k + 1) * DT_US, &samples, Some(0.46)));
+        true_yaw += rate * dt;
+        pose = next;
+    }
+    assert!(pipeline.yaw_from_gyro());
+    let error = last.unwrap().yaw - wrap(true_yaw);
+    // Uncorrected: 1.5 % of 2.25 rad, 0.034 rad.
+    assert!(error.abs() < 0.004, "yaw error {error} rad");
+}
+
+fn wrap(a: f32) -> f32 {
+    (a + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI
+}

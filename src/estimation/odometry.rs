@@ -297,6 +297,15 @@ struct Motion {
     t_us: Micros,
 }
 
+/// The integrated yaw as two sums (rad).
+#[derive(Clone, Copy, Debug, Default)]
+struct YawSums {
+    /// Turns measured by the image or held over a gap (wrapped).
+    other: f32,
+    /// The gyro's bias-corrected turns, before the scale correction.
+    gyro: f32,
+}
+
 /// The per-frame estimator. Create once; [`Pipeline::process`] allocates
 /// nothing.
 #[derive(Clone, Debug)]
@@ -307,7 +316,7 @@ pub struct Pipeline {
     ransac: Ransac,
     /// Tilt of the camera from level as a rotation vector in body x/y (rad).
     tilt: [f32; 2],
-    yaw: f32,
+    yaw: YawSums,
     position: [f32; 2],
     last_motion: Option<Motion>,
     bias: GyroBias,
@@ -324,7 +333,7 @@ impl Pipeline {
             centres: CentreCache::default(),
             ransac: Ransac::new(config.ransac),
             tilt: [0.0; 2],
-            yaw: 0.0,
+            yaw: YawSums::default(),
             position: [0.0; 2],
             last_motion: None,
             bias: config.gyro_bias.map_or(GyroBias::default(), |b| {
@@ -436,11 +445,13 @@ impl Pipeline {
         let phi = fit.model.angle();
         est.scale = fit.model.scale();
         est.inliers = fit.inliers.min(usize::from(u16::MAX)) as u16;
-        let turn = self.yaw_step(rotation.as_ref()).unwrap_or(-phi);
+        let turn = match self.yaw_step(rotation.as_ref()) {
+            Some(gyro) => self.turn_with_gyro(gyro),
+            None => self.turn_without_gyro(-phi),
+        };
         est.yaw_rate = turn / dt;
         est.flow_rad = flow_angles(&fit, &derotation, focal);
-        self.yaw = wrap_angle(self.yaw + turn);
-        est.yaw = self.yaw;
+        est.yaw = self.yaw();
 
         // The quality describes the image alone: the flow angles are good
         // with or without a range (an autopilot may have its own).
@@ -549,12 +560,32 @@ impl Pipeline {
         self.heading.update(raw_rate, dt, still, image_rate);
     }
 
-    /// The yaw change over the interval from the gyro, once its z bias is
-    /// known (`rotation` is corrected with it).
+    /// The gyro's turn over the interval (bias-corrected, not scaled), once
+    /// its z bias is known.
     fn yaw_step(&self, rotation: Option<&IntervalRotation>) -> Option<f32> {
         rotation
             .filter(|_| self.heading.gyro_trusted())
             .map(|r| r.angle[2])
+    }
+
+    /// Turns by the gyro's bias-corrected `angle`; returns the turn (rad)
+    /// with the current scale estimate.
+    fn turn_with_gyro(&mut self, angle: f32) -> f32 {
+        self.yaw.gyro += angle;
+        self.heading.unscaled(angle)
+    }
+
+    /// Turns by `turn` (rad) measured without the gyro; returns it.
+    fn turn_without_gyro(&mut self, turn: f32) -> f32 {
+        self.yaw.other = wrap_angle(self.yaw.other + turn);
+        turn
+    }
+
+    /// The integrated yaw (rad, −π..π): every turn the gyro measured is
+    /// divided by the current scale estimate, so a scale learnt on a later
+    /// turn also corrects the earlier ones.
+    fn yaw(&self) -> f32 {
+        wrap_angle(self.yaw.other + self.heading.unscaled(self.yaw.gyro))
     }
 
     /// Undistorts and derotates the field into the scratch buffers and runs
@@ -623,7 +654,8 @@ impl Pipeline {
 
     /// Moves the integrated position by `d` (current heading frame).
     fn advance(&mut self, d: [f32; 2]) {
-        let (s, c) = (libm::sinf(self.yaw), libm::cosf(self.yaw));
+        let yaw = self.yaw();
+        let (s, c) = (libm::sinf(yaw), libm::cosf(yaw));
         self.position[0] += c * d[0] - s * d[1];
         self.position[1] += s * d[0] + c * d[1];
     }
@@ -660,14 +692,16 @@ impl Pipeline {
                 .map(|last| last.yaw_rate * dt);
             // Even with its bias not yet known the gyro measures a turn
             // far better than the last rate held or no turn at all.
-            if let Some(turn) = rotation.map(|r| r.angle[2]).or(held) {
-                self.yaw = wrap_angle(self.yaw + turn);
+            match (rotation, held) {
+                (Some(r), _) => _ = self.turn_with_gyro(r.angle[2]),
+                (None, Some(turn)) => _ = self.turn_without_gyro(turn),
+                (None, None) => {}
             }
             self.hold_position(est.t_us, dt);
         }
         est.status = status;
         est.quality = 0;
-        est.yaw = self.yaw;
+        est.yaw = self.yaw();
         est.position = self.position;
         est
     }

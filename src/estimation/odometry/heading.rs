@@ -5,17 +5,22 @@
 //! but CME's 2-px vectors leave each frame's angle a few 1e-4 rad off (with
 //! a small bias under steady translation and a dead zone for slow turns):
 //! integrated, that is several tenths of a degree in half a minute. The
-//! gyro is about ten times quieter per frame; its weakness is its bias,
-//! 0.5–10 °/s on an L3GD20H. [`Heading`] tracks that bias with a one-state
-//! Kalman filter fed by
+//! gyro is about ten times quieter per frame; its weaknesses are its bias,
+//! 0.5–10 °/s on an L3GD20H, and its scale factor (the sensitivity moves by
+//! ±2 % over temperature: a 1 % error is 1 % of every turn). [`Heading`]
+//! tracks the bias of each axis and the scale factor about z with Kalman
+//! filters fed by
 //! - still periods ([`RestDetector`]): while image and gyro are still for
 //!   at least [`HeadingConfig::rest_min_s`], the gyro reads its bias alone,
 //!   to ~0.01 °/s within a second (the vehicle stands still after power-on);
-//! - slow turns: gyro rate minus image rate, weighted with the image's
-//!   per-frame error, so a long flight without a stop still converges.
+//! - turns seen by the image, weighted with the image's per-frame error:
+//!   gyro rate minus image rate on slow turns measures the bias, gyro rate
+//!   over image rate on fast ones the scale (an image rate far off the
+//!   prediction is ignored).
 //!
 //! Once the bias is known to [`HeadingConfig::trust_sigma`] the yaw follows
-//! the gyro; until then it follows the image.
+//! the gyro, divided by the estimated scale; until then it follows the
+//! image.
 
 /// Settings of the heading filter.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -27,8 +32,9 @@ pub struct HeadingConfig {
     pub rest_guard_s: f32,
     /// Error (rad, 1σ) of the image's rotation angle in one frame.
     pub image_angle_sigma: f32,
-    /// Image rotation rates above this (rad/s) do not update the bias: the
-    /// 2-px vectors read large rotations short by a fraction of a percent.
+    /// Image rotation rates above this (rad/s) do not update the bias but
+    /// the scale: the 2-px vectors read large rotations off by a fraction
+    /// of a percent, which would pass for bias.
     pub image_rate_gate: f32,
     /// Random walk of the gyro bias (rad/s/√s): how fast it may drift.
     pub bias_drift: f32,
@@ -37,6 +43,9 @@ pub struct HeadingConfig {
     pub trust_sigma: f32,
     /// Uncertainty (rad/s, 1σ) of the bias before any measurement.
     pub prior_sigma: f32,
+    /// Uncertainty (relative, 1σ) of the z scale factor before any
+    /// measurement; 0 takes the scale as exact.
+    pub scale_prior_sigma: f32,
 }
 
 impl Default for HeadingConfig {
@@ -50,6 +59,7 @@ impl Default for HeadingConfig {
             trust_sigma: 4e-4,
             // The L3GD20H's zero-rate level: ±10 °/s.
             prior_sigma: 10f32.to_radians(),
+            scale_prior_sigma: 0.02,
         }
     }
 }
@@ -60,6 +70,8 @@ const STILL_FLOOR: f32 = 2.6e-3;
 const STILL_START: f32 = 1.75e-2;
 /// Deviation accepted in units of the measured per-interval noise.
 const STILL_SIGMAS: f32 = 5.0;
+/// Innovations beyond this many standard deviations are outliers.
+const OUTLIER_SIGMAS: f32 = 4.0;
 /// Intervals a run needs before its noise estimate is used.
 const NOISE_MIN_INTERVALS: u32 = 8;
 /// Intervals of a still run after which its mean serves as a provisional bias.
@@ -208,7 +220,12 @@ pub struct Heading {
     bias: [f32; 3],
     /// Its variance (rad²/s²).
     variance: [f32; 3],
-    /// Whether the image may update the z bias.
+    /// Relative error of the gyro's z scale factor (it reads `1 + scale`
+    /// times the true rate).
+    scale: f32,
+    /// Its variance.
+    scale_variance: f32,
+    /// Whether the image may update the z bias and scale.
     learn_from_image: bool,
     rest: RestDetector,
 }
@@ -226,6 +243,8 @@ impl Heading {
             config,
             bias,
             variance: sigma.map(|s| s * s),
+            scale: 0.0,
+            scale_variance: config.scale_prior_sigma * config.scale_prior_sigma,
             learn_from_image,
             rest: RestDetector::default(),
         }
@@ -247,6 +266,17 @@ impl Heading {
     /// enough to calibrate.
     pub fn provisional(&self, axis: usize) -> Option<f32> {
         (self.rest.count >= PROVISIONAL_INTERVALS).then_some(self.rest.mean[axis])
+    }
+
+    /// The z rate the gyro's bias-corrected `reading` stands for (rad/s or
+    /// an angle): the reading divided by the estimated scale.
+    pub fn unscaled(&self, reading: f32) -> f32 {
+        reading / (1.0 + self.scale)
+    }
+
+    /// The estimated relative error of the gyro's z scale factor.
+    pub fn scale_error(&self) -> f32 {
+        self.scale
     }
 
     /// Uncertainty of the z bias estimate (rad/s, 1σ).
@@ -288,12 +318,36 @@ impl Heading {
                 }
             },
         );
-        let gate = self.config.image_rate_gate;
-        if let Some(image) = image_rate.filter(|r| self.learn_from_image && r.abs() <= gate) {
-            let sigma = self.config.image_angle_sigma / dt.max(1e-3);
-            let z = rate[2] - image;
-            kalman(&mut self.bias[2], &mut self.variance[2], z, sigma * sigma);
+        if let Some(image) = image_rate.filter(|_| self.learn_from_image) {
+            self.learn_from_turn(rate[2], image, dt);
         }
+    }
+
+    /// Updates the z bias (slow turns) or scale (fast turns) with the gyro's
+    /// mean `rate` and the image's rate over an interval of `dt` s; an image
+    /// rate far off the prediction is ignored.
+    fn learn_from_turn(&mut self, rate: f32, image: f32, dt: f32) {
+        let sigma = self.config.image_angle_sigma / dt.max(1e-3);
+        if image.abs() <= self.config.image_rate_gate {
+            let z = rate - (1.0 + self.scale) * image;
+            let r = sigma * sigma + image * image * self.scale_variance;
+            gated_kalman(&mut self.bias[2], &mut self.variance[2], z, r);
+        } else if self.scale_variance > 0.0 {
+            // (rate − bias) / image − 1 is the scale error, to the image's
+            // error and the bias' uncertainty over the image rate.
+            let z = (rate - self.bias[2]) / image - 1.0;
+            let r = (sigma * sigma + self.variance[2]) / (image * image);
+            gated_kalman(&mut self.scale, &mut self.scale_variance, z, r);
+        }
+    }
+}
+
+/// [`kalman`], ignoring a measurement further than [`OUTLIER_SIGMAS`] from
+/// the estimate.
+fn gated_kalman(value: &mut f32, variance: &mut f32, z: f32, r: f32) {
+    let innovation = z - *value;
+    if innovation * innovation <= OUTLIER_SIGMAS * OUTLIER_SIGMAS * (*variance + r) {
+        kalman(value, variance, z, r);
     }
 }
 
@@ -399,11 +453,32 @@ mod tests {
     }
 
     #[test]
-    fn fast_image_rates_and_bad_readings_are_ignored() {
+    fn fast_turns_teach_the_scale_factor_and_slow_ones_the_bias_despite_it() {
+        let mut rng = Rng::new(11);
+        let mut heading = Heading::new(HeadingConfig::default(), [0.0; 3], [0.17; 3], true);
+        // A gyro reading 1.5 % long; turns of up to 0.6 rad/s both ways.
+        for k in 0..3000 {
+            let rate = 0.6 * (k as f32 * 0.01).sin();
+            let image = rate + 6e-4 / DT * rng.gaussian() as f32;
+            let mut r = reading(&mut rng, 0.04, 0.0);
+            r[2] += 1.015 * rate;
+            heading.update(Some(r), DT, Some(false), Some(image));
+        }
+        let scale = heading.scale_error();
+        assert!((scale - 0.015).abs() < 3e-3, "scale error {scale}");
+        assert!((heading.bias() - 0.04).abs() < 1e-3, "{}", heading.bias());
+        let unscaled = heading.unscaled(1.0 + scale);
+        assert!((unscaled - 1.0).abs() < 1e-6, "{unscaled}");
+    }
+
+    #[test]
+    fn image_rates_far_off_the_gyro_and_bad_readings_are_ignored() {
         let mut heading = Heading::new(HeadingConfig::default(), [0.01; 3], [0.01; 3], true);
+        // A fast turn read at half the gyro's rate, a slow one not seen.
         heading.update(Some([0.0, 0.0, 1.0]), DT, Some(false), Some(0.5));
+        heading.update(Some([0.0, 0.0, 0.15]), DT, Some(false), Some(0.0));
         heading.update(Some([0.0, 0.0, f32::NAN]), DT, Some(false), Some(0.0));
-        assert_eq!(heading.bias(), 0.01);
+        assert_eq!((heading.bias(), heading.scale_error()), (0.01, 0.0));
         // Without a gyro the uncertainty only grows.
         let before = heading.sigma();
         heading.update(None, DT, Some(true), Some(0.0));

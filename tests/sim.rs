@@ -206,10 +206,11 @@ fn body_rate_of_a_pure_yaw_is_about_z() {
 }
 
 #[test]
-fn gyro_runs_at_800_hz_and_reads_true_rate_plus_bias() {
+fn gyro_runs_at_800_hz_and_reads_the_scaled_true_rate_plus_its_warming_bias() {
     let scenario = small(Trajectory::Flight, NoiseLevel::Nominal, 10.0);
     let mut rig = Rig::new(&scenario).expect("rig");
-    let bias = rig.gyro_bias();
+    let gyro = rig.gyro().clone();
+    let scale = gyro.scale_error();
     let (mut samples, mut frame_times) = (Vec::new(), Vec::<u64>::new());
     while let Some(step) = rig.step() {
         for g in step.gyro {
@@ -230,21 +231,20 @@ fn gyro_runs_at_800_hz_and_reads_true_rate_plus_bias() {
         .all(|w| w[1].t_us - w[0].t_us == GYRO_PERIOD_US));
     assert_eq!(GYRO_PERIOD_US, 1250);
     let n = samples.len() as f64;
-    for (axis, &axis_bias) in bias.iter().enumerate() {
+    for axis in 0..3 {
+        let expected =
+            |t_us| rig.body_rate_at(t_us)[axis] * (1.0 + scale[axis]) + gyro.bias_at(t_us)[axis];
         let error: f64 = samples
             .iter()
-            .map(|g| g.rate[axis] as f64 - rig.body_rate_at(g.t_us)[axis])
+            .map(|g| g.rate[axis] as f64 - expected(g.t_us))
             .sum::<f64>()
             / n;
         // Noise: 0.011 °/s/√Hz over 400 Hz → σ ≈ 0.0038 rad/s per sample.
         let tolerance = 4.0 * 0.0038 / n.sqrt() + 1e-4;
-        assert!(
-            (error - axis_bias).abs() < tolerance,
-            "axis {axis}: mean error {error}, bias {}",
-            bias[axis]
-        );
-        let deg = axis_bias.abs().to_degrees();
+        assert!(error.abs() < tolerance, "axis {axis}: mean error {error}");
+        let deg = gyro.bias()[axis].abs().to_degrees();
         assert!((0.5..=2.0).contains(&deg), "nominal bias {deg} °/s");
+        assert!(scale[axis].abs() <= 0.01, "nominal scale error {scale:?}");
     }
 }
 

@@ -305,9 +305,9 @@ impl Rig {
         &self.scenario
     }
 
-    /// The constant gyro bias of this run, rad/s (sensor frame).
-    pub fn gyro_bias(&self) -> [f64; 3] {
-        self.gyro.bias()
+    /// The gyro of this run (its bias, scale error and temperature).
+    pub fn gyro(&self) -> &GyroModel {
+        &self.gyro
     }
 
     /// Renders with `threads` threads (default 1, which allocates nothing
@@ -480,7 +480,7 @@ mod tests {
     #[test]
     fn during_the_rest_truth_is_still_and_the_gyro_reads_bias_plus_noise() {
         let mut rig = Rig::new(&still_then_moving(1.0)).expect("rig");
-        let bias = rig.gyro_bias();
+        let bias = rig.gyro().bias();
         let (mut still, mut moving) = (Vec::new(), 0);
         while let Some(step) = rig.step() {
             let t = sim_seconds(step.t_us);

@@ -41,6 +41,9 @@ impl NoiseLevel {
                 blur_subframes: 1,
                 gyro_density_dps: 0.0,
                 gyro_bias_dps: (0.0, 0.0),
+                gyro_scale_error: 0.0,
+                gyro_bias_tempco_dps: 0.0,
+                gyro_warm_up_c: 0.0,
                 gyro_lsb_dps: 0.0,
                 sonar_sigma_m: 0.0,
                 sonar_dropout: 0.0,
@@ -54,6 +57,9 @@ impl NoiseLevel {
                 blur_subframes: 3,
                 gyro_density_dps: 0.011,
                 gyro_bias_dps: (0.5, 2.0),
+                gyro_scale_error: 0.01,
+                gyro_bias_tempco_dps: 0.02,
+                gyro_warm_up_c: 4.0,
                 gyro_lsb_dps: 0.00875,
                 sonar_sigma_m: 0.002,
                 sonar_dropout: 0.01,
@@ -67,6 +73,9 @@ impl NoiseLevel {
                 blur_subframes: 5,
                 gyro_density_dps: 0.033,
                 gyro_bias_dps: (2.0, 5.0),
+                gyro_scale_error: 0.02,
+                gyro_bias_tempco_dps: 0.04,
+                gyro_warm_up_c: 10.0,
                 gyro_lsb_dps: 0.00875,
                 sonar_sigma_m: 0.005,
                 sonar_dropout: 0.05,
@@ -111,6 +120,15 @@ pub struct NoiseParams {
     pub gyro_density_dps: f64,
     /// Range of the per-axis constant gyro bias magnitude, °/s.
     pub gyro_bias_dps: (f64, f64),
+    /// Largest per-axis gyro scale-factor error, relative (drawn uniformly
+    /// within ±; the L3GD20H's sensitivity moves by ±2 % over temperature).
+    pub gyro_scale_error: f64,
+    /// Largest per-axis change of the gyro bias with temperature, °/s per
+    /// °C (drawn uniformly within ±; L3GD20H typical: ±0.04).
+    pub gyro_bias_tempco_dps: f64,
+    /// Warm-up of the gyro after power-on, °C: the temperature rises by this
+    /// much with a time constant of [`WARM_UP_TAU_S`].
+    pub gyro_warm_up_c: f64,
     /// Gyro output resolution, °/s per LSB (0 = unquantised).
     pub gyro_lsb_dps: f64,
     /// Sonar range noise σ, m.
@@ -134,17 +152,28 @@ pub const SONAR_MIN_M: f64 = 0.300;
 /// Farthest distance the HRLV-EZ4 reports, m (no echo reads this).
 pub const SONAR_MAX_M: f64 = 5.000;
 
-/// L3GD20H-like gyro: true body rate + constant bias + white noise, quantised.
+/// Time constant of the gyro's warm-up after power-on, s.
+pub const WARM_UP_TAU_S: f64 = 120.0;
+
+/// L3GD20H-like gyro: true body rate × (1 + scale error) + bias + white
+/// noise, quantised. The bias moves with the temperature, which rises
+/// after power-on (t = 0) as the board warms up.
 #[derive(Clone, Debug)]
 pub struct GyroModel {
     bias: [f64; 3],
+    scale_error: [f64; 3],
+    /// Bias change per °C, rad/s.
+    tempco: [f64; 3],
+    start_c: f64,
+    warm_up_c: f64,
     sigma: f64,
     lsb: f64,
     rng: Rng,
 }
 
 impl GyroModel {
-    /// A gyro whose bias and noise are drawn from `seed`.
+    /// A gyro whose bias, scale, temperature behaviour and noise are drawn
+    /// from `seed`.
     pub fn new(params: &NoiseParams, seed: u64) -> Self {
         let mut rng = Rng::substream(seed, 2);
         let deg = std::f64::consts::PI / 180.0;
@@ -152,24 +181,49 @@ impl GyroModel {
         let bias = [0; 3].map(|_| rng.sign() * rng.range(lo, hi) * deg);
         // White noise over the output bandwidth (half the data rate).
         let sigma = params.gyro_density_dps * deg * (GYRO_RATE_HZ as f64 / 2.0).sqrt();
+        let mut errors = Rng::substream(seed, 7);
+        let mut within = |limit: f64| errors.range(-limit, limit);
         Self {
             bias,
+            scale_error: [0; 3].map(|_| within(params.gyro_scale_error)),
+            tempco: [0; 3].map(|_| within(params.gyro_bias_tempco_dps) * deg),
+            start_c: 15.0 + within(10.0).abs(),
+            warm_up_c: params.gyro_warm_up_c,
             sigma,
             lsb: params.gyro_lsb_dps * deg,
             rng,
         }
     }
 
-    /// The constant bias of this run, rad/s (sensor frame).
+    /// The bias at power-on, rad/s (sensor frame).
     pub fn bias(&self) -> [f64; 3] {
         self.bias
     }
 
+    /// The bias at `t_us`, rad/s (sensor frame).
+    pub fn bias_at(&self, t_us: Micros) -> [f64; 3] {
+        let warmed = self.temperature_c(t_us) - self.start_c;
+        core::array::from_fn(|axis| self.bias[axis] + self.tempco[axis] * warmed)
+    }
+
+    /// The relative scale-factor error per axis.
+    pub fn scale_error(&self) -> [f64; 3] {
+        self.scale_error
+    }
+
+    /// The die temperature at `t_us`, °C.
+    pub fn temperature_c(&self, t_us: Micros) -> f64 {
+        let t = t_us as f64 * 1e-6;
+        self.start_c + self.warm_up_c * (1.0 - (-t / WARM_UP_TAU_S).exp())
+    }
+
     /// The reading at `t_us` for a true body rate `rate` (rad/s).
     pub fn sample(&mut self, t_us: Micros, rate: [f64; 3]) -> GyroSample {
+        let bias = self.bias_at(t_us);
         let mut out = [0.0f32; 3];
-        for (o, (r, b)) in out.iter_mut().zip(rate.iter().zip(self.bias)) {
-            let mut value = r + b + self.sigma * self.rng.gaussian();
+        for (axis, o) in out.iter_mut().enumerate() {
+            let measured = rate[axis] * (1.0 + self.scale_error[axis]);
+            let mut value = measured + bias[axis] + self.sigma * self.rng.gaussian();
             if self.lsb > 0.0 {
                 value = (value / self.lsb).round() * self.lsb;
             }
@@ -229,4 +283,37 @@ impl SonarModel {
 pub fn true_range(pose: &Pose) -> f64 {
     let r = pose.rotation();
     pose.altitude / r[2][2].max(1e-3)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_gyro_reads_a_scaled_rate_and_a_bias_that_warms_up() {
+        let params = NoiseParams {
+            gyro_density_dps: 0.0,
+            gyro_lsb_dps: 0.0,
+            ..NoiseLevel::Nominal.params()
+        };
+        let deg = std::f64::consts::PI / 180.0;
+        for seed in 1..20 {
+            let mut gyro = GyroModel::new(&params, seed);
+            let scale = gyro.scale_error();
+            assert!(scale.iter().all(|s| s.abs() <= 0.01), "{scale:?}");
+            let (t0, t1) = (1_000_000, 300_000_000);
+            let warmed = gyro.temperature_c(t1) - gyro.temperature_c(t0);
+            assert!(warmed > 0.9 * 4.0 && warmed < 4.0, "{warmed} °C");
+            let rate = [0.5, -0.25, 1.0];
+            let reading = gyro.sample(t1, rate);
+            let bias = gyro.bias_at(t1);
+            for axis in 0..3 {
+                let expected = rate[axis] * (1.0 + scale[axis]) + bias[axis];
+                let read = f64::from(reading.rate[axis]);
+                assert!((read - expected).abs() < 1e-6, "axis {axis}");
+                let drift = bias[axis] - gyro.bias_at(t0)[axis];
+                assert!(drift.abs() <= 0.02 * deg * warmed + 1e-12, "axis {axis}");
+            }
+        }
+    }
 }

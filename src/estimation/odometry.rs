@@ -12,7 +12,7 @@ pub mod heading;
 
 use nalgebra::{UnitQuaternion, Vector3};
 
-use crate::estimation::flow::{FlowVector, MotionField, MAX_VECTORS};
+use crate::estimation::flow::{MotionField, MAX_VECTORS};
 use crate::estimation::motion::camera::UndistortMap;
 use crate::estimation::motion::gyro::{self, Derotation, IntervalRotation};
 use crate::estimation::motion::{CameraModel, Fit, Ransac, RansacConfig};
@@ -297,6 +297,15 @@ struct Motion {
     t_us: Micros,
 }
 
+/// The integrated yaw as two sums (rad).
+#[derive(Clone, Copy, Debug, Default)]
+struct YawSums {
+    /// Turns measured by the image or held over a gap (wrapped).
+    other: f32,
+    /// The gyro's bias-corrected turns, before the scale correction.
+    gyro: f32,
+}
+
 /// The per-frame estimator. Create once; [`Pipeline::process`] allocates
 /// nothing.
 #[derive(Clone, Debug)]
@@ -307,7 +316,7 @@ pub struct Pipeline {
     ransac: Ransac,
     /// Tilt of the camera from level as a rotation vector in body x/y (rad).
     tilt: [f32; 2],
-    yaw: f32,
+    yaw: YawSums,
     position: [f32; 2],
     last_motion: Option<Motion>,
     bias: GyroBias,
@@ -324,7 +333,7 @@ impl Pipeline {
             centres: CentreCache::default(),
             ransac: Ransac::new(config.ransac),
             tilt: [0.0; 2],
-            yaw: 0.0,
+            yaw: YawSums::default(),
             position: [0.0; 2],
             last_motion: None,
             bias: config.gyro_bias.map_or(GyroBias::default(), |b| {
@@ -436,11 +445,13 @@ impl Pipeline {
         let phi = fit.model.angle();
         est.scale = fit.model.scale();
         est.inliers = fit.inliers.min(usize::from(u16::MAX)) as u16;
-        let turn = self.yaw_step(rotation.as_ref()).unwrap_or(-phi);
+        let turn = match self.yaw_step(rotation.as_ref()) {
+            Some(gyro) => self.turn_with_gyro(gyro),
+            None => self.turn_without_gyro(-phi),
+        };
         est.yaw_rate = turn / dt;
         est.flow_rad = flow_angles(&fit, &derotation, focal);
-        self.yaw = wrap_angle(self.yaw + turn);
-        est.yaw = self.yaw;
+        est.yaw = self.yaw();
 
         // The quality describes the image alone: the flow angles are good
         // with or without a range (an autopilot may have its own).
@@ -549,12 +560,32 @@ impl Pipeline {
         self.heading.update(raw_rate, dt, still, image_rate);
     }
 
-    /// The yaw change over the interval from the gyro, once its z bias is
-    /// known (`rotation` is corrected with it).
+    /// The gyro's turn over the interval (bias-corrected, not scaled), once
+    /// its z bias is known.
     fn yaw_step(&self, rotation: Option<&IntervalRotation>) -> Option<f32> {
         rotation
             .filter(|_| self.heading.gyro_trusted())
             .map(|r| r.angle[2])
+    }
+
+    /// Turns by the gyro's bias-corrected `angle`; returns the turn (rad)
+    /// with the current scale estimate.
+    fn turn_with_gyro(&mut self, angle: f32) -> f32 {
+        self.yaw.gyro += angle;
+        self.heading.unscaled(angle)
+    }
+
+    /// Turns by `turn` (rad) measured without the gyro; returns it.
+    fn turn_without_gyro(&mut self, turn: f32) -> f32 {
+        self.yaw.other = wrap_angle(self.yaw.other + turn);
+        turn
+    }
+
+    /// The integrated yaw (rad, −π..π): every turn the gyro measured is
+    /// divided by the current scale estimate, so a scale learnt on a later
+    /// turn also corrects the earlier ones.
+    fn yaw(&self) -> f32 {
+        wrap_angle(self.yaw.other + self.heading.unscaled(self.yaw.gyro))
     }
 
     /// Undistorts and derotates the field into the scratch buffers and runs
@@ -623,7 +654,8 @@ impl Pipeline {
 
     /// Moves the integrated position by `d` (current heading frame).
     fn advance(&mut self, d: [f32; 2]) {
-        let (s, c) = (libm::sinf(self.yaw), libm::cosf(self.yaw));
+        let yaw = self.yaw();
+        let (s, c) = (libm::sinf(yaw), libm::cosf(yaw));
         self.position[0] += c * d[0] - s * d[1];
         self.position[1] += s * d[0] + c * d[1];
     }
@@ -643,8 +675,8 @@ impl Pipeline {
     }
 
     /// A failed frame: quality 0, motion values void, position only bridged
-    /// over a short gap; the yaw follows the gyro if it is trusted, else the
-    /// last yaw rate over a short gap.
+    /// over a short gap; the yaw follows the gyro (with the bias estimate so
+    /// far), without one the last yaw rate over a short gap.
     fn fail(
         &mut self,
         mut est: Estimate,
@@ -658,14 +690,18 @@ impl Pipeline {
                 .last_motion
                 .filter(|last| est.t_us.saturating_sub(last.t_us) <= hold)
                 .map(|last| last.yaw_rate * dt);
-            if let Some(turn) = self.yaw_step(rotation).or(held) {
-                self.yaw = wrap_angle(self.yaw + turn);
+            // Even with its bias not yet known the gyro measures a turn
+            // far better than the last rate held or no turn at all.
+            match (rotation, held) {
+                (Some(r), _) => _ = self.turn_with_gyro(r.angle[2]),
+                (None, Some(turn)) => _ = self.turn_without_gyro(turn),
+                (None, None) => {}
             }
             self.hold_position(est.t_us, dt);
         }
         est.status = status;
         est.quality = 0;
-        est.yaw = self.yaw;
+        est.yaw = self.yaw();
         est.position = self.position;
         est
     }
@@ -696,15 +732,31 @@ impl Pipeline {
 /// under one 2-px step of CME.
 const STILL_IMAGE_PX: f32 = 0.5;
 
-/// Whether most vectors of the raw field show no motion. Judged before
-/// derotation, so an unknown gyro bias cannot make a still image move; a
-/// minority of wrong vectors does not count.
+/// Whether the raw field shows the camera still, for the gyro bias
+/// calibration. Judged before derotation, so an unknown gyro bias cannot
+/// make a still image move: the image moves when at least half of the
+/// vectors move by [`STILL_IMAGE_PX`] the same way along x, along y, or
+/// about the frame centre (a turn), i.e. when a median displacement does.
+///
+/// Wrong vectors scattered about the true one do not move a median: a
+/// still image over weak texture reads about half zero vectors and half
+/// one-step errors in every direction, which a count of moving vectors
+/// would take for motion, so that a standing vehicle never calibrated.
 fn image_still(field: &MotionField) -> bool {
-    let moving = |v: &&FlowVector| {
-        (0..2).any(|axis| libm::fabsf(v.prev[axis] - v.cur[axis]) >= STILL_IMAGE_PX)
-    };
-    let moving = field.vectors.iter().filter(moving).count();
-    2 * moving < field.vectors.len()
+    let n = field.vectors.len();
+    let centre = [field.width as f32 * 0.5, field.height as f32 * 0.5];
+    let mut moved = [[0usize; 2]; 3];
+    for v in &field.vectors {
+        let d = [v.prev[0] - v.cur[0], v.prev[1] - v.cur[1]];
+        let r = [v.cur[0] - centre[0], v.cur[1] - centre[1]];
+        let radius = libm::hypotf(r[0], r[1]).max(1.0);
+        let tangential = (r[0] * d[1] - r[1] * d[0]) / radius;
+        for (count, shift) in moved.iter_mut().zip([d[0], d[1], tangential]) {
+            count[0] += usize::from(shift >= STILL_IMAGE_PX);
+            count[1] += usize::from(shift <= -STILL_IMAGE_PX);
+        }
+    }
+    moved.iter().flatten().all(|&count| 2 * count < n)
 }
 
 /// Uncompensated flow angles about x and y: the direction, in the previous

@@ -230,6 +230,31 @@ pub fn kernel_param<'a>(cmdline: &'a str, key: &str) -> Option<&'a str> {
         })
 }
 
+/// The modules the kernel command line asks for with `modules-load=A,B`
+/// (or `modules_load=`, as systemd spells both; every such word counts),
+/// loaded after the system configuration's: a card can load a driver it
+/// ships, e.g. `uvcvideo` for a USB camera, from `cmdline.txt` without a
+/// new root. Names that cannot be module names are returned as errors.
+pub fn cmdline_modules(cmdline: &str) -> (Vec<String>, Vec<String>) {
+    let (mut names, mut bad) = (Vec::new(), Vec::new());
+    let lists = cmdline
+        .split_whitespace()
+        .filter_map(|word| word.split_once('='))
+        .filter(|(key, _)| matches!(*key, "modules-load" | "modules_load"));
+    for name in lists.flat_map(|(_, list)| list.split(',')) {
+        let valid = !name.is_empty()
+            && name
+                .bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
+        match (valid, names.iter().any(|n| n == name)) {
+            (true, true) => {}
+            (true, false) => names.push(name.to_string()),
+            (false, _) => bad.push(name.to_string()),
+        }
+    }
+    (names, bad)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -316,5 +341,15 @@ args = ["--link", "serial:/dev/ttyAMA0:115200"]
         assert_eq!(kernel_param(cmdline, "init"), Some("/sbin/piflowd"));
         assert_eq!(kernel_param(cmdline, "ro"), Some(""));
         assert_eq!(kernel_param(cmdline, "rootwait"), None);
+    }
+
+    #[test]
+    fn modules_asked_for_on_the_kernel_command_line() {
+        let cmdline = "ro modules-load=vivid,uvcvideo init=/sbin/piflowd \
+                       modules_load=vivid,,v4l2-tpg modules-load=../x,a/b vivid.n_devs=1\n";
+        let (names, bad) = cmdline_modules(cmdline);
+        assert_eq!(names, ["vivid", "uvcvideo", "v4l2-tpg"]);
+        assert_eq!(bad, ["", "../x", "a/b"]);
+        assert_eq!(cmdline_modules("root=/dev/mmcblk0p2 ro"), (vec![], vec![]));
     }
 }

@@ -99,6 +99,7 @@ impl Pid1 {
         let signals = block_signals();
         let config = load_system_config();
         load_modules(&config.modules);
+        load_cmdline_modules();
         let mut watchdog = open_watchdog(&config);
         log::info!(
             "checking data partition {}",
@@ -331,6 +332,18 @@ fn load_modules(wanted: &[String]) {
         ),
         Err(error) => log::error!("kernel modules from {}: {error}", dir.display()),
     }
+}
+
+/// Loads the modules the kernel command line asks for (`modules-load=`),
+/// after the system's own, so that a wrong name there cannot keep those
+/// from loading.
+fn load_cmdline_modules() {
+    let cmdline = std::fs::read_to_string("/proc/cmdline").unwrap_or_default();
+    let (names, bad) = config::cmdline_modules(&cmdline);
+    if !bad.is_empty() {
+        log::error!("kernel command line: modules-load: not module names: {bad:?}");
+    }
+    load_modules(&names);
 }
 
 fn open_watchdog(config: &SystemConfig) -> Option<Watchdog> {

@@ -100,8 +100,12 @@ case "$(file -b "$piflowd")" in
 esac
 install_needed "$rootfs" "$piflowd"
 cp "$here/system.toml" "$rootfs/etc/piflow/system.toml"
+# Besides the modules PID 1 loads at every boot, the image carries those it
+# loads only when the kernel command line asks for them (modules-load=):
+# vivid, the kernel's virtual V4L2 camera, for the V4L2 boot test.
+on_demand_modules="vivid"
 # shellcheck disable=SC2046
-copy_modules "$rootfs" $(toml_list "$here/system.toml" modules)
+copy_modules "$rootfs" $(toml_list "$here/system.toml" modules) $on_demand_modules
 if [ -n "$dataset" ]; then
     mkdir -p "$rootfs/usr/share/piflow"
     cp -r "$dataset" "$rootfs/usr/share/piflow/dataset"

@@ -500,7 +500,7 @@ impl ServiceLoop {
 
 /// A live camera's counters as NAMED_VALUE_INT names (≤ 10 characters)
 /// and values.
-fn camera_counters(c: &CameraCounters) -> [(&'static str, i64); 8] {
+fn camera_counters(c: &CameraCounters) -> [(&'static str, i64); 9] {
     [
         ("CAM_NOVEC", c.missing_vectors.into()),
         ("CAM_UNPAIR", c.unpaired_vectors.into()),
@@ -510,6 +510,7 @@ fn camera_counters(c: &CameraCounters) -> [(&'static str, i64); 8] {
         ("CAM_RESTRT", c.restarts.into()),
         ("CAM_STALL", c.stalls.into()),
         ("CAM_ERROR", c.errors.into()),
+        ("CAM_DROP", c.dropped.into()),
     ]
 }
 
@@ -858,10 +859,11 @@ mod tests {
             restarts: 6,
             stalls: 7,
             errors: 8,
+            dropped: 9,
         };
         let named = camera_counters(&c);
         let values: Vec<i64> = named.iter().map(|&(_, v)| v).collect();
-        assert_eq!(values, [1, 2, 3, 4, 5, 6, 7, 8]);
+        assert_eq!(values, [1, 2, 3, 4, 5, 6, 7, 8, 9]);
         for (i, (name, _)) in named.iter().enumerate() {
             assert!(name.len() <= 10, "{name}");
             assert!(named[..i].iter().all(|(n, _)| n != name), "{name} twice");

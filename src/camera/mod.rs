@@ -140,8 +140,10 @@ pub struct CameraCounters {
     pub restarts: u32,
     /// Stalls: no buffer for the stall timeout.
     pub stalls: u32,
-    /// MMAL error events.
+    /// MMAL error events; frames a V4L2 driver marked as damaged.
     pub errors: u32,
+    /// Frames the camera dropped (gaps in a V4L2 driver's sequence numbers).
+    pub dropped: u32,
 }
 
 /// Something a camera tells the operator once (logged and sent as

@@ -40,7 +40,8 @@ pub struct Negotiated {
     pub format: PixelFormat,
     /// Frames per second, when the device reports it.
     pub fps: Option<f32>,
-    /// Where the frame times come from.
+    /// Where the frame times come from: what the buffers' flags said when
+    /// they were mapped, then what the last frame's said.
     pub timestamps: TimestampSource,
 }
 
@@ -181,6 +182,8 @@ impl Device {
             // SAFETY: as above, `buffer` is a capture/mmap buffer description.
             unsafe { vidioc_querybuf(fd, &mut buffer) }
                 .map_err(|e| failed(config, "QUERYBUF", e))?;
+            // The queue's timestamp type is in every buffer's flags.
+            self.negotiated.timestamps = TimestampSource::of_flags(buffer.flags);
             let mapping = map(&self.file, &buffer).map_err(|e| failed(config, "mmap", e))?;
             self.buffers.push(mapping);
             // SAFETY: as above.

@@ -19,12 +19,14 @@ pub mod device;
 pub mod ffi;
 pub mod luma;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use self::device::{CaptureError, Device};
+use self::device::{CaptureError, Device, Negotiated};
 use self::luma::{PixelFormat, SequenceGaps, TimestampSource};
-use crate::camera::{PayloadKind, SourceError, VideoBackend, VideoFrame};
+use crate::camera::{
+    CameraCounters, CameraNotice, PayloadKind, SourceError, VideoBackend, VideoFrame,
+};
 use crate::estimation::frame::SensorFrame;
 use crate::estimation::motion::camera::CameraModel;
 
@@ -150,6 +152,44 @@ pub struct V4l2Counts {
     pub dropped: u64,
     /// Frames the driver marked as damaged (skipped).
     pub damaged: u64,
+    /// Times no frame came within the stall timeout.
+    pub stalls: u32,
+}
+
+impl V4l2Counts {
+    /// As the daemon reports a camera's counters.
+    pub fn camera_counters(&self) -> CameraCounters {
+        let saturate = |n: u64| u32::try_from(n).unwrap_or(u32::MAX);
+        CameraCounters {
+            restarts: self.opens.saturating_sub(1),
+            stalls: self.stalls,
+            errors: saturate(self.damaged),
+            dropped: saturate(self.dropped),
+            ..CameraCounters::default()
+        }
+    }
+}
+
+/// What the operator is told when the device is opened: "camera: v4l2
+/// /dev/video0: vivid (vivid), 320x180 GREY at 30.0 fps, CLOCK_MONOTONIC
+/// timestamps".
+pub fn found_text(device: &Path, n: &Negotiated) -> String {
+    let fps = n.fps.map(|f| format!(" at {f:.1} fps")).unwrap_or_default();
+    let timestamps = match n.timestamps {
+        TimestampSource::Monotonic => "CLOCK_MONOTONIC timestamps",
+        TimestampSource::Dequeued => {
+            "timed when dequeued (the driver's clock is not CLOCK_MONOTONIC)"
+        }
+    };
+    format!(
+        "camera: v4l2 {}: {} ({}), {}x{} {}{fps}, {timestamps}",
+        device.display(),
+        n.card,
+        n.driver,
+        n.width,
+        n.height,
+        n.format.name()
+    )
 }
 
 /// A V4L2 capture device as a video backend of luma planes.
@@ -160,6 +200,8 @@ pub struct V4l2Backend {
     counts: V4l2Counts,
     /// Frames delivered since the device was opened.
     delivered: u64,
+    /// The device found, not yet reported.
+    notice: Option<CameraNotice>,
 }
 
 impl V4l2Backend {
@@ -171,6 +213,7 @@ impl V4l2Backend {
             gaps: SequenceGaps::default(),
             counts: V4l2Counts::default(),
             delivered: 0,
+            notice: None,
         }
     }
 
@@ -186,17 +229,10 @@ impl V4l2Backend {
     fn device(&mut self) -> Result<&mut Device, SourceError> {
         if self.device.is_none() {
             let device = self.device.insert(Device::open(&self.config)?);
-            let n = &device.negotiated;
-            log::info!(
-                "v4l2: {} ({}, {}): {}x{} {}{}",
-                self.config.device.display(),
-                n.card,
-                n.driver,
-                n.width,
-                n.height,
-                n.format.name(),
-                n.fps.map(|f| format!(" at {f:.1} fps")).unwrap_or_default()
-            );
+            self.notice = Some(CameraNotice {
+                warning: false,
+                text: found_text(&self.config.device, &device.negotiated),
+            });
             self.counts.opens += 1;
             self.delivered = 0;
             self.gaps.restart();
@@ -257,18 +293,7 @@ impl VideoBackend for V4l2Backend {
                 video.motion = true;
                 Ok(true)
             }
-            Err(e) => {
-                self.device = None;
-                Err(match e {
-                    CaptureError::Timeout(d) => SourceError(format!(
-                        "v4l2: {}: no frame for {} ms; device closed for a restart",
-                        self.config.device.display(),
-                        d.as_millis()
-                    )),
-                    CaptureError::Failed(e) => e,
-                    CaptureError::Damaged => SourceError("v4l2: damaged frame".into()),
-                })
-            }
+            Err(e) => Err(self.failure(e)),
         }
     }
 
@@ -278,6 +303,34 @@ impl VideoBackend for V4l2Backend {
 
     fn live(&self) -> bool {
         true
+    }
+
+    fn counters(&self) -> Option<CameraCounters> {
+        Some(self.counts().camera_counters())
+    }
+
+    fn take_notice(&mut self) -> Option<CameraNotice> {
+        self.notice.take()
+    }
+}
+
+impl V4l2Backend {
+    /// Closes the device after a failed capture (the next frame reopens
+    /// it); the error to report.
+    fn failure(&mut self, e: CaptureError) -> SourceError {
+        self.device = None;
+        match e {
+            CaptureError::Timeout(d) => {
+                self.counts.stalls += 1;
+                SourceError(format!(
+                    "v4l2: {}: no frame for {} ms; device closed for a restart",
+                    self.config.device.display(),
+                    d.as_millis()
+                ))
+            }
+            CaptureError::Failed(e) => e,
+            CaptureError::Damaged => SourceError("v4l2: damaged frame".into()),
+        }
     }
 }
 
@@ -324,6 +377,55 @@ mod tests {
             let e = V4l2Config::parse(bad, 640, 480, 30.0).unwrap_err();
             assert!(e.contains(word), "{bad}: {e}");
         }
+    }
+
+    #[test]
+    fn the_device_found_is_told_with_its_format_rate_and_clock() {
+        let mut n = Negotiated {
+            driver: "vivid".into(),
+            card: "vivid".into(),
+            width: 320,
+            height: 180,
+            stride: 320,
+            format: PixelFormat::Grey,
+            fps: Some(30.0),
+            timestamps: TimestampSource::Monotonic,
+        };
+        let video0 = Path::new("/dev/video0");
+        assert_eq!(
+            found_text(video0, &n),
+            "camera: v4l2 /dev/video0: vivid (vivid), 320x180 GREY at 30.0 fps, \
+             CLOCK_MONOTONIC timestamps"
+        );
+        (n.fps, n.timestamps) = (None, TimestampSource::Dequeued);
+        let text = found_text(video0, &n);
+        assert!(
+            text.ends_with(
+                "320x180 GREY, timed when dequeued (the driver's clock is not CLOCK_MONOTONIC)"
+            ),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn counts_are_reported_as_camera_counters() {
+        let counts = V4l2Counts {
+            opens: 3,
+            frames: 1000,
+            dropped: 7,
+            damaged: 2,
+            stalls: 1,
+        };
+        let c = counts.camera_counters();
+        assert_eq!((c.restarts, c.stalls, c.errors, c.dropped), (2, 1, 2, 7));
+        assert_eq!(c.intra + c.missing_vectors + c.overflows, 0, "MMAL's only");
+        let never = V4l2Counts::default().camera_counters();
+        assert_eq!(never.restarts, 0, "not opened yet");
+        let many = V4l2Counts {
+            dropped: u64::MAX,
+            ..counts
+        };
+        assert_eq!(many.camera_counters().dropped, u32::MAX);
     }
 
     #[test]

@@ -112,7 +112,8 @@ qemu: qemu-image
 ## make qemu-test: boot tests on the emulated board (pymavlink on the UART),
 ## the production configuration (camera through the fake libmmal) among
 ## them; about 10 min of tests, 150 s of which the healthy-sensor run
-## (PIFLOW_HEALTHY_S) that also spans 19 watchdog timeouts.
+## (PIFLOW_HEALTHY_S) that also spans 19 watchdog timeouts, and about 80 s
+## the V4L2 source against the kernel's vivid driver (two boots).
 qemu-test: qemu-image venv
 	$(PYTHON) -m pytest -q tests/qemu
 

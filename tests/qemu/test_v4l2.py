@@ -106,6 +106,8 @@ def test_vivid_pattern_motion_is_the_flow(board, name):
     per_frame = [math.tan(-m.integrated_y / n) * FX for m, n in zip(flowing, frames)]
     close = sum(abs(p - px) <= 0.1 * abs(px) for p in per_frame) / len(per_frame)
     median = sorted(per_frame)[len(per_frame) // 2]
+    single = sorted(m.integration_time_us for m, n in zip(flowing, frames) if n == 1)
+    assert single, "no message of one frame"
     # Messages off by more than 10 %, and how many of them span a gap.
     off = [n for p, n in zip(per_frame, frames) if abs(p - px) > 0.1 * abs(px)]
     beats = sum(m.get_type() == "HEARTBEAT" for m in messages)
@@ -121,8 +123,10 @@ def test_vivid_pattern_motion_is_the_flow(board, name):
           f"integrated_y rate {rate_y:.4f} rad/s (expected {expected:.4f}, ratio {rate_y / expected:.4f}), "
           f"integrated_x rate {rate_x:.5f} rad/s; median {median:+.2f} px/frame, "
           f"{100 * close:.1f} % of messages within 10 % of {px:+.0f} px/frame "
-          f"({sum(n > 1 for n in off)} of the {len(off)} others span dropped frames); {100 * dropped_share:.1f} % of the frames dropped by the driver "
-          f"(CAM_DROP +{dropped}), CAM_RESTRT {restarts[-1]}")
+          f"({sum(n > 1 for n in off)} of the {len(off)} others span dropped frames); "
+          f"{100 * dropped_share:.1f} % of the frames dropped by the driver "
+          f"(CAM_DROP +{dropped}), CAM_RESTRT {restarts[-1]}; one-frame messages span "
+          f"{single[0] / 1e3:.1f}-{single[-1] / 1e3:.1f} ms")
     # Per frame the flow is the pattern's motion; over the run the few
     # messages that miss (most of them across frames the driver dropped,
     # more motion than a frame's) may take up to 10 % off the sum.

@@ -286,7 +286,7 @@ pub fn replay(
 }
 
 /// The frames one estimator reads, and the estimator.
-enum Reader<'a> {
+pub(crate) enum Reader<'a> {
     /// CME buffers, read by the CME estimator (whose selection is kept).
     Cme(CmeFlow, &'a [u8]),
     /// Luma planes, read by a CPU estimator.
@@ -297,7 +297,7 @@ enum Reader<'a> {
 
 impl<'a> Reader<'a> {
     /// The estimator `flow` with the recording's matching frames.
-    fn new(
+    pub(crate) fn new(
         rec: &Recording<'a>,
         config: &ProcessorConfig,
         flow: FlowKind,
@@ -328,6 +328,29 @@ impl<'a> Reader<'a> {
         Ok(Self::Luma(estimator, rec.luma))
     }
 
+    /// The reader of `source` for `rec`: an estimator on its frames, or the
+    /// H.264 parser on `dir`'s [`H264_FILE`].
+    pub(crate) fn for_source(
+        rec: &Recording<'a>,
+        config: &ProcessorConfig,
+        source: FlowSource,
+        dir: &Path,
+    ) -> Result<Self, ReplayError> {
+        match source {
+            FlowSource::Estimator(kind) => Self::new(rec, config, kind, dir),
+            FlowSource::H264 => {
+                let file = dir.join(H264_FILE);
+                let stream = std::fs::read(&file).map_err(|e| ReplayError::H264 {
+                    message: format!(
+                        "{e} (`--flow h264` reads an H.264 stream of the frames there)"
+                    ),
+                    file: file.clone(),
+                })?;
+                Self::h264(stream, rec, &file)
+            }
+        }
+    }
+
     /// The vectors of `stream` (frame `i` is its `i`-th picture), for a
     /// recording of `frames` frames of `width`×`height`; `file` names it.
     fn h264(stream: Vec<u8>, rec: &Recording<'_>, file: &Path) -> Result<Self, ReplayError> {
@@ -353,7 +376,7 @@ impl<'a> Reader<'a> {
     /// Frame `index` carries no motion information: the estimator forgets
     /// its previous frame (an H.264 decoder still reads the picture, into
     /// `field`, which is cleared); the selection to report.
-    fn reset(
+    pub(crate) fn reset(
         &mut self,
         index: usize,
         field: &mut MotionField,
@@ -371,7 +394,7 @@ impl<'a> Reader<'a> {
     }
 
     /// Frame `index`'s payload into `field`.
-    fn estimate(
+    pub(crate) fn estimate(
         &mut self,
         rec: &Recording<'_>,
         index: usize,
@@ -493,7 +516,7 @@ fn replay_reader(
 }
 
 /// Checks the vectors against the frame list and the time order.
-fn check_recording(rec: &Recording<'_>, dir: &Path) -> Result<(), ReplayError> {
+pub(crate) fn check_recording(rec: &Recording<'_>, dir: &Path) -> Result<(), ReplayError> {
     let imv_file = dir.join("vectors.imv");
     let imv =
         ImvFile::parse(rec.imv, rec.width, rec.height).map_err(|error| ReplayError::Vectors {
@@ -582,17 +605,9 @@ pub fn load_and_replay(
     let rec = Recording::from_dataset(&ds);
     let bar = progress_bar(ds.frame_times.len().saturating_sub(1));
     let config = args.config(rec.camera);
-    let rows = match args.flow {
-        FlowSource::Estimator(kind) => replay_with(&rec, &config, kind, dir, |_| bar.inc(1))?,
-        FlowSource::H264 => {
-            let file = dir.join(H264_FILE);
-            let stream = std::fs::read(&file).map_err(|e| ReplayError::H264 {
-                message: format!("{e} (`--flow h264` reads an H.264 stream of the frames there)"),
-                file,
-            })?;
-            replay_stream(&rec, &config, stream, dir, |_| bar.inc(1))?
-        }
-    };
+    check_recording(&rec, dir)?;
+    let reader = Reader::for_source(&rec, &config, args.flow, dir)?;
+    let rows = replay_reader(&rec, &config, reader, dir, |_| bar.inc(1))?;
     bar.finish_and_clear();
     Ok((ds, rows))
 }

@@ -265,19 +265,21 @@ impl<'a> Template<'a> {
 /// The best offset within ±`r` of `centre` (the centre wins ties, then
 /// raster order).
 fn search(tpl: &Template<'_>, prev: &Image, centre: [i32; 2], r: i32) -> Option<([i32; 2], u32)> {
-    // The centre first: ties (flat blocks) keep the predicted offset.
-    let mut best = tpl.sad_at(prev, centre).map(|s| (centre, s));
+    // Ties (flat blocks, periodic texture) go to the offset nearest the
+    // predicted one, the centre itself first.
+    let mut best: Option<([i32; 2], u32, i32)> = None;
     for dy in -r..=r {
         for dx in -r..=r {
             let o = [centre[0] + dx, centre[1] + dy];
+            let distance = dx * dx + dy * dy;
             if let Some(s) = tpl.sad_at(prev, o) {
-                if best.is_none_or(|(_, bs)| s < bs) {
-                    best = Some((o, s));
+                if best.is_none_or(|(_, bs, bd)| s < bs || (s == bs && distance < bd)) {
+                    best = Some((o, s, distance));
                 }
             }
         }
     }
-    best
+    best.map(|(o, s, _)| (o, s))
 }
 
 /// The SADs one pixel left, right, up and down of an offset.
@@ -410,6 +412,27 @@ mod tests {
             m < median && within >= share,
             "{motion:?}: median {m} px, {within} within 0.3 px"
         );
+    }
+
+    #[test]
+    fn ties_go_to_the_offset_nearest_the_prediction() {
+        // Vertical stripes with a period of 6 px, moved 1 px right: +1,
+        // -5 and +7 match equally well.
+        let (w, h) = (64, 32);
+        let stripes = |shift: usize| Image {
+            width: w,
+            height: h,
+            data: (0..w * h)
+                .map(|i| if (i % w + 6 - shift) % 6 < 3 { 40 } else { 200 })
+                .collect(),
+        };
+        let (prev, cur) = (stripes(0), stripes(1));
+        let tpl = Template::new(&cur, [24, 12], 8);
+        let (offset, sad) = search(&tpl, &prev, [0, 0], 7).unwrap();
+        assert_eq!((offset, sad), ([-1, 0], 0));
+        // Predicted near another of them, the search keeps to it.
+        let (offset, _) = search(&tpl, &prev, [4, 0], 7).unwrap();
+        assert_eq!(offset, [5, 0]);
     }
 
     #[test]

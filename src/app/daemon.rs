@@ -497,16 +497,16 @@ impl ServiceLoop {
             ("REC_DROP", load(&self.record_stats.dropped)),
         ];
         for (name, value) in counters {
-            outbox.broadcast(&messages::named_int(ms, name, value));
+            outbox.broadcast_background(&messages::named_int(ms, name, value));
         }
         let camera = self.camera_counters.lock().ok().and_then(|c| *c);
         for (name, value) in camera.iter().flat_map(camera_counters) {
-            outbox.broadcast(&messages::named_int(ms, name, value));
+            outbox.broadcast_background(&messages::named_int(ms, name, value));
         }
         let stream = self.stream_stats.lock().map(|s| *s).unwrap_or_default();
         let h264 = stream.h264.iter().flat_map(h264_counters);
         for (name, value) in h264.chain(stream.m2m.iter().flat_map(m2m_counters)) {
-            outbox.broadcast(&messages::named_int(ms, name, value));
+            outbox.broadcast_background(&messages::named_int(ms, name, value));
         }
     }
 }

@@ -261,6 +261,15 @@ impl Outbox {
         self.push(link, Outgoing::Message(message.clone()), true);
     }
 
+    /// Sends a message of low priority to every link: it waits with the
+    /// replies, behind telemetry, so that a burst of periodic statistics
+    /// cannot fill the telemetry queue and crowd out flow messages.
+    pub fn broadcast_background(&mut self, message: &MavMessage) {
+        for link in 0..self.queues.len() {
+            self.push(link, Outgoing::Message(message.clone()), false);
+        }
+    }
+
     /// Sends the STATUSTEXT summaries that have come due (repeats, texts
     /// dropped by the rate limit); call it often.
     pub fn poll_statustext(&mut self) {
@@ -629,4 +638,48 @@ impl Writer {
 
 fn spawn_writer(link: usize, writer: Writer, rt: ThreadRt) -> io::Result<JoinHandle<()>> {
     rt::spawn(&format!("link{link}-tx"), rt, move || writer.run())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::link::messages;
+
+    fn one_link() -> (Outbox, Arc<TxQueue>) {
+        let queue = Arc::new(TxQueue::default());
+        let outbox = Outbox {
+            queues: vec![Arc::clone(&queue)],
+            stats: vec![Arc::new(LinkStats::default())],
+            status: Arc::default(),
+        };
+        (outbox, queue)
+    }
+
+    #[test]
+    fn a_burst_of_background_messages_leaves_room_for_telemetry() {
+        let (mut outbox, queue) = one_link();
+        let stat = messages::named_int(0, "TX_FRAMES", 1);
+        for _ in 0..2 * TX_PRIORITY_QUEUE {
+            outbox.broadcast_background(&stat);
+        }
+        let flow = messages::named_int(0, "FLOW", 2);
+        outbox.telemetry(0, &flow);
+        assert_eq!(outbox.stats[0].tx_dropped.load(Ordering::Relaxed), 0);
+        // Telemetry leaves first, then every background message.
+        let first = queue.pop(Duration::ZERO).ok().flatten();
+        assert!(matches!(first, Some(Outgoing::Message(m)) if m == flow));
+        let mut rest = 0;
+        while let Ok(Some(_)) = queue.pop(Duration::ZERO) {
+            rest += 1;
+        }
+        assert_eq!(rest, 2 * TX_PRIORITY_QUEUE);
+        // The same burst as telemetry fills its queue: the flow is lost.
+        let (mut outbox, _queue) = one_link();
+        for _ in 0..2 * TX_PRIORITY_QUEUE {
+            outbox.broadcast(&stat);
+        }
+        outbox.telemetry(0, &flow);
+        let dropped = outbox.stats[0].tx_dropped.load(Ordering::Relaxed);
+        assert_eq!(dropped, TX_PRIORITY_QUEUE as u64 + 1);
+    }
 }

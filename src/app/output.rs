@@ -78,13 +78,18 @@ impl FrameCadence {
     }
 
     /// Frames per message for messages every `message_period_us`. Returns
-    /// the count and whether it changed.
+    /// the count and whether it changed. The count is only settled (and
+    /// reported as changed) once a whole window of intervals is measured:
+    /// the first frames of a stream often come in a burst.
     pub fn frames_per_message(&mut self, message_period_us: Micros) -> (u32, bool) {
         let Some(frame_us) = self.frame_period_us() else {
             return (1, false);
         };
         let ratio = message_period_us as f32 / frame_us as f32;
         let nearest = (ratio.round() as u32).max(1);
+        if self.filled < PERIOD_WINDOW {
+            return (self.frames_per_message.unwrap_or(nearest), false);
+        }
         let changed = match self.frames_per_message {
             Some(n) if (ratio - n as f32).abs() <= HYSTERESIS || n == nearest => false,
             _ => {
@@ -377,6 +382,23 @@ mod tests {
         assert_eq!(c.frames_per_message(49_000), (2, false));
         assert_eq!(c.frames_per_message(33_333), (1, true));
         assert_eq!(c.frames_per_message(1_000), (1, false), "at least one");
+    }
+
+    #[test]
+    fn a_burst_of_first_frames_is_not_reported_as_the_frame_rate() {
+        let mut c = FrameCadence::default();
+        // Three frames 11.7 ms apart (85.5 fps), then 30 fps.
+        let mut t = 0;
+        for i in 0..20 {
+            t += if i < 3 { 11_700 } else { 33_333 };
+            c.frame(t);
+            let (frames, changed) = c.frames_per_message(50_000);
+            if i < PERIOD_WINDOW {
+                assert!(!changed, "frame {i}: settled on {frames}");
+            } else if i == PERIOD_WINDOW {
+                assert_eq!((frames, changed), (2, true), "frame {i}");
+            }
+        }
     }
 
     #[test]

@@ -256,6 +256,8 @@ def evaluate(piflow, dataset, flow):
 
 def run_scenario(args, s, flows):
     """Simulates, encodes and evaluates one scenario; returns its lines."""
+    if args.work:
+        Path(args.work).mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix="matrix-", dir=args.work))
     dataset = tmp / "d"
     try:

@@ -41,7 +41,7 @@ def toml(flow, movement):
               f"ctrl.test_pattern={COLOR_SQUARES},ctrl.osd_text_mode={OSD_NONE},"
               f"ctrl.horizontal_movement={movement}")
     return (f'source = "{source}"\nflow = "{flow}"\n\n[params]\nSYS_ID = {SYS}\nSYS_COMP_ID = {COMP}\n'
-            f"CAM_CX = {(WIDTH - 1) / 2}\nCAM_CY = {(HEIGHT - 1) / 2}\n")
+            f"BFLOW_RATE = {FPS}\nCAM_CX = {(WIDTH - 1) / 2}\nCAM_CY = {(HEIGHT - 1) / 2}\n")
 
 
 def statustexts(messages):
@@ -106,8 +106,9 @@ def test_vivid_pattern_motion_is_the_flow(board, name):
     per_frame = [math.tan(-m.integrated_y / n) * FX for m, n in zip(flowing, frames)]
     close = sum(abs(p - px) <= 0.1 * abs(px) for p in per_frame) / len(per_frame)
     median = sorted(per_frame)[len(per_frame) // 2]
+    # BFLOW_RATE is the frame rate: every message covers one frame.
     single = sorted(m.integration_time_us for m, n in zip(flowing, frames) if n == 1)
-    assert single, "no message of one frame"
+    assert len(single) > 0.9 * len(flowing), "messages of more than one frame at BFLOW_RATE = fps"
     # Messages off by more than 10 %, and how many of them span a gap.
     off = [n for p, n in zip(per_frame, frames) if abs(p - px) > 0.1 * abs(px)]
     beats = sum(m.get_type() == "HEARTBEAT" for m in messages)

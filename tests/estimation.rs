@@ -619,6 +619,7 @@ fn quantized(mut f: MotionField) -> MotionField {
             v.prev[axis] = v.cur[axis] + 2.0 * (d / 2.0).round();
         }
     }
+    f.step_px = 2.0;
     f
 }
 

@@ -18,7 +18,7 @@ use crate::estimation::motion::gyro::{self, Derotation, IntervalRotation};
 use crate::estimation::motion::{CameraModel, Fit, Ransac, RansacConfig};
 use crate::estimation::time::Micros;
 use crate::estimation::{GyroSample, RangeSample};
-use heading::{Heading, HeadingConfig};
+use heading::{Heading, HeadingConfig, ImageTurn};
 
 /// The estimate for one frame interval, in the sensor frame (x right in the
 /// image, y down in the image, z along the optical axis towards the ground).
@@ -556,8 +556,12 @@ impl Pipeline {
     ) {
         // An empty field (intra frame) says nothing: the gyro decides.
         let still = (!field.vectors.is_empty()).then(|| image_still(field));
-        let image_rate = fit.as_ref().ok().map(|f| -f.model.angle() / dt);
-        self.heading.update(raw_rate, dt, still, image_rate);
+        let resolution = field.step_px / (0.5 * field.width.min(field.height).max(1) as f32);
+        let image_turn = fit.as_ref().ok().map(|f| ImageTurn {
+            rate: -f.model.angle() / dt,
+            resolution,
+        });
+        self.heading.update(raw_rate, dt, still, image_turn);
     }
 
     /// The gyro's turn over the interval (bias-corrected, not scaled), once

@@ -110,7 +110,7 @@ impl BlockFlow {
 
 impl FlowEstimator for BlockFlow {
     fn estimate(&mut self, payload: Payload<'_>, field: &mut MotionField) -> Result<(), FlowError> {
-        if self.frames.take("block matching", payload, field)? {
+        if self.frames.take("block matching", 0.0, payload, field)? {
             let (cur, prev) = (self.frames.cur(), self.frames.prev());
             match_grid(&self.config, cur, prev, &mut self.top, field);
         }

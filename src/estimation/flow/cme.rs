@@ -14,6 +14,8 @@ use super::{FlowError, FlowEstimator, FlowVector, MotionField, Payload};
 pub const ENTRY_BYTES: usize = 4;
 /// Macroblock edge length in pixels.
 pub const BLOCK: u32 = 16;
+/// The CME's vector step (px): it reports even displacements only.
+pub const STEP_PX: f32 = 2.0;
 
 /// Macroblock columns (including the padding column) and rows of a frame.
 pub fn grid(width: u32, height: u32) -> (usize, usize) {
@@ -225,6 +227,7 @@ pub fn select(
     field.clear();
     field.width = frame.width;
     field.height = frame.height;
+    field.step_px = STEP_PX;
     if first && !frame.has_vectors() {
         return Selection::NoMotionInfo;
     }

@@ -231,7 +231,7 @@ impl LkFlow {
 
 impl FlowEstimator for LkFlow {
     fn estimate(&mut self, payload: Payload<'_>, field: &mut MotionField) -> Result<(), FlowError> {
-        if self.frames.take("Lucas-Kanade", payload, field)? {
+        if self.frames.take("Lucas-Kanade", 0.0, payload, field)? {
             self.track_grid(field);
         }
         Ok(())

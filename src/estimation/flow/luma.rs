@@ -224,11 +224,13 @@ impl FramePair {
 
     /// What every luma estimator does first: clears `field`, takes the
     /// luma plane of `payload` (another kind is refused in the name of
-    /// `estimator`) and gives the field its size. `Ok(true)` when there is
-    /// a pair to match (see [`FramePair::push`]).
+    /// `estimator`) and gives the field its size and the estimator's vector
+    /// step `step_px`. `Ok(true)` when there is a pair to match (see
+    /// [`FramePair::push`]).
     pub fn take(
         &mut self,
         estimator: &'static str,
+        step_px: f32,
         payload: Payload<'_>,
         field: &mut MotionField,
     ) -> Result<bool, FlowError> {
@@ -244,7 +246,7 @@ impl FramePair {
                 payload: payload.kind(),
             });
         };
-        (field.width, field.height) = (width, height);
+        (field.width, field.height, field.step_px) = (width, height, step_px);
         self.push(pixels, width, height).map_err(FlowError::Luma)
     }
 

@@ -42,6 +42,9 @@ pub struct MotionField {
     pub height: u32,
     /// The correspondences; may be empty (no motion information).
     pub vectors: heapless::Vec<FlowVector, MAX_VECTORS>,
+    /// The smallest displacement the vectors resolve (px): 2 for CME, ¼ for
+    /// H.264, ½ for PX4Flow's search, 0 for the sub-pixel estimators.
+    pub step_px: f32,
 }
 
 impl MotionField {
@@ -51,6 +54,7 @@ impl MotionField {
             width,
             height,
             vectors: heapless::Vec::new(),
+            step_px: 0.0,
         }
     }
 

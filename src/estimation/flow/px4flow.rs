@@ -91,7 +91,7 @@ impl Px4Flow {
 
 impl FlowEstimator for Px4Flow {
     fn estimate(&mut self, payload: Payload<'_>, field: &mut MotionField) -> Result<(), FlowError> {
-        if self.frames.take("PX4Flow", payload, field)? {
+        if self.frames.take("PX4Flow", 0.5, payload, field)? {
             let prev = self.frames.prev().level(0);
             let cur = self.frames.cur().level(0);
             self.last = Some(compute_flow(&self.config, prev, cur, field));

@@ -70,6 +70,11 @@ const STILL_FLOOR: f32 = 2.6e-3;
 const STILL_START: f32 = 1.75e-2;
 /// Deviation accepted in units of the measured per-interval noise.
 const STILL_SIGMAS: f32 = 5.0;
+/// A turn teaches the scale only when the gyro says it turned the image by
+/// at least this many of the field's vector steps per frame at half the
+/// frame's smaller side: below, 2-px vectors (CME) read the rotation short
+/// (at 30 fps no turn fast enough to teach the scale is that slow).
+const SCALE_MIN_STEPS: f32 = 0.6;
 /// Innovations beyond this many standard deviations are outliers.
 const OUTLIER_SIGMAS: f32 = 4.0;
 /// Intervals a run needs before its noise estimate is used.
@@ -78,6 +83,16 @@ const NOISE_MIN_INTERVALS: u32 = 8;
 pub const PROVISIONAL_INTERVALS: u32 = 2;
 /// Still intervals waiting for the guard time to pass.
 const PENDING: usize = 256;
+
+/// The image's rotation about the optical axis over one frame interval.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ImageTurn {
+    /// Rotation rate (rad/s).
+    pub rate: f32,
+    /// The smallest rotation (rad) the field resolves in one frame: its
+    /// vector step at half the frame's smaller side (0: continuous).
+    pub resolution: f32,
+}
 
 /// One frame interval's mean gyro rate.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -291,13 +306,13 @@ impl Heading {
 
     /// Feeds one frame interval of `dt` s: the mean gyro `rate` (rad/s, bias
     /// not removed; `None` without a gyro), whether the image was still and
-    /// the image's rotation rate about the optical axis (rad/s), if measured.
+    /// the image's rotation about the optical axis, if measured.
     pub fn update(
         &mut self,
         rate: Option<[f32; 3]>,
         dt: f32,
         image_still: Option<bool>,
-        image_rate: Option<f32>,
+        image_turn: Option<ImageTurn>,
     ) {
         let drift = self.config.bias_drift * self.config.bias_drift * dt;
         self.variance.iter_mut().for_each(|v| *v += drift);
@@ -318,21 +333,27 @@ impl Heading {
                 }
             },
         );
-        if let Some(image) = image_rate.filter(|_| self.learn_from_image) {
+        if let Some(image) = image_turn.filter(|_| self.learn_from_image) {
             self.learn_from_turn(rate[2], image, dt);
         }
     }
 
-    /// Updates the z bias (slow turns) or scale (fast turns) with the gyro's
-    /// mean `rate` and the image's rate over an interval of `dt` s; an image
-    /// rate far off the prediction is ignored.
-    fn learn_from_turn(&mut self, rate: f32, image: f32, dt: f32) {
+    /// Updates the z bias (slow turns) or scale (fast turns the image
+    /// resolves, see [`SCALE_MIN_STEPS`]) with the gyro's mean `rate` and the
+    /// image's turn over an interval of `dt` s; an image rate far off the
+    /// prediction is ignored.
+    fn learn_from_turn(&mut self, rate: f32, turn: ImageTurn, dt: f32) {
         let sigma = self.config.image_angle_sigma / dt.max(1e-3);
+        let image = turn.rate;
+        // How far the frame turned, by the gyro: a wrong fit would take
+        // the image's own angle past the threshold.
+        let turned = ((rate - self.bias[2]) * dt).abs();
+        let resolved = turned >= SCALE_MIN_STEPS * turn.resolution;
         if image.abs() <= self.config.image_rate_gate {
             let z = rate - (1.0 + self.scale) * image;
             let r = sigma * sigma + image * image * self.scale_variance;
             gated_kalman(&mut self.bias[2], &mut self.variance[2], z, r);
-        } else if self.scale_variance > 0.0 {
+        } else if resolved && self.scale_variance > 0.0 {
             // (rate − bias) / image − 1 is the scale error, to the image's
             // error and the bias' uncertainty over the image rate.
             let z = (rate - self.bias[2]) / image - 1.0;
@@ -388,6 +409,14 @@ mod tests {
 
     const DT: f32 = 1.0 / 30.0;
 
+    /// A turn at `rate` seen by vectors of continuous resolution.
+    fn seen(rate: f32) -> Option<ImageTurn> {
+        Some(ImageTurn {
+            rate,
+            resolution: 0.0,
+        })
+    }
+
     /// Interval means of a gyro with `bias` about z and white noise.
     fn reading(rng: &mut Rng, bias: f32, true_rate: f32) -> [f32; 3] {
         let sigma = 7e-4;
@@ -400,7 +429,7 @@ mod tests {
         let mut heading = Heading::new(HeadingConfig::default(), [0.0; 3], [0.17; 3], true);
         for _ in 0..60 {
             let r = reading(&mut rng, 0.03, 0.0);
-            heading.update(Some(r), DT, Some(true), Some(0.0));
+            heading.update(Some(r), DT, Some(true), seen(0.0));
         }
         assert!(heading.gyro_trusted(), "σ {}", heading.sigma());
         assert!((heading.bias() - 0.03).abs() < 4e-4, "{}", heading.bias());
@@ -446,7 +475,7 @@ mod tests {
             let rate = 0.1 * (k as f32 * 0.01).sin();
             let image = rate + 6e-4 / DT * rng.gaussian() as f32;
             let r = reading(&mut rng, 0.04, rate);
-            heading.update(Some(r), DT, Some(false), Some(image));
+            heading.update(Some(r), DT, Some(false), seen(image));
         }
         assert!((heading.bias() - 0.04).abs() < 1e-3, "{}", heading.bias());
         assert!(heading.gyro_trusted(), "σ {}", heading.sigma());
@@ -462,7 +491,7 @@ mod tests {
             let image = rate + 6e-4 / DT * rng.gaussian() as f32;
             let mut r = reading(&mut rng, 0.04, 0.0);
             r[2] += 1.015 * rate;
-            heading.update(Some(r), DT, Some(false), Some(image));
+            heading.update(Some(r), DT, Some(false), seen(image));
         }
         let scale = heading.scale_error();
         assert!((scale - 0.015).abs() < 3e-3, "scale error {scale}");
@@ -472,16 +501,39 @@ mod tests {
     }
 
     #[test]
+    fn turns_the_field_cannot_resolve_do_not_teach_the_scale() {
+        // 0.3 rad/s at 90 fps turns the frame's edge by 0.8 px per frame:
+        // less than half a 2-px step, more than a quarter-pel one.
+        let dt = 1.0 / 90.0;
+        for (step_px, learns) in [(2.0, false), (0.25, true)] {
+            let mut heading = Heading::new(HeadingConfig::default(), [0.0; 3], [1e-4; 3], true);
+            let turn = ImageTurn {
+                rate: 0.3,
+                resolution: step_px / 240.0,
+            };
+            for _ in 0..300 {
+                heading.update(Some([0.0, 0.0, 0.3 * 1.015]), dt, Some(false), Some(turn));
+            }
+            let scale = heading.scale_error();
+            assert_eq!(
+                scale > 0.01,
+                learns,
+                "step {step_px} px: scale error {scale}"
+            );
+        }
+    }
+
+    #[test]
     fn image_rates_far_off_the_gyro_and_bad_readings_are_ignored() {
         let mut heading = Heading::new(HeadingConfig::default(), [0.01; 3], [0.01; 3], true);
         // A fast turn read at half the gyro's rate, a slow one not seen.
-        heading.update(Some([0.0, 0.0, 1.0]), DT, Some(false), Some(0.5));
-        heading.update(Some([0.0, 0.0, 0.15]), DT, Some(false), Some(0.0));
-        heading.update(Some([0.0, 0.0, f32::NAN]), DT, Some(false), Some(0.0));
+        heading.update(Some([0.0, 0.0, 1.0]), DT, Some(false), seen(0.5));
+        heading.update(Some([0.0, 0.0, 0.15]), DT, Some(false), seen(0.0));
+        heading.update(Some([0.0, 0.0, f32::NAN]), DT, Some(false), seen(0.0));
         assert_eq!((heading.bias(), heading.scale_error()), (0.01, 0.0));
         // Without a gyro the uncertainty only grows.
         let before = heading.sigma();
-        heading.update(None, DT, Some(true), Some(0.0));
+        heading.update(None, DT, Some(true), seen(0.0));
         assert!(heading.sigma() > before);
     }
 }

@@ -422,6 +422,8 @@ impl Decoder {
         field.clear();
         field.width = self.geometry.width;
         field.height = self.geometry.height;
+        // Quarter-pel vectors.
+        field.step_px = 0.25;
         if self.kind != PictureKind::Inter {
             return;
         }

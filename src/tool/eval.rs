@@ -18,7 +18,8 @@ pub struct EvalArgs {
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
-    /// Write a PNG: estimated vs true trajectory and velocity over time.
+    /// Write a PNG: estimated vs true trajectory, velocity and heading over
+    /// time, and the quality.
     #[arg(long)]
     pub plot: Option<PathBuf>,
     /// Write every frame's estimate beside its truth and errors here (CSV,

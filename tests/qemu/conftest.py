@@ -165,6 +165,16 @@ class Board:
         self.received.append(message)
         return message
 
+    def collect(self, seconds):
+        """Every valid message of the next `seconds` s."""
+        out = []
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            m = self.next_message()
+            if m is not None:
+                out.append(m)
+        return out
+
     def recv(self, kind, timeout=BOOT_TIMEOUT, condition=None):
         """The next message of type `kind` (and satisfying `condition`)."""
         deadline = time.monotonic() + timeout

@@ -56,16 +56,6 @@ def statustexts(board):
     return [m.text for m in board.received if m.get_type() == "STATUSTEXT"]
 
 
-def collect(board, seconds):
-    out = []
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        m = board.next_message()
-        if m is not None:
-            out.append(m)
-    return out
-
-
 #: How long the production configuration runs in the healthy-sensor test,
 #: s: many watchdog timeouts.
 HEALTHY_S = float(os.environ.get("PIFLOW_HEALTHY_S", "150"))
@@ -140,7 +130,7 @@ def test_production_camera_flow_matches_the_dataset_and_the_watchdog_never_fires
     assert first.autopilot == mavutil.mavlink.MAV_AUTOPILOT_INVALID
     board.wait_console(rf"watchdog {WATCHDOG['device']} armed, timeout {WATCHDOG_TIMEOUT_S} s")
 
-    messages = collect(board, HEALTHY_S)
+    messages = board.collect(HEALTHY_S)
     assert board.qemu.poll() is None, "the board reset"
     console = board.console()
     assert console.count("Booting Linux") == 1 and "Initiating system reboot" not in console
@@ -172,7 +162,7 @@ def test_replayed_dataset_with_its_gyro_derotates_on_the_board(board):
     board.write_boot_file("piflow.toml", REPLAY_TOML)
     board.boot()
     board.recv("HEARTBEAT")
-    messages = collect(board, 20)
+    messages = board.collect(20)
     kinds = {m.get_type() for m in messages}
     assert {"HEARTBEAT", "OPTICAL_FLOW_RAD", "OPTICAL_FLOW", "DISTANCE_SENSOR"} <= kinds, kinds
     heartbeats = [m for m in messages if m.get_type() == "HEARTBEAT"]
@@ -254,7 +244,7 @@ def test_malformed_piflow_toml_boots_with_defaults_and_says_which_line(board):
                                          "[params]\nSYS_ID = 81\nBFLOW_RATE = = 5\n")
     board.boot()
     board.recv("HEARTBEAT")
-    messages = collect(board, 8)
+    messages = board.collect(8)
     texts = statustexts(board)
     console = board.console()
     complaint = [t for t in texts if "piflow.toml" in t and "line 4" in t]
@@ -270,7 +260,7 @@ def test_missing_camera_is_reported_and_heartbeat_continues(board):
     no-camera fault: the camera component cannot be created)."""
     board.boot(cmdline_extra="FAKE_MMAL_FAULT=no-camera")
     board.recv("HEARTBEAT")
-    messages = collect(board, 8)
+    messages = board.collect(8)
     texts = statustexts(board)
     console = board.console()
     assert any("camera" in t for t in texts), (texts, console[-2000:])

@@ -14,7 +14,6 @@ of +u px per frame is integrated_y = -atan(u / CAM_FX) per frame."""
 
 import math
 import re
-import time
 
 import pytest
 
@@ -60,16 +59,6 @@ def statustexts(messages):
     return texts
 
 
-def collect(board, seconds):
-    out = []
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        m = board.next_message()
-        if m is not None:
-            out.append(m)
-    return out
-
-
 @pytest.mark.parametrize("name", RUNS)
 def test_vivid_pattern_motion_is_the_flow(board, name):
     """Boots with vivid and its pattern moving; the camera found is told,
@@ -81,7 +70,7 @@ def test_vivid_pattern_motion_is_the_flow(board, name):
     board.recv("HEARTBEAT")
     loaded = board.wait_console(r"modules loaded: .*\bvivid\b")
     assert "error" not in loaded.group(0)
-    messages = collect(board, SECONDS)
+    messages = board.collect(SECONDS)
     texts = statustexts(board.received)
     found = [t for t in texts if t.startswith("camera: v4l2 /dev/video0: vivid")]
     assert found, texts

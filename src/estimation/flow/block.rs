@@ -382,23 +382,14 @@ pub fn vee_minimum(l: u32, m: u32, h: u32) -> f32 {
 
 #[cfg(test)]
 mod tests {
-    use super::super::testing::{error_stats, shifted_pair, Motion};
+    use super::super::testing::{error_stats, field_of_pair, shifted_pair, Motion};
     use super::*;
 
     fn run(config: BlockConfig, motion: Motion) -> MotionField {
         let (w, h) = (480, 384);
         let (prev, cur) = shifted_pair(w, h, motion);
         let mut flow = BlockFlow::new(w as u32, h as u32, config).unwrap();
-        let mut field = MotionField::new(0, 0);
-        for frame in [&prev, &cur] {
-            let payload = Payload::Luma {
-                pixels: frame,
-                width: w as u32,
-                height: h as u32,
-            };
-            flow.estimate(payload, &mut field).unwrap();
-        }
-        field
+        field_of_pair(&mut flow, &prev, &cur, w, h)
     }
 
     /// Median error below `median` px, at least `share` within 0.3 px.

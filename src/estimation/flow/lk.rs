@@ -601,23 +601,14 @@ fn sample(image: &Image, corner: [f32; 2], m: usize, out: &mut [i16]) -> bool {
 
 #[cfg(test)]
 mod tests {
-    use super::super::testing::{error_stats, shifted_pair, Motion};
+    use super::super::testing::{error_stats, field_of_pair, shifted_pair, Motion};
     use super::*;
 
     fn run(config: LkConfig, motion: Motion) -> (MotionField, LkFlow) {
         let (w, h) = (320, 256);
         let (prev, cur) = shifted_pair(w, h, motion);
         let mut flow = LkFlow::new(w as u32, h as u32, config).unwrap();
-        let mut field = MotionField::new(0, 0);
-        for frame in [&prev, &cur] {
-            let payload = Payload::Luma {
-                pixels: frame,
-                width: w as u32,
-                height: h as u32,
-            };
-            flow.estimate(payload, &mut field).unwrap();
-        }
-        (field, flow)
+        (field_of_pair(&mut flow, &prev, &cur, w, h), flow)
     }
 
     #[test]
@@ -661,16 +652,7 @@ mod tests {
             let fields = [FAST_PITCH, 15].map(|pitch| {
                 let mut flow = LkFlow::new(w as u32, h as u32, LkConfig::default()).unwrap();
                 flow.scratch = Scratch::new(flow.config.radius, pitch);
-                let mut field = MotionField::new(0, 0);
-                for frame in [&prev, &cur] {
-                    let payload = Payload::Luma {
-                        pixels: frame,
-                        width: w as u32,
-                        height: h as u32,
-                    };
-                    flow.estimate(payload, &mut field).unwrap();
-                }
-                field
+                field_of_pair(&mut flow, &prev, &cur, w, h)
             });
             assert_eq!(
                 fields[0].vectors.len(),

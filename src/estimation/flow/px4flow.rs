@@ -291,22 +291,14 @@ fn compute_flow(
 
 #[cfg(test)]
 mod tests {
-    use super::super::testing::{shifted_pair, Motion};
+    use super::super::testing::{field_of_pair, shifted_pair, Motion};
     use super::*;
 
     fn run(shift: [f64; 2], config: Px4FlowConfig) -> (Px4Result, MotionField) {
         let (w, h) = (128, 128);
         let (prev, cur) = shifted_pair(w, h, Motion::shift(shift));
         let mut flow = Px4Flow::new(w as u32, h as u32, config).unwrap();
-        let mut field = MotionField::new(0, 0);
-        for frame in [&prev, &cur] {
-            let payload = Payload::Luma {
-                pixels: frame,
-                width: w as u32,
-                height: h as u32,
-            };
-            flow.estimate(payload, &mut field).unwrap();
-        }
+        let field = field_of_pair(&mut flow, &prev, &cur, w, h);
         (flow.last.unwrap(), field)
     }
 

@@ -2,7 +2,7 @@
 
 use alloc::vec::Vec;
 
-use super::MotionField;
+use super::{FlowEstimator, MotionField, Payload};
 
 /// A rigid image motion: the point `p` of the current frame was at
 /// `R(angle)·(p − c) + c + shift` in the previous one, `c` the centre.
@@ -76,6 +76,26 @@ pub fn shifted_pair(width: usize, height: usize, motion: Motion) -> (Vec<u8>, Ve
         }
     }
     (prev, cur)
+}
+
+/// The field `flow` gives for the pair `prev`, `cur` (`width × height` luma).
+pub fn field_of_pair(
+    flow: &mut dyn FlowEstimator,
+    prev: &[u8],
+    cur: &[u8],
+    width: usize,
+    height: usize,
+) -> MotionField {
+    let mut field = MotionField::new(0, 0);
+    for frame in [prev, cur] {
+        let payload = Payload::Luma {
+            pixels: frame,
+            width: width as u32,
+            height: height as u32,
+        };
+        flow.estimate(payload, &mut field).unwrap();
+    }
+    field
 }
 
 /// The motion undoing `m`.

@@ -30,6 +30,11 @@ SHARED_SITL = ROOT.parent / "shared" / "sitl"
 ARDUPILOT_ARCHIVE = "arducopter-4.7dev-90700977.gz"
 ARDUPILOT_DEFAULTS = "copter.parm"
 PX4_ARCHIVE = "px4-sitl-v1.15.2.tar.gz"
+# The simulated rig's frame size. It renders every frame in real time: at
+# 480x480 that takes about 0.65 of a core beside the autopilot on a 2-core
+# machine, and flow messages then came up to 2.8 s late (flow unhealthy in
+# ArduPilot); at 320x320 about 0.3 of a core.
+SIZE = "320x320"
 
 
 def sitl_file(env, name):

@@ -24,7 +24,7 @@ import time
 import pytest
 from pymavlink import mavutil
 
-from sitl import ARDUPILOT_ARCHIVE, ArduCopter, SensorListener, free_udp_port, piflowd, sitl_file, slope_and_corr
+from sitl import ARDUPILOT_ARCHIVE, SIZE, ArduCopter, SensorListener, free_udp_port, piflowd, sitl_file, slope_and_corr
 
 MAV = mavutil.mavlink
 FLOW_BIT = MAV.MAV_SYS_STATUS_SENSOR_OPTICAL_FLOW  # 0x40
@@ -50,8 +50,8 @@ STREAMS = {
 }
 # EKF3 ignores flow below 0.5 m above ground.
 ALTITUDE = 1.0
-STILL = f"sim:squares,altitude={ALTITUDE},rest=60"
-MOVING = f"sim:squares,altitude={ALTITUDE},rest=0"
+STILL = f"sim:squares,altitude={ALTITUDE},rest=60,size={SIZE}"
+MOVING = f"sim:squares,altitude={ALTITUDE},rest=0,size={SIZE}"
 # Messages per comparison (0.5 s at 20 Hz).
 GROUP = 10
 FLOW_WORDS = re.compile(r"flow|rangefinder|rngfnd", re.IGNORECASE)

@@ -18,7 +18,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from sitl import PX4_ARCHIVE, Px4, SensorListener, free_udp_port, piflowd, sitl_file, slope_and_corr
+from sitl import PX4_ARCHIVE, SIZE, Px4, SensorListener, free_udp_port, piflowd, sitl_file, slope_and_corr
 
 # Flow from MAVLink, range from MAVLink DISTANCE_SENSOR (SIH's own rangefinder
 # off), the log running from boot. The vehicle is parked with the sensor 1 m
@@ -46,9 +46,9 @@ ALTITUDE = 1.0
 # udpin port, so PX4 keeps its peer. Without image noise a still rig gives
 # identical frames.
 RUNS = {
-    "still-noiseless": (f"sim:squares,altitude={ALTITUDE},rest=60,noise=none", 10),
-    "still": (f"sim:squares,altitude={ALTITUDE},rest=60", 12),
-    "moving": (f"sim:squares,altitude={ALTITUDE},rest=0", 25),
+    "still-noiseless": (f"sim:squares,altitude={ALTITUDE},rest=60,noise=none,size={SIZE}", 10),
+    "still": (f"sim:squares,altitude={ALTITUDE},rest=60,size={SIZE}", 12),
+    "moving": (f"sim:squares,altitude={ALTITUDE},rest=0,size={SIZE}", 25),
 }
 # PX4 hears piflowd only after its first HEARTBEAT reached piflowd (udpin):
 # the first second of each run is lead-in.

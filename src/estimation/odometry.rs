@@ -18,7 +18,7 @@ use crate::estimation::motion::gyro::{self, Derotation, IntervalRotation};
 use crate::estimation::motion::{CameraModel, Fit, Ransac, RansacConfig};
 use crate::estimation::time::Micros;
 use crate::estimation::{GyroSample, RangeSample};
-use heading::{Heading, HeadingConfig, ImageTurn};
+use heading::{Heading, HeadingConfig, ImageMotion, ImageTurn};
 
 /// The estimate for one frame interval, in the sensor frame (x right in the
 /// image, y down in the image, z along the optical axis towards the ground).
@@ -554,14 +554,13 @@ impl Pipeline {
         field: &MotionField,
         dt: f32,
     ) {
-        // An empty field (intra frame) says nothing: the gyro decides.
-        let still = (!field.vectors.is_empty()).then(|| image_still(field));
+        let image = image_motion(field, fit);
         let resolution = field.step_px / (0.5 * field.width.min(field.height).max(1) as f32);
         let image_turn = fit.as_ref().ok().map(|f| ImageTurn {
             rate: -f.model.angle() / dt,
             resolution,
         });
-        self.heading.update(raw_rate, dt, still, image_turn);
+        self.heading.update(raw_rate, dt, image, image_turn);
     }
 
     /// The gyro's turn over the interval (bias-corrected, not scaled), once
@@ -761,6 +760,19 @@ fn image_still(field: &MotionField) -> bool {
         }
     }
     moved.iter().flatten().all(|&count| 2 * count < n)
+}
+
+/// What the frame says about standing still: an empty field (intra
+/// frame) nothing, a field without a consistent motion nothing to trust
+/// (over weak texture half its vectors are wrong, and their medians may
+/// move), any other the medians of [`image_still`].
+fn image_motion(field: &MotionField, fit: &Result<Fit, FrameStatus>) -> ImageMotion {
+    match fit {
+        _ if field.vectors.is_empty() => ImageMotion::Unseen,
+        Err(FrameStatus::TooFewVectors | FrameStatus::NoConsensus) => ImageMotion::Unclear,
+        _ if image_still(field) => ImageMotion::Still,
+        _ => ImageMotion::Moving,
+    }
 }
 
 /// Uncompensated flow angles about x and y: the direction, in the previous

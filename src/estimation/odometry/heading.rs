@@ -103,6 +103,21 @@ struct Interval {
     end_s: f32,
 }
 
+/// What one frame says about the camera standing still.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ImageMotion {
+    /// The image did not move.
+    Still,
+    /// The image moved: a still run ends.
+    Moving,
+    /// No vectors (an intra frame): the gyro decides.
+    Unseen,
+    /// Vectors without a consensus: they cannot tell a standing vehicle
+    /// over weak texture from a steady turn, so the frame neither ends a
+    /// still run (unless the gyro moves) nor counts towards it.
+    Unclear,
+}
+
 /// A still reading ready for the bias estimate.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct StillReading {
@@ -134,19 +149,21 @@ pub struct RestDetector {
 
 impl RestDetector {
     /// Feeds one frame interval: its mean gyro `rate` (rad/s, bias not
-    /// removed), length `dt` (s) and whether the image was still (`None`:
-    /// unknown, the gyro decides). Still readings old enough are passed to
-    /// `accept`.
+    /// removed), length `dt` (s) and what the image showed. Still readings
+    /// old enough are passed to `accept`.
     pub fn step(
         &mut self,
         rate: [f32; 3],
         dt: f32,
-        image_still: Option<bool>,
+        image: ImageMotion,
         config: &HeadingConfig,
         mut accept: impl FnMut(StillReading),
     ) {
-        if image_still == Some(false) || !self.gyro_still(rate) {
+        if image == ImageMotion::Moving || !self.gyro_still(rate) {
             self.reset();
+            return;
+        }
+        if image == ImageMotion::Unclear {
             return;
         }
         self.add(rate, dt);
@@ -305,13 +322,13 @@ impl Heading {
     }
 
     /// Feeds one frame interval of `dt` s: the mean gyro `rate` (rad/s, bias
-    /// not removed; `None` without a gyro), whether the image was still and
-    /// the image's rotation about the optical axis, if measured.
+    /// not removed; `None` without a gyro), what the image showed of
+    /// standing still and its rotation about the optical axis, if measured.
     pub fn update(
         &mut self,
         rate: Option<[f32; 3]>,
         dt: f32,
-        image_still: Option<bool>,
+        image: ImageMotion,
         image_turn: Option<ImageTurn>,
     ) {
         let drift = self.config.bias_drift * self.config.bias_drift * dt;
@@ -321,18 +338,13 @@ impl Heading {
             return;
         };
         let (bias, variance) = (&mut self.bias, &mut self.variance);
-        self.rest.step(
-            rate,
-            dt,
-            image_still,
-            &self.config,
-            |reading: StillReading| {
+        self.rest
+            .step(rate, dt, image, &self.config, |reading: StillReading| {
                 for axis in 0..3 {
                     let (z, r) = (reading.rate[axis], reading.variance[axis]);
                     kalman(&mut bias[axis], &mut variance[axis], z, r);
                 }
-            },
-        );
+            });
         if let Some(image) = image_turn.filter(|_| self.learn_from_image) {
             self.learn_from_turn(rate[2], image, dt);
         }
@@ -417,6 +429,15 @@ mod tests {
         })
     }
 
+    /// The image's verdict on a frame that does or does not move.
+    fn moving(moves: bool) -> ImageMotion {
+        if moves {
+            ImageMotion::Moving
+        } else {
+            ImageMotion::Still
+        }
+    }
+
     /// Interval means of a gyro with `bias` about z and white noise.
     fn reading(rng: &mut Rng, bias: f32, true_rate: f32) -> [f32; 3] {
         let sigma = 7e-4;
@@ -429,7 +450,7 @@ mod tests {
         let mut heading = Heading::new(HeadingConfig::default(), [0.0; 3], [0.17; 3], true);
         for _ in 0..60 {
             let r = reading(&mut rng, 0.03, 0.0);
-            heading.update(Some(r), DT, Some(true), seen(0.0));
+            heading.update(Some(r), DT, ImageMotion::Still, seen(0.0));
         }
         assert!(heading.gyro_trusted(), "σ {}", heading.sigma());
         assert!((heading.bias() - 0.03).abs() < 4e-4, "{}", heading.bias());
@@ -445,10 +466,33 @@ mod tests {
             let turning = (k / 24) % 2 == 1;
             let rate = if turning { 0.5 } else { 0.0 };
             let r = reading(&mut rng, 0.03, rate);
-            heading.update(Some(r), DT, Some(!turning), None);
+            heading.update(Some(r), DT, moving(turning), None);
         }
         assert!(!heading.gyro_trusted(), "bias {}", heading.bias());
         assert_eq!(heading.bias(), 0.0);
+    }
+
+    #[test]
+    fn frames_without_consensus_neither_end_nor_make_a_still_run() {
+        let config = HeadingConfig::default();
+        // At rest over weak texture, every other fit fails: the still
+        // frames still add up to a calibration.
+        let mut rng = Rng::new(12);
+        let mut heading = Heading::new(config, [0.0; 3], [0.17; 3], false);
+        for k in 0..120 {
+            let image = [ImageMotion::Still, ImageMotion::Unclear][k % 2];
+            heading.update(Some(reading(&mut rng, 0.03, 0.0)), DT, image, None);
+        }
+        assert!(heading.gyro_trusted(), "σ {}", heading.sigma());
+        assert!((heading.bias() - 0.03).abs() < 4e-4, "{}", heading.bias());
+        // A steady turn whose fits mostly fail looks still to the gyro
+        // alone; the frames that do fit say it moves.
+        let mut heading = Heading::new(config, [0.0; 3], [0.17; 3], false);
+        for k in 0..300 {
+            let image = [ImageMotion::Moving, ImageMotion::Unclear][usize::from(k % 5 != 0)];
+            heading.update(Some(reading(&mut rng, 0.03, 0.2)), DT, image, None);
+        }
+        assert!(!heading.gyro_trusted(), "bias {}", heading.bias());
     }
 
     #[test]
@@ -461,7 +505,7 @@ mod tests {
             let t = k as f32 * DT;
             let rate = if t < 2.0 { 0.0 } else { 0.05 * (t - 2.0) };
             let r = reading(&mut rng, -0.02, rate);
-            heading.update(Some(r), DT, Some(rate.abs() < 0.005), None);
+            heading.update(Some(r), DT, moving(rate.abs() >= 0.005), None);
         }
         assert!(heading.gyro_trusted());
         assert!((heading.bias() + 0.02).abs() < 4e-4, "{}", heading.bias());
@@ -475,7 +519,7 @@ mod tests {
             let rate = 0.1 * (k as f32 * 0.01).sin();
             let image = rate + 6e-4 / DT * rng.gaussian() as f32;
             let r = reading(&mut rng, 0.04, rate);
-            heading.update(Some(r), DT, Some(false), seen(image));
+            heading.update(Some(r), DT, ImageMotion::Moving, seen(image));
         }
         assert!((heading.bias() - 0.04).abs() < 1e-3, "{}", heading.bias());
         assert!(heading.gyro_trusted(), "σ {}", heading.sigma());
@@ -491,7 +535,7 @@ mod tests {
             let image = rate + 6e-4 / DT * rng.gaussian() as f32;
             let mut r = reading(&mut rng, 0.04, 0.0);
             r[2] += 1.015 * rate;
-            heading.update(Some(r), DT, Some(false), seen(image));
+            heading.update(Some(r), DT, ImageMotion::Moving, seen(image));
         }
         let scale = heading.scale_error();
         assert!((scale - 0.015).abs() < 3e-3, "scale error {scale}");
@@ -512,7 +556,12 @@ mod tests {
                 resolution: step_px / 240.0,
             };
             for _ in 0..300 {
-                heading.update(Some([0.0, 0.0, 0.3 * 1.015]), dt, Some(false), Some(turn));
+                heading.update(
+                    Some([0.0, 0.0, 0.3 * 1.015]),
+                    dt,
+                    ImageMotion::Moving,
+                    Some(turn),
+                );
             }
             let scale = heading.scale_error();
             assert_eq!(
@@ -527,13 +576,18 @@ mod tests {
     fn image_rates_far_off_the_gyro_and_bad_readings_are_ignored() {
         let mut heading = Heading::new(HeadingConfig::default(), [0.01; 3], [0.01; 3], true);
         // A fast turn read at half the gyro's rate, a slow one not seen.
-        heading.update(Some([0.0, 0.0, 1.0]), DT, Some(false), seen(0.5));
-        heading.update(Some([0.0, 0.0, 0.15]), DT, Some(false), seen(0.0));
-        heading.update(Some([0.0, 0.0, f32::NAN]), DT, Some(false), seen(0.0));
+        heading.update(Some([0.0, 0.0, 1.0]), DT, ImageMotion::Moving, seen(0.5));
+        heading.update(Some([0.0, 0.0, 0.15]), DT, ImageMotion::Moving, seen(0.0));
+        heading.update(
+            Some([0.0, 0.0, f32::NAN]),
+            DT,
+            ImageMotion::Moving,
+            seen(0.0),
+        );
         assert_eq!((heading.bias(), heading.scale_error()), (0.01, 0.0));
         // Without a gyro the uncertainty only grows.
         let before = heading.sigma();
-        heading.update(None, DT, Some(true), seen(0.0));
+        heading.update(None, DT, ImageMotion::Still, seen(0.0));
         assert!(heading.sigma() > before);
     }
 }

@@ -302,8 +302,19 @@ struct Motion {
 struct YawSums {
     /// Turns measured by the image or held over a gap (wrapped).
     other: f32,
-    /// The gyro's bias-corrected turns, before the scale correction.
-    gyro: f32,
+    /// The gyro's bias-corrected turns, before the scale correction: in
+    /// f64, so that a small turn still adds up after hundreds of turns.
+    gyro: f64,
+}
+
+impl YawSums {
+    /// The yaw (rad, −π..π) with the gyro's turns divided by
+    /// `1 + scale_error`.
+    fn yaw(&self, scale_error: f32) -> f32 {
+        let gyro = self.gyro / (1.0 + f64::from(scale_error));
+        let gyro = libm::remainder(gyro, core::f64::consts::TAU) as f32;
+        wrap_angle(self.other + gyro)
+    }
 }
 
 /// The per-frame estimator. Create once; [`Pipeline::process`] allocates
@@ -574,7 +585,7 @@ impl Pipeline {
     /// Turns by the gyro's bias-corrected `angle`; returns the turn (rad)
     /// with the current scale estimate.
     fn turn_with_gyro(&mut self, angle: f32) -> f32 {
-        self.yaw.gyro += angle;
+        self.yaw.gyro += f64::from(angle);
         self.heading.unscaled(angle)
     }
 
@@ -588,7 +599,7 @@ impl Pipeline {
     /// divided by the current scale estimate, so a scale learnt on a later
     /// turn also corrects the earlier ones.
     fn yaw(&self) -> f32 {
-        wrap_angle(self.yaw.other + self.heading.unscaled(self.yaw.gyro))
+        self.yaw.yaw(self.heading.scale_error())
     }
 
     /// Undistorts and derotates the field into the scratch buffers and runs
@@ -794,5 +805,30 @@ fn wrap_angle(a: f32) -> f32 {
         w + TAU
     } else {
         w
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn small_gyro_turns_add_up_after_many_turns() {
+        // About 160 turns (1000 rad), then 1000 steps of 1e-5 rad: each
+        // below f32's resolution at 1000 rad (6e-5).
+        let mut sums = YawSums {
+            other: 0.0,
+            gyro: 1000.0,
+        };
+        let before = sums.yaw(0.0);
+        for _ in 0..1000 {
+            sums.gyro += f64::from(1e-5f32);
+        }
+        let turned = wrap_angle(sums.yaw(0.0) - before);
+        assert!((turned - 1e-2).abs() < 1e-6, "turned {turned}");
+        // The scale divides every turn, the whole ones included.
+        sums.gyro = 2.0 * core::f64::consts::TAU * 1.01 + 0.5;
+        let yaw = sums.yaw(0.01);
+        assert!((yaw - 0.5 / 1.01).abs() < 1e-5, "yaw {yaw}");
     }
 }

@@ -113,8 +113,9 @@ pub enum ImageMotion {
     /// No vectors (an intra frame): the gyro decides.
     Unseen,
     /// Vectors without a consensus: they cannot tell a standing vehicle
-    /// over weak texture from a steady turn, so the frame neither ends a
-    /// still run (unless the gyro moves) nor counts towards it.
+    /// over weak texture from a steady turn, so a still run goes on through
+    /// the frame (unless the gyro moves) but does not take its reading; a
+    /// run needs [`NOISE_MIN_INTERVALS`] readings besides its length.
     Unclear,
 }
 
@@ -164,11 +165,13 @@ impl RestDetector {
             return;
         }
         if image == ImageMotion::Unclear {
+            // The run goes on, without the reading.
+            self.run_s += dt;
             return;
         }
         self.add(rate, dt);
         let variance = self.reading_variance();
-        let long_enough = self.run_s >= config.rest_min_s;
+        let long_enough = self.run_s >= config.rest_min_s && self.count >= NOISE_MIN_INTERVALS;
         while let Some(oldest) = self.pending.front().copied() {
             let old_enough = self.run_s - oldest.end_s >= config.rest_guard_s;
             if !(long_enough && old_enough) {
@@ -473,14 +476,18 @@ mod tests {
     }
 
     #[test]
-    fn frames_without_consensus_neither_end_nor_make_a_still_run() {
+    fn frames_without_consensus_neither_end_a_still_run_nor_give_readings() {
         let config = HeadingConfig::default();
-        // At rest over weak texture, every other fit fails: the still
-        // frames still add up to a calibration.
+        // 2 s at rest over weak texture, where two fits in three fail: the
+        // still frames among them calibrate.
         let mut rng = Rng::new(12);
         let mut heading = Heading::new(config, [0.0; 3], [0.17; 3], false);
-        for k in 0..120 {
-            let image = [ImageMotion::Still, ImageMotion::Unclear][k % 2];
+        for k in 0..60 {
+            let image = [
+                ImageMotion::Still,
+                ImageMotion::Unclear,
+                ImageMotion::Unclear,
+            ][k % 3];
             heading.update(Some(reading(&mut rng, 0.03, 0.0)), DT, image, None);
         }
         assert!(heading.gyro_trusted(), "σ {}", heading.sigma());

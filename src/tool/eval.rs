@@ -22,8 +22,10 @@ pub struct EvalArgs {
     /// time, and the quality.
     #[arg(long)]
     pub plot: Option<PathBuf>,
-    /// Write every frame's estimate beside its truth and errors here (CSV,
-    /// columns in the first line; see [`PER_FRAME_HEADER`]).
+    /// Write every frame's estimate beside its truth and errors here (CSV:
+    /// frame, time, whether scored, status, quality, inliers, estimated and
+    /// true velocity, velocity error, estimated and true yaw, yaw error;
+    /// the names in the first line).
     #[arg(long, value_name = "FILE")]
     pub per_frame: Option<PathBuf>,
     #[command(flatten)]

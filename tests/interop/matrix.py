@@ -40,6 +40,7 @@ results into the Markdown tables of the README and a PNG of where it fails.
 
 import argparse
 import concurrent.futures
+import csv
 import hashlib
 import itertools
 import json
@@ -51,6 +52,7 @@ import sys
 import tempfile
 import threading
 import time
+import traceback
 from pathlib import Path
 
 import numpy as np
@@ -189,12 +191,13 @@ def quality_relation(per_frame):
     """Spearman and Pearson between per-frame quality and velocity error
     (scored frames with a velocity), and the share of scored frames with a
     velocity."""
-    data = np.genfromtxt(per_frame, delimiter=",", names=True, dtype=None, encoding="utf-8")
-    data = np.atleast_1d(data)
-    scored = data["scored"] == 1
-    err = np.array([float(v) if v != "" else np.nan for v in data["vel_err"].astype(str)])
+    with open(per_frame, newline="") as f:
+        rows = list(csv.DictReader(f))
+    scored = np.array([r["scored"] == "1" for r in rows], dtype=bool)
+    err = np.array([float(r["vel_err"]) if r["vel_err"] else np.nan for r in rows])
+    quality = np.array([float(r["quality"]) for r in rows])
     ok = scored & np.isfinite(err)
-    q, e = data["quality"][ok].astype(float), err[ok]
+    q, e = quality[ok], err[ok]
     return {
         "valid_frac": float(ok.sum() / max(scored.sum(), 1)),
         "spearman_q_err": correlation(ranks(q), ranks(e)) if len(q) else None,
@@ -322,6 +325,10 @@ def run(args):
             except subprocess.CalledProcessError as err:
                 failures += 1
                 print(f"[{n}/{len(todo)}] {key(s)}: {err}: {err.stderr}", flush=True)
+                continue
+            except Exception:  # one broken scenario must not stop the others
+                failures += 1
+                print(f"[{n}/{len(todo)}] {key(s)}: {traceback.format_exc()}", flush=True)
                 continue
             with lock, results.open("a") as f:
                 for line in lines:

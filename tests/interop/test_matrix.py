@@ -41,3 +41,18 @@ def test_one_scenario_every_flow_source_resumes_and_reports(tmp_path):
     text = md.read_text()
     assert "| texture | grass |" in text and "Failing cells" in text, text
     assert png.read_bytes()[1:4] == b"PNG"
+
+
+def test_a_cell_without_one_velocity_has_no_quality_relation(tmp_path):
+    """A cell whose frames all fail (every `vel_err` empty) gives no
+    correlation and no valid frame instead of stopping the run."""
+    import matrix
+
+    per_frame = tmp_path / "per-frame.csv"
+    header = ("frame,t_s,scored,status,quality,inliers,vx,vy,true_vx,true_vy,"
+              "vel_err,yaw_deg,true_yaw_deg,yaw_err_deg")
+    rows = [f"{i},{i / 30:.6f},1,NoConsensus,0,0,0,0,0.1,0,,0,0,0" for i in range(5)]
+    per_frame.write_text("\n".join([header, *rows]) + "\n")
+    relation = matrix.quality_relation(per_frame)
+    assert relation == {"valid_frac": 0.0, "spearman_q_err": None,
+                        "pearson_q_err": None, "vel_err_p95": None}

@@ -774,15 +774,23 @@ fn image_still(field: &MotionField) -> bool {
 }
 
 /// What the frame says about standing still: an empty field (intra
-/// frame) nothing, a field without a consistent motion nothing to trust
-/// (over weak texture half its vectors are wrong, and their medians may
-/// move), any other the medians of [`image_still`].
+/// frame) nothing; otherwise the medians of [`image_still`], except that
+/// only a field with a consistent motion can say it moved. Over weak
+/// texture half the vectors of a still image are wrong and their medians
+/// may move; over a surface without texture no fit finds a consensus,
+/// yet the medians of its random vectors stay still.
 fn image_motion(field: &MotionField, fit: &Result<Fit, FrameStatus>) -> ImageMotion {
-    match fit {
-        _ if field.vectors.is_empty() => ImageMotion::Unseen,
-        Err(FrameStatus::TooFewVectors | FrameStatus::NoConsensus) => ImageMotion::Unclear,
-        _ if image_still(field) => ImageMotion::Still,
-        _ => ImageMotion::Moving,
+    if field.vectors.is_empty() {
+        return ImageMotion::Unseen;
+    }
+    let consensus = !matches!(
+        fit,
+        Err(FrameStatus::TooFewVectors | FrameStatus::NoConsensus)
+    );
+    match (image_still(field), consensus) {
+        (true, _) => ImageMotion::Still,
+        (false, true) => ImageMotion::Moving,
+        (false, false) => ImageMotion::Unclear,
     }
 }
 

@@ -112,10 +112,11 @@ pub enum ImageMotion {
     Moving,
     /// No vectors (an intra frame): the gyro decides.
     Unseen,
-    /// Vectors without a consensus: they cannot tell a standing vehicle
-    /// over weak texture from a steady turn, so a still run goes on through
-    /// the frame (unless the gyro moves) but does not take its reading; a
-    /// run needs [`NOISE_MIN_INTERVALS`] readings besides its length.
+    /// Vectors that moved but without a consensus: they cannot tell a
+    /// standing vehicle over weak texture from a steady turn, so a still
+    /// run goes on through the frame (unless the gyro moves) but does not
+    /// take its reading; a run needs [`NOISE_MIN_INTERVALS`] readings
+    /// besides its length.
     Unclear,
 }
 

@@ -87,7 +87,8 @@ fn a_still_noiseless_scene_reads_still_with_full_quality() {
 
 fn assert_table_bars(name: &str, e: &Evaluation) {
     assert_eq!(e.valid_frames, e.frames, "{name}: frames failed");
-    assert!(e.vel_err_mean_mps <= 0.02, "{name}: velocity error {e:?}");
+    let velocity = e.vel_err_mean_mps.expect("a valid frame");
+    assert!(velocity <= 0.02, "{name}: velocity error {e:?}");
     assert!(e.drift_pct <= 1.0, "{name}: drift {e:?}");
     assert!(e.yaw_err_mean_deg <= 0.5, "{name}: yaw error {e:?}");
 }
@@ -184,7 +185,7 @@ fn cpu_flow_on_luma_planes_beats_cme_vectors() {
         let e = evaluate(&paired, rest_of(&ds.meta));
         eprintln!("{flow}: {e:?}");
         assert_eq!(e.valid_frames, e.frames, "{flow}: frames failed");
-        errors.push(e.vel_err_mean_mps);
+        errors.push(e.vel_err_mean_mps.expect("a valid frame"));
     }
     let (cme, sad, lk) = (errors[0], errors[1], errors[2]);
     assert!(sad <= 0.015 && lk <= 0.015, "sad {sad}, lk {lk} m/s");

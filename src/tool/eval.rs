@@ -50,16 +50,17 @@ pub struct Evaluation {
     pub duration_s: f64,
     /// Length of the true horizontal path (m).
     pub distance_m: f64,
-    /// Mean norm of the horizontal velocity error over valid scored frames (m/s).
-    pub vel_err_mean_mps: f64,
+    /// Mean norm of the horizontal velocity error over valid scored frames
+    /// (m/s; `None` without one: JSON `null`).
+    pub vel_err_mean_mps: Option<f64>,
     /// Standard deviation of that error (m/s).
-    pub vel_err_std_mps: f64,
+    pub vel_err_std_mps: Option<f64>,
     /// Mean absolute error of the integrated yaw over scored frames (deg).
     pub yaw_err_mean_deg: f64,
     /// Yaw error at the last frame (deg).
     pub yaw_err_final_deg: f64,
     /// Mean absolute error of the yaw rate over valid scored frames (deg/s).
-    pub yaw_rate_err_mean_dps: f64,
+    pub yaw_rate_err_mean_dps: Option<f64>,
     /// Distance between estimated and true final position (m).
     pub final_pos_err_m: f64,
     /// `final_pos_err_m / distance_m × 100`.
@@ -200,9 +201,10 @@ pub fn evaluate(paired: &[Paired<'_>], rest_s: f64) -> Evaluation {
         last_pos = p.position;
     }
     let n = paired.len().max(1) as f64;
-    let valid_scored = vel_errs.len().max(1) as f64;
+    let valid_scored = vel_errs.len() as f64;
     let mean = vel_errs.iter().sum::<f64>() / valid_scored;
     let var = vel_errs.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / valid_scored;
+    let measured = |value: f64| (!vel_errs.is_empty()).then_some(value);
     let (final_pos_err, final_yaw_err, duration) = match (paired.first(), paired.last()) {
         (Some(first), Some(last)) => {
             let e = &last.row.estimate;
@@ -226,11 +228,11 @@ pub fn evaluate(paired: &[Paired<'_>], rest_s: f64) -> Evaluation {
         scored_frames: scored,
         duration_s: duration,
         distance_m: distance,
-        vel_err_mean_mps: mean,
-        vel_err_std_mps: var.sqrt(),
+        vel_err_mean_mps: measured(mean),
+        vel_err_std_mps: measured(var.sqrt()),
         yaw_err_mean_deg: (yaw_sum / scored.max(1) as f64).to_degrees(),
         yaw_err_final_deg: final_yaw_err.to_degrees(),
-        yaw_rate_err_mean_dps: (rate_sum / valid_scored).to_degrees(),
+        yaw_rate_err_mean_dps: measured((rate_sum / valid_scored).to_degrees()),
         final_pos_err_m: final_pos_err,
         drift_pct: if distance > 0.0 {
             final_pos_err / distance * 100.0
@@ -546,17 +548,17 @@ pub fn print_table(name: &str, e: &Evaluation) {
         ("true path length", format!("{:.2} m", e.distance_m)),
         (
             "velocity error mean",
-            format!("{:.4} m/s", e.vel_err_mean_mps),
+            or_no_velocity(e.vel_err_mean_mps, |v| format!("{v:.4} m/s")),
         ),
         (
             "velocity error std",
-            format!("{:.4} m/s", e.vel_err_std_mps),
+            or_no_velocity(e.vel_err_std_mps, |v| format!("{v:.4} m/s")),
         ),
         ("yaw error mean", format!("{:.3}°", e.yaw_err_mean_deg)),
         ("yaw error final", format!("{:.3}°", e.yaw_err_final_deg)),
         (
             "yaw rate error mean",
-            format!("{:.3}°/s", e.yaw_rate_err_mean_dps),
+            or_no_velocity(e.yaw_rate_err_mean_dps, |v| format!("{v:.3}°/s")),
         ),
         (
             "final position error",
@@ -569,6 +571,11 @@ pub fn print_table(name: &str, e: &Evaluation) {
     for (label, value) in rows {
         println!("  {label:<22} {value}");
     }
+}
+
+/// A figure of the valid frames, or why there is none.
+fn or_no_velocity(value: Option<f64>, show: impl Fn(f64) -> String) -> String {
+    value.map_or_else(|| "– (no valid frame after the still period)".into(), show)
 }
 
 /// `piflow eval`.
@@ -673,12 +680,30 @@ mod tests {
         let e = evaluate(&paired, 0.0);
         assert_eq!((e.frames, e.valid_frames, e.scored_frames), (4, 3, 4));
         assert!((e.distance_m - 4.0).abs() < 1e-9);
-        assert!((e.vel_err_mean_mps - 0.1).abs() < 1e-5 && e.vel_err_std_mps < 1e-5);
+        let (mean, std) = (e.vel_err_mean_mps.unwrap(), e.vel_err_std_mps.unwrap());
+        assert!((mean - 0.1).abs() < 1e-5 && std < 1e-5);
         assert!((e.yaw_err_mean_deg - 1.0).abs() < 1e-4);
         assert!((e.final_pos_err_m - 0.02).abs() < 1e-5);
         assert!((e.drift_pct - 0.5).abs() < 1e-3);
         assert!((e.ms_per_frame - 0.5).abs() < 1e-9);
         assert!((e.quality_mean - 125.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn without_a_valid_frame_there_is_no_velocity_error() {
+        let truth: Vec<TruthRow> = (0..=3).map(|k| truth(k, f64::from(k), 10.0, 0.0)).collect();
+        let rows = [1, 2, 3].map(|k| row(k, [0.0, 0.0], [0.0, 0.0], 0.0, 0));
+        let paired = pair(&rows, &truth, Path::new("truth.csv")).unwrap();
+        let e = evaluate(&paired, 0.0);
+        assert_eq!((e.frames, e.valid_frames), (3, 0));
+        let none = (
+            e.vel_err_mean_mps,
+            e.vel_err_std_mps,
+            e.yaw_rate_err_mean_dps,
+        );
+        assert_eq!(none, (None, None, None));
+        let json = serde_json::to_value(&e).unwrap();
+        assert!(json["vel_err_mean_mps"].is_null(), "{json}");
     }
 
     #[test]
@@ -703,8 +728,14 @@ mod tests {
         let moving = evaluate(&paired, 0.3);
         assert_eq!((all.scored_frames, moving.scored_frames), (6, 4));
         assert_eq!((moving.frames, moving.valid_frames), (6, 6));
-        assert!((all.vel_err_mean_mps - 0.45).abs() < 1e-6, "{all:?}");
-        assert!((moving.vel_err_mean_mps - 0.175).abs() < 1e-6, "{moving:?}");
+        assert!(
+            (all.vel_err_mean_mps.unwrap() - 0.45).abs() < 1e-6,
+            "{all:?}"
+        );
+        assert!(
+            (moving.vel_err_mean_mps.unwrap() - 0.175).abs() < 1e-6,
+            "{moving:?}"
+        );
         assert!((all.yaw_err_mean_deg - 14.0 / 3.0).abs() < 1e-4, "{all:?}");
         assert!((moving.yaw_err_mean_deg - 2.0).abs() < 1e-4, "{moving:?}");
         assert_eq!(moving.rest_s, 0.3);

@@ -31,6 +31,14 @@ def mark(value, bar):
     return " ✓" if value <= bar else " ✗"
 
 
+def velocity(e, bar):
+    """Mean / σ of the velocity error with its mark; none without a valid frame."""
+    if e["vel_err_mean_mps"] is None:
+        return "– (no valid frame)" + ("" if bar is None else " ✗")
+    return (f"{e['vel_err_mean_mps']:.4f} / {e['vel_err_std_mps']:.4f}"
+            f"{mark(e['vel_err_mean_mps'], bar)}")
+
+
 def main():
     here = os.path.dirname(os.path.abspath(__file__))
     default_bin = os.path.join(here, "..", "..", "target", "release", "piflow")
@@ -64,7 +72,7 @@ def main():
                 e = json.loads(res.stdout)
                 vel_bar, yaw_bar, drift_bar = BARS[trajectory]
                 print(f"| {trajectory} | {texture} | {e['distance_m']:.1f} "
-                      f"| {e['vel_err_mean_mps']:.4f} / {e['vel_err_std_mps']:.4f}{mark(e['vel_err_mean_mps'], vel_bar)} "
+                      f"| {velocity(e, vel_bar)} "
                       f"| {e['yaw_err_mean_deg']:.2f}{mark(e['yaw_err_mean_deg'], yaw_bar)} "
                       f"| {e['drift_pct']:.2f}{mark(e['drift_pct'], drift_bar)} "
                       f"| {e['quality_mean']:.0f} | {e['ms_per_frame']:.3f} |", flush=True)

@@ -165,7 +165,8 @@ def judge(s, e):
     """Pass/fail of each bar (None: no bar)."""
     vel_bar, yaw_bar, drift_bar = bars(s)
     return {
-        "vel_ok": e["vel_err_mean_mps"] <= vel_bar,
+        # No valid frame: no velocity, which no bar accepts.
+        "vel_ok": e["vel_err_mean_mps"] is not None and e["vel_err_mean_mps"] <= vel_bar,
         "yaw_ok": e["yaw_err_mean_deg"] <= yaw_bar,
         "drift_ok": None if drift_bar is None else e["drift_pct"] <= drift_bar,
     }
@@ -389,7 +390,7 @@ def mark(ok):
 
 def cell_row(l):
     return (f"| {l['trajectory']} | {l['texture']} | {l['noise']} | {l['altitude']:g} | {l['fps']} "
-            f"| {l['seed']} | {l['flow']} | {l['vel_err_mean_mps']:.4f}{mark(l['vel_ok'])} "
+            f"| {l['seed']} | {l['flow']} | {fmt(l['vel_err_mean_mps'], 4)}{mark(l['vel_ok'])} "
             f"| {l['yaw_err_mean_deg']:.2f}{mark(l['yaw_ok'])} | {l['drift_pct']:.2f}{mark(l['drift_ok'])} "
             f"| {100 * l['valid_frac']:.0f} | {l['quality_mean']:.0f} |")
 
@@ -422,8 +423,9 @@ def quality_table(lines, flows):
         ok = [l["quality_mean"] for l in sel if l["pass"]]
         bad = [l for l in sel if not l["pass"]]
         rng = f" [{min(sp):.2f}, {max(sp):.2f}]" if sp else ""
-        q = np.array([l["quality_mean"] for l in sel])
-        e = np.array([l["vel_err_mean_mps"] for l in sel])
+        measured = [l for l in sel if l["vel_err_mean_mps"] is not None]
+        q = np.array([l["quality_mean"] for l in measured])
+        e = np.array([l["vel_err_mean_mps"] for l in measured])
         across = correlation(ranks(q), ranks(e))
         out.append(f"| {flow} | {len(sel)} | {fmt(median(sp), 2)}{rng} | {fmt(median(pe), 2)} "
                    f"| {fmt(across, 2)} "
@@ -447,7 +449,7 @@ def side_by_side(lines, a, b, where):
             continue
         out.append(f"| {la['trajectory']} | {la['texture']} | {la['noise']} | {la['altitude']:g} "
                    f"| {la['fps']} | {la['seed']} "
-                   f"| {la['vel_err_mean_mps']:.4f} / {lb['vel_err_mean_mps']:.4f} "
+                   f"| {fmt(la['vel_err_mean_mps'], 4)} / {fmt(lb['vel_err_mean_mps'], 4)} "
                    f"| {la['yaw_err_mean_deg']:.2f} / {lb['yaw_err_mean_deg']:.2f} "
                    f"| {la['drift_pct']:.2f} / {lb['drift_pct']:.2f} |")
     return out
@@ -469,12 +471,13 @@ def cpu_matrix(lines):
         g = [l for l in sel if (l["texture"], l["noise"], l["flow"]) == (texture, noise, flow)]
         if not g:
             continue
-        within = sum(l["vel_err_mean_mps"] <= CPU_BARS[0] and l["yaw_err_mean_deg"] <= CPU_BARS[1]
-                     and l["drift_pct"] <= CPU_BARS[2] for l in g)
+        within = sum(l["vel_ok"] and l["vel_err_mean_mps"] <= CPU_BARS[0]
+                     and l["yaw_err_mean_deg"] <= CPU_BARS[1] and l["drift_pct"] <= CPU_BARS[2]
+                     for l in g)
 
         def stat(name, d):
-            v = [l[name] for l in g]
-            return f"{np.median(v):.{d}f} [{max(v):.{d}f}]"
+            v = [l[name] for l in g if l[name] is not None]
+            return f"{np.median(v):.{d}f} [{max(v):.{d}f}]" if v else "–"
 
         out.append(f"| {texture} | {noise} | {flow} | {len(g)} | {stat('vel_err_mean_mps', 4)} "
                    f"| {stat('yaw_err_mean_deg', 2)} | {stat('drift_pct', 2)} | {within}/{len(g)} |")
@@ -514,7 +517,8 @@ def heat(ax, lines, rows, cols, row_key, col_key, metric, bar_of, title):
     counts = np.zeros_like(grid, dtype=int)
     for i, r in enumerate(rows):
         for j, c in enumerate(cols):
-            v = [l[metric] / bar_of(l) for l in lines
+            # A cell without the figure (no valid frame) fails its bar.
+            v = [(np.inf if l[metric] is None else l[metric]) / bar_of(l) for l in lines
                  if l[row_key] == r and l[col_key] == c and bar_of(l)]
             if v:
                 grid[i, j], counts[i, j] = np.median(v), len(v)

@@ -201,10 +201,13 @@ pub fn evaluate(paired: &[Paired<'_>], rest_s: f64) -> Evaluation {
         last_pos = p.position;
     }
     let n = paired.len().max(1) as f64;
-    let valid_scored = vel_errs.len() as f64;
-    let mean = vel_errs.iter().sum::<f64>() / valid_scored;
-    let var = vel_errs.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / valid_scored;
-    let measured = |value: f64| (!vel_errs.is_empty()).then_some(value);
+    // Means over the valid scored frames; none without one.
+    let valid_scored = (!vel_errs.is_empty()).then_some(vel_errs.len() as f64);
+    let vel_mean = valid_scored.map(|k| vel_errs.iter().sum::<f64>() / k);
+    let vel_std = valid_scored.zip(vel_mean).map(|(k, mean)| {
+        let var = vel_errs.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / k;
+        var.sqrt()
+    });
     let (final_pos_err, final_yaw_err, duration) = match (paired.first(), paired.last()) {
         (Some(first), Some(last)) => {
             let e = &last.row.estimate;
@@ -228,11 +231,11 @@ pub fn evaluate(paired: &[Paired<'_>], rest_s: f64) -> Evaluation {
         scored_frames: scored,
         duration_s: duration,
         distance_m: distance,
-        vel_err_mean_mps: measured(mean),
-        vel_err_std_mps: measured(var.sqrt()),
+        vel_err_mean_mps: vel_mean,
+        vel_err_std_mps: vel_std,
         yaw_err_mean_deg: (yaw_sum / scored.max(1) as f64).to_degrees(),
         yaw_err_final_deg: final_yaw_err.to_degrees(),
-        yaw_rate_err_mean_dps: measured((rate_sum / valid_scored).to_degrees()),
+        yaw_rate_err_mean_dps: valid_scored.map(|k| (rate_sum / k).to_degrees()),
         final_pos_err_m: final_pos_err,
         drift_pct: if distance > 0.0 {
             final_pos_err / distance * 100.0
@@ -548,17 +551,17 @@ pub fn print_table(name: &str, e: &Evaluation) {
         ("true path length", format!("{:.2} m", e.distance_m)),
         (
             "velocity error mean",
-            or_no_velocity(e.vel_err_mean_mps, |v| format!("{v:.4} m/s")),
+            or_no_valid_frame(e.vel_err_mean_mps, |v| format!("{v:.4} m/s")),
         ),
         (
             "velocity error std",
-            or_no_velocity(e.vel_err_std_mps, |v| format!("{v:.4} m/s")),
+            or_no_valid_frame(e.vel_err_std_mps, |v| format!("{v:.4} m/s")),
         ),
         ("yaw error mean", format!("{:.3}°", e.yaw_err_mean_deg)),
         ("yaw error final", format!("{:.3}°", e.yaw_err_final_deg)),
         (
             "yaw rate error mean",
-            or_no_velocity(e.yaw_rate_err_mean_dps, |v| format!("{v:.3}°/s")),
+            or_no_valid_frame(e.yaw_rate_err_mean_dps, |v| format!("{v:.3}°/s")),
         ),
         (
             "final position error",
@@ -574,7 +577,7 @@ pub fn print_table(name: &str, e: &Evaluation) {
 }
 
 /// A figure of the valid frames, or why there is none.
-fn or_no_velocity(value: Option<f64>, show: impl Fn(f64) -> String) -> String {
+fn or_no_valid_frame(value: Option<f64>, show: impl Fn(f64) -> String) -> String {
     value.map_or_else(|| "– (no valid frame after the still period)".into(), show)
 }
 

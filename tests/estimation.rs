@@ -448,6 +448,41 @@ fn failures_give_quality_zero_and_no_guess_and_no_range_keeps_the_image_motion()
     assert_eq!((e.quality, e.status), (0, FrameStatus::NoConsensus));
 }
 
+/// Every vector matched one period of a periodic ground (30 px, a brick
+/// row at 1 m) off in frames 10–12: a consensus, but a jump of 1.7 m/s in
+/// a thirtieth of a second.
+fn aliased(k: usize, f: &mut MotionField) {
+    if (10..13).contains(&k) {
+        f.vectors.iter_mut().for_each(|v| v.prev[1] += 30.0);
+    }
+}
+
+#[test]
+fn a_velocity_jump_no_vehicle_makes_is_refused_and_the_track_goes_on() {
+    let motion = still([0.5, 0.2, 0.0], [0.0; 3]);
+    let (est, pose) = run(config(), Pose::level(1.0, 0.0), motion, 30, aliased);
+    for (k, e) in est.iter().enumerate() {
+        if (10..13).contains(&k) {
+            assert_eq!((e.status, e.quality), (FrameStatus::Implausible, 0), "{k}");
+        } else {
+            assert_eq!(e.status, FrameStatus::Ok, "{k}: {e:?}");
+        }
+    }
+    // The refused frames are bridged with the last velocity.
+    let last = est.last().unwrap();
+    let error = (last.position[0] - pose.position.x).hypot(last.position[1] - pose.position.y);
+    assert!(error < 0.005, "position error {error} m");
+
+    let ungated = PipelineConfig {
+        max_acceleration: None,
+        ..config()
+    };
+    let (est, _) = run(ungated, Pose::level(1.0, 0.0), motion, 30, aliased);
+    assert_eq!(est[10].status, FrameStatus::Ok);
+    let jump = (est[10].velocity[0] - 0.5).hypot(est[10].velocity[1] - 0.2);
+    assert!(jump > 1.5, "the aliased frame reads {:?}", est[10].velocity);
+}
+
 #[test]
 fn a_short_gap_is_bridged_with_the_last_velocity_and_a_long_one_is_not() {
     let mut pipeline = Pipeline::new(config());

@@ -81,6 +81,10 @@ pub enum FrameStatus {
     /// The image motion was measured (flow, yaw, quality > 0) but there is
     /// no valid range, so there is no metric velocity.
     NoRange,
+    /// The fit found a consensus, but its velocity differs from the last
+    /// measured one by more than [`PipelineConfig::max_acceleration`]
+    /// allows: the whole view matched one period of a periodic texture off.
+    Implausible,
 }
 
 /// Settings of the estimation pipeline.
@@ -117,6 +121,11 @@ pub struct PipelineConfig {
     /// image's part in the z bias (for a gyro calibrated beforehand, or
     /// motion that keeps turning one way).
     pub gyro_bias_tau_s: Option<f32>,
+    /// The largest horizontal acceleration (m/s²) a frame's velocity may
+    /// imply against the last measured one, beyond the field's resolution
+    /// (see [`Pipeline::plausible`]); `None` accepts any. Only with a gyro:
+    /// without one the velocity still holds the rotation's flow.
+    pub max_acceleration: Option<f32>,
     /// A gyro bias known beforehand (rad/s, e.g. from a calibration at
     /// rest); the online estimate starts from it instead of from scratch.
     /// With the online estimates off it is trusted as exact.
@@ -141,6 +150,8 @@ impl Default for PipelineConfig {
             max_interval_us: 500_000,
             tilt_leak_s: 2.0,
             hold_max_us: 100_000,
+            // 2 g: more than a multicopter's horizontal acceleration.
+            max_acceleration: Some(10.0),
             gyro_bias_tau_s: Some(30.0),
             gyro_bias: None,
             heading: HeadingConfig::default(),
@@ -198,6 +209,13 @@ pub fn latest_range_reading(
 fn valid_range(d: f32) -> bool {
     d.is_finite() && d > 0.0
 }
+
+/// Vector steps of the field a frame's translation may jump by in
+/// [`Pipeline::plausible`] (a step either way: 2-px CME vectors flip).
+const JUMP_STEPS: f32 = 2.0;
+/// Pixels a frame's translation may jump by in [`Pipeline::plausible`]
+/// beyond the steps: the noise of sub-pixel sources.
+const JUMP_FLOOR_PX: f32 = 1.0;
 
 /// Largest image scale change per frame used to carry the range forward.
 const MAX_FRAME_LOG_SCALE: f32 = 0.2;
@@ -456,6 +474,14 @@ impl Pipeline {
         let phi = fit.model.angle();
         est.scale = fit.model.scale();
         est.inliers = fit.inliers.min(usize::from(u16::MAX)) as u16;
+        let t_norm = [fit.model.tx / focal, fit.model.ty / focal];
+        let displacement = range.map(|range| (range, self.ground_displacement(t_norm, range)));
+        if let Some((range, d)) = displacement.filter(|_| rotation.is_some()) {
+            let velocity = [d[0] / dt, d[1] / dt];
+            if !self.plausible(velocity, range, t_us, dt, field.step_px) {
+                return self.fail(est, FrameStatus::Implausible, rotation.as_ref());
+            }
+        }
         let turn = match self.yaw_step(rotation.as_ref()) {
             Some(gyro) => self.turn_with_gyro(gyro),
             None => self.turn_without_gyro(-phi),
@@ -467,14 +493,12 @@ impl Pipeline {
         // The quality describes the image alone: the flow angles are good
         // with or without a range (an autopilot may have its own).
         est.quality = self.quality(&fit);
-        let Some(range) = range else {
+        let Some((_, d)) = displacement else {
             self.hold_position(t_us, dt);
             est.position = self.position;
             est.status = FrameStatus::NoRange;
             return est;
         };
-        let t_norm = [fit.model.tx / focal, fit.model.ty / focal];
-        let d = self.ground_displacement(t_norm, range);
         est.velocity = [d[0] / dt, d[1] / dt];
         self.advance(d);
         self.last_motion = Some(Motion {
@@ -664,6 +688,33 @@ impl Pipeline {
             -(jac(0, 0) * t_norm[0] + jac(0, 1) * t_norm[1]),
             -(jac(1, 0) * t_norm[0] + jac(1, 1) * t_norm[1]),
         ]
+    }
+
+    /// Whether `velocity` (m/s) is a change from the last measured velocity
+    /// that the vehicle can make: within [`PipelineConfig::max_acceleration`]
+    /// over the time since, plus what the field's resolution allows a frame
+    /// of `dt` s at `range` m (two of its steps and [`JUMP_FLOOR_PX`]). The
+    /// allowance grows while frames are refused, so a wrong reference holds
+    /// for a few frames only.
+    fn plausible(
+        &self,
+        velocity: [f32; 2],
+        range: f32,
+        t_us: Micros,
+        dt: f32,
+        step_px: f32,
+    ) -> bool {
+        let (Some(limit), Some(last)) = (self.config.max_acceleration, self.last_motion) else {
+            return true;
+        };
+        let elapsed = t_us.saturating_sub(last.t_us) as f32 * 1e-6;
+        let resolution_px = JUMP_STEPS * step_px + JUMP_FLOOR_PX;
+        let resolution = resolution_px / self.config.camera.focal() * range / dt;
+        let change = libm::hypotf(
+            velocity[0] - last.velocity[0],
+            velocity[1] - last.velocity[1],
+        );
+        change <= limit * elapsed + resolution
     }
 
     /// Moves the integrated position by `d` (current heading frame).

@@ -484,6 +484,47 @@ fn a_velocity_jump_no_vehicle_makes_is_refused_and_the_track_goes_on() {
 }
 
 #[test]
+fn the_next_frame_is_expected_to_move_like_the_last_well_measured_one() {
+    let cam = camera();
+    let motion = still([0.4, -0.3, 0.0], [0.05, -0.08, 0.6]);
+    let samples = gyro(motion.rate, 400_000);
+    let a = Pose::level(0.8, 0.3);
+    let b = a.advance(&motion, DT_US as f32 * 1e-6);
+    let f = field(&cam, &a, &b);
+    let mut pipeline = Pipeline::new(config());
+    assert_eq!(pipeline.expected_motion(), None);
+    pipeline.process(&f, 0, DT_US, &samples, Some(0.8));
+    let expected = pipeline.expected_motion().expect("a well measured frame");
+    let mut errors: Vec<f32> = f
+        .vectors
+        .iter()
+        .map(|v| {
+            let o = expected.offset_at(v.cur);
+            (v.cur[0] + o[0] - v.prev[0]).hypot(v.cur[1] + o[1] - v.prev[1])
+        })
+        .collect();
+    errors.sort_by(f32::total_cmp);
+    let (median, worst) = (errors[errors.len() / 2], errors[errors.len() - 1]);
+    // Exact at the centre; the lens distortion is neglected away from it.
+    assert!(
+        median < 0.3 && worst < 3.0,
+        "median {median} px, worst {worst} px"
+    );
+
+    // A fit with few inliers does not steer the next search, and a lost
+    // frame longer after the last good one than a gap is bridged forgets it.
+    let mut few = f.clone();
+    few.vectors.truncate(60);
+    pipeline.process(&few, DT_US, 2 * DT_US, &samples, Some(0.8));
+    assert_eq!(pipeline.expected_motion(), Some(expected));
+    let empty = MotionField::new(480, 480);
+    pipeline.process(&empty, 2 * DT_US, 3 * DT_US, &samples, Some(0.8));
+    assert_eq!(pipeline.expected_motion(), Some(expected));
+    pipeline.process(&empty, 3 * DT_US, 9 * DT_US, &samples, Some(0.8));
+    assert_eq!(pipeline.expected_motion(), None);
+}
+
+#[test]
 fn a_short_gap_is_bridged_with_the_last_velocity_and_a_long_one_is_not() {
     let mut pipeline = Pipeline::new(config());
     let samples = gyro(Vector3::zeros(), 2_000_000);

@@ -602,6 +602,7 @@ impl FrameWorker {
         );
         let mut backoff = source::Backoff::CAMERA;
         while !self.stop.load(Ordering::Relaxed) {
+            self.source.expect(processor.expected_motion());
             let next = self.source.next_frame(&mut frame);
             self.camera_news(&mut processor);
             self.publish_stream_stats();

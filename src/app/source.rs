@@ -24,7 +24,7 @@ use crate::camera::{
     ReplayBackend, StreamStats, VideoBackend, VideoFrame,
 };
 use crate::estimation::flow::h264::H264Flow;
-use crate::estimation::flow::{FlowEstimator, FlowKind};
+use crate::estimation::flow::{ExpectedMotion, FlowEstimator, FlowKind};
 pub use crate::estimation::frame::SensorFrame;
 use crate::estimation::motion::camera::CameraModel;
 use crate::params::{ParamId, Params};
@@ -83,6 +83,10 @@ pub trait FrameSource: Send {
     fn stream_stats(&self) -> StreamStats {
         StreamStats::default()
     }
+
+    /// Passes the image motion the next frame is expected to show to the
+    /// flow estimator ([`FlowEstimator::expect`]).
+    fn expect(&mut self, _expected: Option<ExpectedMotion>) {}
 }
 
 /// A video backend and the flow estimator that reads its frames, with the
@@ -124,6 +128,10 @@ impl FrameSource for CameraSource {
 
     fn camera(&self) -> Option<CameraModel> {
         self.backend.camera()
+    }
+
+    fn expect(&mut self, expected: Option<ExpectedMotion>) {
+        self.flow.expect(expected);
     }
 
     fn video(&self) -> Option<&VideoFrame> {

@@ -2,7 +2,7 @@
 //! ([`SensorFrame`]) and what turns it into one estimate
 //! ([`FrameProcessor`]).
 
-use super::flow::MotionField;
+use super::flow::{ExpectedMotion, MotionField};
 use super::odometry::{latest_range_reading, Estimate, Pipeline, PipelineConfig, RANGE_VOTERS};
 use super::time::Micros;
 use super::{GyroSample, RangeLimits, RangeSample};
@@ -141,6 +141,12 @@ impl FrameProcessor {
     /// range timeout), if any.
     pub fn range_used(&self) -> Option<RangeSample> {
         self.range_used
+    }
+
+    /// The image motion the next frame is expected to show (see
+    /// [`Pipeline::expected_motion`]), for the flow estimator.
+    pub fn expected_motion(&self) -> Option<ExpectedMotion> {
+        self.pipeline.expected_motion()
     }
 
     /// Takes one frame; returns the estimate for the interval since the

@@ -12,7 +12,7 @@ pub mod heading;
 
 use nalgebra::{UnitQuaternion, Vector3};
 
-use crate::estimation::flow::{MotionField, MAX_VECTORS};
+use crate::estimation::flow::{ExpectedMotion, MotionField, MAX_VECTORS};
 use crate::estimation::motion::camera::UndistortMap;
 use crate::estimation::motion::gyro::{self, Derotation, IntervalRotation};
 use crate::estimation::motion::{CameraModel, Fit, Ransac, RansacConfig};
@@ -122,9 +122,10 @@ pub struct PipelineConfig {
     /// motion that keeps turning one way).
     pub gyro_bias_tau_s: Option<f32>,
     /// The largest horizontal acceleration (m/s²) a frame's velocity may
-    /// imply against the last measured one, beyond the field's resolution
-    /// (see [`Pipeline::plausible`]); `None` accepts any. Only with a gyro:
-    /// without one the velocity still holds the rotation's flow.
+    /// imply against the last measured one, beyond what the field's
+    /// resolution allows (two vector steps and a pixel per frame); a frame
+    /// beyond it is [`FrameStatus::Implausible`], `None` accepts any. Only
+    /// with a gyro: without one the velocity still holds the rotation's flow.
     pub max_acceleration: Option<f32>,
     /// A gyro bias known beforehand (rad/s, e.g. from a calibration at
     /// rest); the online estimate starts from it instead of from scratch.
@@ -348,6 +349,8 @@ pub struct Pipeline {
     yaw: YawSums,
     position: [f32; 2],
     last_motion: Option<Motion>,
+    /// The last well measured frame's time and image motion.
+    last_image_motion: Option<(Micros, ExpectedMotion)>,
     bias: GyroBias,
     heading: Heading,
     range: Option<RangeAnchor>,
@@ -365,6 +368,7 @@ impl Pipeline {
             yaw: YawSums::default(),
             position: [0.0; 2],
             last_motion: None,
+            last_image_motion: None,
             bias: config.gyro_bias.map_or(GyroBias::default(), |b| {
                 GyroBias::known([b[0], b[1]], config.gyro_bias_tau_s.unwrap_or(BIAS_TRUST_S))
             }),
@@ -399,6 +403,16 @@ impl Pipeline {
                 .unwrap_or(level[axis])
         });
         [x, y, self.heading.bias()]
+    }
+
+    /// The image motion the next frame is expected to show: that of the
+    /// last frame measured with at least
+    /// [`PipelineConfig::full_quality_inliers`] inliers (and plausible),
+    /// unless it is older than [`PipelineConfig::hold_max_us`] by the last
+    /// frame processed. Search-based flow estimators start from it
+    /// ([`FlowEstimator::expect`](crate::estimation::flow::FlowEstimator::expect)).
+    pub fn expected_motion(&self) -> Option<ExpectedMotion> {
+        self.last_image_motion.map(|(_, motion)| motion)
     }
 
     /// Whether the yaw follows the gyro (its z bias is known well enough).
@@ -481,6 +495,10 @@ impl Pipeline {
             if !self.plausible(velocity, range, t_us, dt, field.step_px) {
                 return self.fail(est, FrameStatus::Implausible, rotation.as_ref());
             }
+        }
+        match self.image_motion(&fit, &derotation) {
+            Some(motion) => self.last_image_motion = Some((t_us, motion)),
+            None => self.forget_old_image_motion(t_us),
         }
         let turn = match self.yaw_step(rotation.as_ref()) {
             Some(gyro) => self.turn_with_gyro(gyro),
@@ -717,6 +735,45 @@ impl Pipeline {
         change <= limit * elapsed + resolution
     }
 
+    /// The frame's image motion in raw pixels, for the next frame's search:
+    /// exact at the image centre, with the fit's rotation and scale about
+    /// it (lens distortion neglected there). `None` for a fit with fewer
+    /// than [`PipelineConfig::full_quality_inliers`] inliers.
+    fn image_motion(&self, fit: &Fit, derotation: &Derotation) -> Option<ExpectedMotion> {
+        if fit.inliers < self.config.full_quality_inliers {
+            return None;
+        }
+        let camera = &self.config.camera;
+        let focal = camera.focal();
+        let p = fit.model.apply_inverse([0.0, 0.0])?;
+        let prev = camera.project(derotation.undo([p[0] / focal, p[1] / focal]));
+        let centre = camera.project([0.0, 0.0]);
+        // prev = M⁻¹(cur): the inverse's linear part, less the identity.
+        let m = &fit.model;
+        let det = m.a * m.a + m.b * m.b;
+        let linear = [[m.a / det - 1.0, m.b / det], [-m.b / det, m.a / det - 1.0]];
+        let motion = ExpectedMotion {
+            centre,
+            offset: [prev[0] - centre[0], prev[1] - centre[1]],
+            linear,
+        };
+        let finite = motion
+            .offset
+            .iter()
+            .chain(linear.iter().flatten())
+            .all(|v| v.is_finite());
+        finite.then_some(motion)
+    }
+
+    /// Forgets the last well measured image motion once it is older than a
+    /// gap [`Pipeline::hold_position`] bridges, at `t_us`.
+    fn forget_old_image_motion(&mut self, t_us: Micros) {
+        let hold = self.config.hold_max_us;
+        self.last_image_motion = self
+            .last_image_motion
+            .filter(|(t, _)| t_us.saturating_sub(*t) <= hold);
+    }
+
     /// Moves the integrated position by `d` (current heading frame).
     fn advance(&mut self, d: [f32; 2]) {
         let yaw = self.yaw();
@@ -764,6 +821,7 @@ impl Pipeline {
             }
             self.hold_position(est.t_us, dt);
         }
+        self.forget_old_image_motion(est.t_us);
         est.status = status;
         est.quality = 0;
         est.yaw = self.yaw();

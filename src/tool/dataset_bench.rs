@@ -204,6 +204,7 @@ pub fn run(dir: &Path, args: &PipelineArgs, fit_repeats: usize) -> Result<Datase
         fill_samples(&mut frame, rec.gyro, rec.range, t_prev, t);
         frame.t_us = t;
         let mut ft = FrameTimes::default();
+        reader.expect(processor.expected_motion());
         if rec.motion.get(index).copied().unwrap_or(true) {
             let start = thread_cpu_seconds();
             reader

@@ -17,7 +17,9 @@ use crate::camera::{
 use crate::dataset::{Dataset, DatasetError, LUMA_FILE};
 use crate::estimation::flow::cme::{self, CmeError, CmeFlow, ImvFile, Selection};
 use crate::estimation::flow::h264::H264Flow;
-use crate::estimation::flow::{FlowError, FlowEstimator, FlowKind, MotionField, Payload};
+use crate::estimation::flow::{
+    ExpectedMotion, FlowError, FlowEstimator, FlowKind, MotionField, Payload,
+};
 use crate::estimation::frame::{FrameProcessor, ProcessorConfig, SensorFrame};
 use crate::estimation::motion::{CameraModel, Intrinsics};
 use crate::estimation::odometry::Estimate;
@@ -393,6 +395,15 @@ impl<'a> Reader<'a> {
         Ok(None)
     }
 
+    /// Passes the image motion the next frame is expected to show to a
+    /// CPU estimator ([`FlowEstimator::expect`]; CME and H.264 vectors are
+    /// found by the encoder).
+    pub(crate) fn expect(&mut self, expected: Option<ExpectedMotion>) {
+        if let Self::Luma(flow, _) = self {
+            flow.expect(expected);
+        }
+    }
+
     /// Frame `index`'s payload into `field`.
     pub(crate) fn estimate(
         &mut self,
@@ -486,6 +497,7 @@ fn replay_reader(
         fill_samples(&mut frame, rec.gyro, rec.range, t_prev, t);
         frame.t_us = t;
         let start = Instant::now();
+        reader.expect(processor.expected_motion());
         let selection = if rec.motion.get(index).copied().unwrap_or(true) {
             reader.estimate(rec, index, &mut frame.field)
         } else {

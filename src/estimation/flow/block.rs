@@ -5,7 +5,9 @@
 //! With one level the search is exhaustive over ±`radius` px. With more,
 //! the coarsest level is tiled with blocks searched exhaustively over
 //! ±`radius` (once per tile, not per grid block: at 480×480 and 4 levels,
-//! 49 tiles for 900 blocks), and each grid block starts from its tile's
+//! 49 tiles for 900 blocks; with an expected motion, see
+//! [`FlowEstimator::expect`], over ±`TRACKING_RADIUS` about each tile's
+//! expected offset instead), and each grid block starts from its tile's
 //! offset, doubled at each finer level and refined there by a cross
 //! search (±1 px in x and y, moving while a neighbour is better). At full size the SADs one pixel
 //! either side of the best offset give the sub-pixel offset per axis
@@ -17,7 +19,7 @@ use alloc::vec;
 use alloc::vec::Vec;
 
 use super::luma::{sad, Block8, FramePair, Image, LumaError, Pyramid};
-use super::{FlowError, FlowEstimator, FlowVector, MotionField, Payload};
+use super::{ExpectedMotion, FlowError, FlowEstimator, FlowVector, MotionField, Payload};
 
 /// Settings of [`BlockFlow`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -82,6 +84,9 @@ pub struct BlockFlow {
     frames: FramePair,
     /// The coarsest level's tile offsets (allocated once).
     top: Vec<[i32; 2]>,
+    /// The motion the next pair is expected to show (see
+    /// [`FlowEstimator::expect`]).
+    expected: Option<ExpectedMotion>,
 }
 
 impl BlockFlow {
@@ -94,6 +99,7 @@ impl BlockFlow {
             config,
             frames,
             top,
+            expected: None,
         })
     }
 
@@ -112,7 +118,8 @@ impl FlowEstimator for BlockFlow {
     fn estimate(&mut self, payload: Payload<'_>, field: &mut MotionField) -> Result<(), FlowError> {
         if self.frames.take("block matching", 0.0, payload, field)? {
             let (cur, prev) = (self.frames.cur(), self.frames.prev());
-            match_grid(&self.config, cur, prev, &mut self.top, field);
+            let expected = self.expected;
+            match_grid(&self.config, expected, cur, prev, &mut self.top, field);
         }
         Ok(())
     }
@@ -120,7 +127,18 @@ impl FlowEstimator for BlockFlow {
     fn reset(&mut self) {
         self.frames.reset();
     }
+
+    /// The coarsest level searches each tile within ±1 px of that level
+    /// about its expected offset.
+    fn expect(&mut self, expected: Option<ExpectedMotion>) {
+        self.expected = expected;
+    }
 }
+
+/// Search radius (px of the coarsest level) about an expected offset:
+/// ±8 px at full size with 4 levels, less than the period of a brick
+/// row seen from 2 m, so the tiles cannot lock one period off.
+const TRACKING_RADIUS: i32 = 1;
 
 /// Grid anchors (block centre, rounded down, at full size) along an edge
 /// of `len` px: blocks fully inside, spread evenly.
@@ -137,6 +155,7 @@ pub fn anchors(len: usize, block: usize, step: usize) -> impl Iterator<Item = us
 /// block starts from the offset of the tile holding it.
 fn match_grid(
     config: &BlockConfig,
+    expected: Option<ExpectedMotion>,
     cur: &Pyramid,
     prev: &Pyramid,
     top: &mut [[i32; 2]],
@@ -145,7 +164,13 @@ fn match_grid(
     let b = config.block;
     let levels = config.levels;
     let tiles = if levels > 1 {
-        search_tiles(config, cur.level(levels - 1), prev.level(levels - 1), top)
+        search_tiles(
+            config,
+            expected,
+            cur.level(levels - 1),
+            prev.level(levels - 1),
+            top,
+        )
     } else {
         0
     };
@@ -198,16 +223,37 @@ fn tile_of(image: &Image, anchor: [usize; 2], level: usize, b: usize) -> Option<
     Some(row * cols + col)
 }
 
-/// Searches every tile of the coarsest level over ±`radius`; the number
-/// of tiles written into `top` (tiles whose search fails keep 0).
-fn search_tiles(config: &BlockConfig, cur: &Image, prev: &Image, top: &mut [[i32; 2]]) -> usize {
+/// Searches every tile of the coarsest level: over ±`radius` about zero,
+/// or with an `expected` motion over ±[`TRACKING_RADIUS`] about the tile's
+/// expected offset. The number of tiles written into `top` (a tile whose
+/// search fails keeps the centre of its search).
+fn search_tiles(
+    config: &BlockConfig,
+    expected: Option<ExpectedMotion>,
+    cur: &Image,
+    prev: &Image,
+    top: &mut [[i32; 2]],
+) -> usize {
     let b = config.block;
+    let shift = config.levels - 1;
+    let scale = (1u32 << shift) as f32;
     let (cols, rows) = tile_grid(cur, b);
     let n = (cols * rows).min(top.len());
     for (i, slot) in top.iter_mut().enumerate().take(n) {
         let t = [(i % cols) * b, (i / cols) * b];
         let tpl = Template::new(cur, t, b);
-        *slot = search(&tpl, prev, [0, 0], config.radius as i32).map_or([0, 0], |(o, _)| o);
+        let (centre, radius) = match expected {
+            Some(e) => {
+                let middle = t.map(|v| (v << shift) as f32 + 0.5 * b as f32 * scale);
+                let o = e.offset_at(middle);
+                (
+                    o.map(|v| libm::roundf(v / scale) as i32),
+                    TRACKING_RADIUS.min(config.radius as i32),
+                )
+            }
+            None => ([0, 0], config.radius as i32),
+        };
+        *slot = search(&tpl, prev, centre, radius).map_or(centre, |(o, _)| o);
     }
     n
 }
@@ -382,7 +428,7 @@ pub fn vee_minimum(l: u32, m: u32, h: u32) -> f32 {
 
 #[cfg(test)]
 mod tests {
-    use super::super::testing::{error_stats, field_of_pair, shifted_pair, Motion};
+    use super::super::testing::{error_stats, expected, field_of_pair, shifted_pair, Motion};
     use super::*;
 
     fn run(config: BlockConfig, motion: Motion) -> MotionField {
@@ -445,6 +491,25 @@ mod tests {
         let motion = Motion::shift([17.4, -11.8]);
         let (m, _) = error_stats(&run(BlockConfig::exhaustive(4), motion), motion, 0.3);
         assert!(m > 3.0, "{m}");
+    }
+
+    #[test]
+    fn an_expected_motion_centres_the_coarse_search_on_each_tile() {
+        // Beyond the 39-px reach from zero, and turning.
+        let motion = Motion::rotation(0.04, [46.0, -31.0]);
+        let (w, h) = (480, 384);
+        let (prev, cur) = shifted_pair(w, h, motion);
+        let mut flow = BlockFlow::new(w as u32, h as u32, BlockConfig::default()).unwrap();
+        let (m, _) = error_stats(&field_of_pair(&mut flow, &prev, &cur, w, h), motion, 0.3);
+        assert!(m > 3.0, "found from zero: median error {m} px");
+        // Expected 5 px off (the last frame's motion): found.
+        flow.expect(Some(expected(motion, w, h, [3.0, -4.0])));
+        let field = field_of_pair(&mut flow, &prev, &cur, w, h);
+        let (m, within) = error_stats(&field, motion, 0.3);
+        assert!(
+            m < 0.2 && within > 0.6,
+            "median {m} px, {within} within 0.3 px"
+        );
     }
 
     #[test]

@@ -1,7 +1,8 @@
 //! Pyramidal Lucas-Kanade on a grid, with a forward-backward check.
 //!
 //! Each grid point of the current frame is tracked into the previous
-//! frame, coarsest level first: a `(2·radius+1)²` window of the current
+//! frame, coarsest level first, from its expected offset (see
+//! [`FlowEstimator::expect`]; zero without one): a `(2·radius+1)²` window of the current
 //! frame (bilinear, 7-bit weights, gray ×32 in 16-bit integers) and its central
 //! differences give the 2×2 structure matrix; each iteration samples the
 //! previous frame at the running estimate and solves for the step, until it
@@ -21,7 +22,7 @@ use alloc::vec::Vec;
 
 use super::block::anchors;
 use super::luma::{FramePair, Image, LumaError, Pyramid};
-use super::{FlowError, FlowEstimator, FlowVector, MotionField, Payload};
+use super::{ExpectedMotion, FlowError, FlowEstimator, FlowVector, MotionField, Payload};
 
 /// Fractional bits of the bilinear weights (positions to 1/128 px; the
 /// weighted sum of four 8-bit pixels fits 16 bits).
@@ -149,6 +150,8 @@ pub struct LkFlow {
     scratch: Scratch,
     /// Points dropped by the forward-backward check, in total.
     pub fb_rejected: u64,
+    /// Where the points' searches start (see [`FlowEstimator::expect`]).
+    expected: Option<ExpectedMotion>,
 }
 
 impl LkFlow {
@@ -161,6 +164,7 @@ impl LkFlow {
             frames,
             scratch: Scratch::new(config.radius, Scratch::pitch_for(config.radius)),
             fb_rejected: 0,
+            expected: None,
         })
     }
 
@@ -209,7 +213,8 @@ impl LkFlow {
     fn track_point(&mut self, p: [f32; 2]) -> Option<FlowVector> {
         let (cfg, s) = (&self.config, &mut self.scratch);
         let (cur, prev) = (self.frames.cur(), self.frames.prev());
-        let (q, cost) = track(cfg, s, cur, prev, p, [0.0; 2])?;
+        let guess = self.expected.map_or([0.0; 2], |e| e.offset_at(p));
+        let (q, cost) = track(cfg, s, cur, prev, p, guess)?;
         if let Some(fb_max) = cfg.fb_max {
             let back = track(cfg, s, prev, cur, q, [p[0] - q[0], p[1] - q[1]]);
             let ok = back.is_some_and(|(b, _)| {
@@ -239,6 +244,13 @@ impl FlowEstimator for LkFlow {
 
     fn reset(&mut self) {
         self.frames.reset();
+    }
+
+    /// The pyramid starts every point at its expected offset: a periodic
+    /// texture then cannot pull a point one period off, as it can from
+    /// zero when the motion is near half a period.
+    fn expect(&mut self, expected: Option<ExpectedMotion>) {
+        self.expected = expected;
     }
 }
 
@@ -601,7 +613,7 @@ fn sample(image: &Image, corner: [f32; 2], m: usize, out: &mut [i16]) -> bool {
 
 #[cfg(test)]
 mod tests {
-    use super::super::testing::{error_stats, field_of_pair, shifted_pair, Motion};
+    use super::super::testing::{error_stats, expected, field_of_pair, shifted_pair, Motion};
     use super::*;
 
     fn run(config: LkConfig, motion: Motion) -> (MotionField, LkFlow) {
@@ -691,6 +703,26 @@ mod tests {
         assert_eq!(
             unchecked.vectors.len(),
             field.vectors.len() + flow.fb_rejected as usize
+        );
+    }
+
+    #[test]
+    fn an_expected_motion_starts_every_point_there() {
+        // Beyond what the pyramid finds from zero, and turning.
+        let motion = Motion::rotation(0.03, [36.0, -27.0]);
+        let (w, h) = (320, 256);
+        let (prev, cur) = shifted_pair(w, h, motion);
+        let mut flow = LkFlow::new(w as u32, h as u32, LkConfig::default()).unwrap();
+        let field = field_of_pair(&mut flow, &prev, &cur, w, h);
+        let (m, within) = error_stats(&field, motion, 0.1);
+        assert!(m > 1.0 || within < 0.3, "found from zero: {m} px, {within}");
+        // Expected 4 px off (the last frame's motion): found.
+        flow.expect(Some(expected(motion, w, h, [-2.5, 3.0])));
+        let field = field_of_pair(&mut flow, &prev, &cur, w, h);
+        let (m, within) = error_stats(&field, motion, 0.1);
+        assert!(
+            m < 0.03 && within > 0.6,
+            "median {m} px, {within} within 0.1 px"
         );
     }
 

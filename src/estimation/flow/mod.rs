@@ -64,6 +64,31 @@ impl MotionField {
     }
 }
 
+/// The motion a caller expects a pair of frames to show, in raw pixels: the
+/// point `p` of the current frame was at `p + offset_at(p)` in the previous
+/// one. A similarity about `centre`, the last measured frame's motion.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ExpectedMotion {
+    /// The point the offsets are taken about (px; the principal point).
+    pub centre: [f32; 2],
+    /// The offset `prev − cur` at `centre` (px).
+    pub offset: [f32; 2],
+    /// Its change per pixel away from `centre` (rotation and scale), row-major.
+    pub linear: [[f32; 2]; 2],
+}
+
+impl ExpectedMotion {
+    /// The expected `prev − cur` at the current frame's point `p` (px).
+    pub fn offset_at(&self, p: [f32; 2]) -> [f32; 2] {
+        let d = [p[0] - self.centre[0], p[1] - self.centre[1]];
+        let [m0, m1] = self.linear;
+        [
+            self.offset[0] + m0[0] * d[0] + m0[1] * d[1],
+            self.offset[1] + m1[0] * d[0] + m1[1] * d[1],
+        ]
+    }
+}
+
 /// What a video backend captured for one frame, borrowed from its buffer.
 #[derive(Clone, Copy, Debug)]
 pub enum Payload<'a> {
@@ -145,6 +170,12 @@ pub trait FlowEstimator: Send {
     /// in between): the next payload starts a new pair.
     fn reset(&mut self) {}
 
+    /// The motion the caller expects the next pair to show (the last frame
+    /// it measured well); `None` when it does not know. Estimators that
+    /// search start there: the vehicle's motion changes little from one
+    /// frame to the next.
+    fn expect(&mut self, _expected: Option<ExpectedMotion>) {}
+
     /// What the bitstream decoder counted, for estimators that read H.264.
     #[cfg(feature = "std")]
     fn h264_stats(&self) -> Option<h264::H264Stats> {
@@ -217,5 +248,31 @@ impl core::str::FromStr for FlowKind {
             .into_iter()
             .find(|k| k.name() == s)
             .ok_or("unknown flow estimator: expected cme, sad or lk")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_expected_offset_turns_about_the_centre() {
+        let turn = 0.1f32;
+        let expected = ExpectedMotion {
+            centre: [100.0, 50.0],
+            offset: [3.0, -2.0],
+            linear: [
+                [turn.cos() - 1.0, -turn.sin()],
+                [turn.sin(), turn.cos() - 1.0],
+            ],
+        };
+        assert_eq!(expected.offset_at([100.0, 50.0]), [3.0, -2.0]);
+        // 10 px right of the centre: turned by 0.1 rad, then shifted.
+        let o = expected.offset_at([110.0, 50.0]);
+        let want = [10.0 * turn.cos() - 10.0 + 3.0, 10.0 * turn.sin() - 2.0];
+        assert!(
+            (o[0] - want[0]).abs() < 1e-5 && (o[1] - want[1]).abs() < 1e-5,
+            "{o:?}"
+        );
     }
 }

@@ -2,7 +2,7 @@
 
 use alloc::vec::Vec;
 
-use super::{FlowEstimator, MotionField, Payload};
+use super::{ExpectedMotion, FlowEstimator, MotionField, Payload};
 
 /// A rigid image motion: the point `p` of the current frame was at
 /// `R(angle)·(p − c) + c + shift` in the previous one, `c` the centre.
@@ -96,6 +96,21 @@ pub fn field_of_pair(
         flow.estimate(payload, &mut field).unwrap();
     }
     field
+}
+
+/// What a caller would expect for `motion` in a `width × height` frame,
+/// its offset `error` px off.
+pub fn expected(motion: Motion, width: usize, height: usize, error: [f64; 2]) -> ExpectedMotion {
+    let c = centre(width, height);
+    let (s, k) = libm::sincos(motion.angle);
+    ExpectedMotion {
+        centre: [c[0] as f32, c[1] as f32],
+        offset: [
+            (motion.shift[0] + error[0]) as f32,
+            (motion.shift[1] + error[1]) as f32,
+        ],
+        linear: [[(k - 1.0) as f32, -s as f32], [s as f32, (k - 1.0) as f32]],
+    }
 }
 
 /// The motion undoing `m`.

@@ -618,6 +618,52 @@ fn latest_range_rejects_an_isolated_outlier_without_lag() {
     assert_eq!(latest_range(&step, 210_000, 500_000), Some(0.6));
 }
 
+/// Descends from 0.32 m at 0.3 m/s while moving sideways at 0.5 m/s, with
+/// a fresh sonar reading every third frame that cannot read below 0.3 m;
+/// returns the last frame's distance, velocity x and true height.
+fn descend_below_the_floor(config: PipelineConfig) -> (f32, f32, f32) {
+    let cam = camera();
+    let motion = still([0.5, 0.0, 0.3], [0.0; 3]);
+    let mut pipeline = Pipeline::new(config);
+    let samples = gyro(Vector3::zeros(), 2_000_000);
+    let mut pose = Pose::level(0.32, 0.0);
+    let mut reading = RangeSample::default();
+    let mut last = None;
+    for k in 0..12u64 {
+        let next = pose.advance(&motion, DT_US as f32 * 1e-6);
+        if k % 3 == 0 {
+            reading = RangeSample {
+                t_us: k * DT_US,
+                distance_m: (-pose.position.z).max(0.3),
+            };
+        }
+        let f = field(&cam, &pose, &next);
+        let e = pipeline.process_reading(&f, k * DT_US, (k + 1) * DT_US, &samples, Some(reading));
+        last = Some((e.distance_m.unwrap(), e.velocity[0], -next.position.z));
+        pose = next;
+    }
+    last.unwrap()
+}
+
+#[test]
+fn below_the_rangefinder_floor_the_range_follows_the_image() {
+    let (distance, vx, height) = descend_below_the_floor(config());
+    assert!(height < 0.21, "{height}");
+    assert!(
+        (distance - height).abs() < 0.01,
+        "{distance} m at {height} m"
+    );
+    assert!((vx - 0.5).abs() < 0.02, "{vx} m/s");
+    // Taking each floor reading as the distance (carried on for the two
+    // frames after it) reads 0.26 m at 0.20 m: 30 % fast.
+    let floorless = PipelineConfig {
+        range_floor_m: None,
+        ..config()
+    };
+    let (distance, vx, _) = descend_below_the_floor(floorless);
+    assert!(distance > 0.25 && vx > 0.6, "{distance} m, {vx} m/s");
+}
+
 #[test]
 fn a_stale_range_reading_is_carried_forward_with_the_image_scale() {
     // Descending at 0.4 m/s from 1 m while moving sideways; the only sonar

@@ -312,6 +312,7 @@ fn processor(p: &Params) -> ProcessorConfig {
             },
             max_sad: p.int(ParamId::BflowVThld).clamp(0, u16::MAX as i64) as u16,
             range_timeout_us: millis(p, ParamId::SonarTimeout).as_micros() as Micros,
+            range_floor_m: Some(p.f32(ParamId::SonarMin)),
             ..defaults
         },
         use_gyro: p.int(ParamId::GyroEnable) != 0 && p.int(ParamId::BflowGyroCom) != 0,

@@ -17,7 +17,7 @@ use crate::estimation::motion::camera::UndistortMap;
 use crate::estimation::motion::gyro::{self, Derotation, IntervalRotation};
 use crate::estimation::motion::{CameraModel, Fit, Ransac, RansacConfig};
 use crate::estimation::time::Micros;
-use crate::estimation::{GyroSample, RangeSample};
+use crate::estimation::{GyroSample, RangeLimits, RangeSample};
 use heading::{Heading, HeadingConfig, ImageMotion, ImageTurn};
 
 /// The estimate for one frame interval, in the sensor frame (x right in the
@@ -107,6 +107,12 @@ pub struct PipelineConfig {
     pub full_quality_inliers: usize,
     /// A range reading older than this is not used ([`latest_range`]).
     pub range_timeout_us: Micros,
+    /// The rangefinder's shortest reading (m): it reads this for every
+    /// closer target too, so a reading there only bounds the distance.
+    /// Below it the range is carried on with the image scale change
+    /// instead (see [`Pipeline::process_reading`]); `None` takes every
+    /// reading as a distance.
+    pub range_floor_m: Option<f32>,
     /// Gyro rates are held at most this long beyond the last sample.
     pub gyro_extrapolation_us: Micros,
     /// Longest frame interval accepted.
@@ -147,6 +153,7 @@ impl Default for PipelineConfig {
             min_inlier_ratio: 0.25,
             full_quality_inliers: 100,
             range_timeout_us: 500_000,
+            range_floor_m: Some(RangeLimits::default().min_m),
             gyro_extrapolation_us: 5_000,
             max_interval_us: 500_000,
             tilt_leak_s: 2.0,
@@ -217,6 +224,15 @@ const JUMP_STEPS: f32 = 2.0;
 /// Pixels a frame's translation may jump by in [`Pipeline::plausible`]
 /// beyond the steps: the noise of sub-pixel sources.
 const JUMP_FLOOR_PX: f32 = 1.0;
+
+/// Readings this close above [`PipelineConfig::range_floor_m`] count as
+/// floor readings (m; the HRLV-EZ4 reads in millimetres).
+const FLOOR_TOLERANCE_M: f32 = 0.005;
+/// Time constant (s) with which a range carried below the floor returns
+/// to it: the image scale change carries a small bias (CME on circles at
+/// 0.30 m: about 0.25 % of the distance per second), which this bounds
+/// over a long hover below the floor; a dip of a few seconds is followed.
+const FLOOR_RELAX_S: f32 = 30.0;
 
 /// Largest image scale change per frame used to carry the range forward.
 const MAX_FRAME_LOG_SCALE: f32 = 0.2;
@@ -444,7 +460,9 @@ impl Pipeline {
 
     /// [`Pipeline::process`] with the latest range reading and its time
     /// (see [`latest_range_reading`]): a reading taken before `t_us` is
-    /// carried forward with the image scale change.
+    /// carried forward with the image scale change, and so is a range
+    /// carried below [`PipelineConfig::range_floor_m`] through readings
+    /// at the floor.
     pub fn process_reading(
         &mut self,
         field: &MotionField,
@@ -549,6 +567,13 @@ impl Pipeline {
                 log_change: a.log_change + change,
                 ..a
             },
+            Some(a) if self.below_floor(&a, change, reading) => {
+                let dt = t1.saturating_sub(t0) as f32 * 1e-6;
+                RangeAnchor {
+                    log_change: a.log_change * libm::expf(-dt / FLOOR_RELAX_S) + change,
+                    ..a
+                }
+            }
             _ => {
                 // Only the part of this interval after the reading counts.
                 let after = t1.saturating_sub(reading.t_us.max(t0)) as f32;
@@ -560,7 +585,19 @@ impl Pipeline {
             }
         };
         self.range = Some(anchor);
-        Some(reading.distance_m * libm::expf(anchor.log_change))
+        Some(anchor.reading.distance_m * libm::expf(anchor.log_change))
+    }
+
+    /// Whether `reading` is the rangefinder's floor reading while the range
+    /// carried from `anchor` (with this interval's log `change`) is closer
+    /// still: the reading says only that the ground is that close or
+    /// closer, and the carried range knows more.
+    fn below_floor(&self, anchor: &RangeAnchor, change: f32, reading: RangeSample) -> bool {
+        let Some(floor) = self.config.range_floor_m else {
+            return false;
+        };
+        let carried = anchor.reading.distance_m * libm::expf(anchor.log_change + change);
+        reading.distance_m <= floor + FLOOR_TOLERANCE_M && carried < reading.distance_m
     }
 
     /// The interval's gyro angle as the outputs report it: about x and y

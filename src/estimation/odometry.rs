@@ -230,8 +230,9 @@ const JUMP_FLOOR_PX: f32 = 1.0;
 const FLOOR_TOLERANCE_M: f32 = 0.005;
 /// Time constant (s) with which a range carried below the floor returns
 /// to it: the image scale change carries a small bias (CME on circles at
-/// 0.30 m: about 0.25 % of the distance per second), which this bounds
-/// over a long hover below the floor; a dip of a few seconds is followed.
+/// 0.30 m: about 0.25 % of the distance per second on one run), which
+/// this bounds over a long hover below the floor; a dip of a few seconds
+/// is followed.
 const FLOOR_RELAX_S: f32 = 30.0;
 
 /// Largest image scale change per frame used to carry the range forward.

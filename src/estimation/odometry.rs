@@ -158,7 +158,7 @@ impl Default for PipelineConfig {
             max_interval_us: 500_000,
             tilt_leak_s: 2.0,
             hold_max_us: 100_000,
-            // 2 g: more than a multicopter's horizontal acceleration.
+            // 1 g: a multicopter tilted 45°, past what a flow-held one does.
             max_acceleration: Some(10.0),
             gyro_bias_tau_s: Some(30.0),
             gyro_bias: None,

@@ -428,7 +428,9 @@ pub fn vee_minimum(l: u32, m: u32, h: u32) -> f32 {
 
 #[cfg(test)]
 mod tests {
-    use super::super::testing::{error_stats, expected, field_of_pair, shifted_pair, Motion};
+    use super::super::testing::{
+        error_stats, field_of_pair, shifted_pair, without_and_with_expectation, Motion,
+    };
     use super::*;
 
     fn run(config: BlockConfig, motion: Motion) -> MotionField {
@@ -495,17 +497,13 @@ mod tests {
 
     #[test]
     fn an_expected_motion_centres_the_coarse_search_on_each_tile() {
-        // Beyond the 39-px reach from zero, and turning.
+        // Beyond the 39-px reach from zero, and turning; expected 5 px off
+        // (the last frame's motion).
         let motion = Motion::rotation(0.04, [46.0, -31.0]);
-        let (w, h) = (480, 384);
-        let (prev, cur) = shifted_pair(w, h, motion);
-        let mut flow = BlockFlow::new(w as u32, h as u32, BlockConfig::default()).unwrap();
-        let (m, _) = error_stats(&field_of_pair(&mut flow, &prev, &cur, w, h), motion, 0.3);
-        assert!(m > 3.0, "found from zero: median error {m} px");
-        // Expected 5 px off (the last frame's motion): found.
-        flow.expect(Some(expected(motion, w, h, [3.0, -4.0])));
-        let field = field_of_pair(&mut flow, &prev, &cur, w, h);
-        let (m, within) = error_stats(&field, motion, 0.3);
+        let mut flow = BlockFlow::new(480, 384, BlockConfig::default()).unwrap();
+        let [(blind, _), (m, within)] =
+            without_and_with_expectation(&mut flow, motion, (480, 384), [3.0, -4.0], 0.3);
+        assert!(blind > 3.0, "found from zero: median error {blind} px");
         assert!(
             m < 0.2 && within > 0.6,
             "median {m} px, {within} within 0.3 px"

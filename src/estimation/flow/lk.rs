@@ -541,12 +541,18 @@ fn weights(corner: [f32; 2]) -> Option<([usize; 2], [u16; 4])> {
         return None;
     }
     let (a, b) = (corner[0] - fx, corner[1] - fy);
-    let one = f32::from(1u16 << W_BITS);
-    let w00 = libm::roundf((1.0 - a) * (1.0 - b) * one) as u16;
-    let w01 = libm::roundf(a * (1.0 - b) * one) as u16;
-    let w10 = libm::roundf((1.0 - a) * b * one) as u16;
-    let w11 = (1 << W_BITS) - w00 - w01 - w10;
-    Some(([fx as usize, fy as usize], [w00, w01, w10, w11]))
+    let full = 1u16 << W_BITS;
+    let one = f32::from(full);
+    let mut w =
+        [(1.0 - a) * (1.0 - b), a * (1.0 - b), (1.0 - a) * b].map(|v| libm::roundf(v * one) as u16);
+    // Three weights rounded up can pass the sum (a, b just above 0 or
+    // below 1): the excess comes off the largest, which stays positive.
+    let excess = w.iter().sum::<u16>().saturating_sub(full);
+    if let Some(largest) = w.iter_mut().max() {
+        *largest -= excess;
+    }
+    let w11 = full - w.iter().sum::<u16>();
+    Some(([fx as usize, fy as usize], [w[0], w[1], w[2], w11]))
 }
 
 /// One bilinear sample, gray ×32, of the pixels `top[c]`, `top[c+1]`,
@@ -613,7 +619,9 @@ fn sample(image: &Image, corner: [f32; 2], m: usize, out: &mut [i16]) -> bool {
 
 #[cfg(test)]
 mod tests {
-    use super::super::testing::{error_stats, expected, field_of_pair, shifted_pair, Motion};
+    use super::super::testing::{
+        error_stats, field_of_pair, shifted_pair, without_and_with_expectation, Motion,
+    };
     use super::*;
 
     fn run(config: LkConfig, motion: Motion) -> (MotionField, LkFlow) {
@@ -708,18 +716,16 @@ mod tests {
 
     #[test]
     fn an_expected_motion_starts_every_point_there() {
-        // Beyond what the pyramid finds from zero, and turning.
+        // Beyond what the pyramid finds from zero, and turning; expected
+        // 4 px off (the last frame's motion).
         let motion = Motion::rotation(0.03, [36.0, -27.0]);
-        let (w, h) = (320, 256);
-        let (prev, cur) = shifted_pair(w, h, motion);
-        let mut flow = LkFlow::new(w as u32, h as u32, LkConfig::default()).unwrap();
-        let field = field_of_pair(&mut flow, &prev, &cur, w, h);
-        let (m, within) = error_stats(&field, motion, 0.1);
-        assert!(m > 1.0 || within < 0.3, "found from zero: {m} px, {within}");
-        // Expected 4 px off (the last frame's motion): found.
-        flow.expect(Some(expected(motion, w, h, [-2.5, 3.0])));
-        let field = field_of_pair(&mut flow, &prev, &cur, w, h);
-        let (m, within) = error_stats(&field, motion, 0.1);
+        let mut flow = LkFlow::new(320, 256, LkConfig::default()).unwrap();
+        let [(blind, share), (m, within)] =
+            without_and_with_expectation(&mut flow, motion, (320, 256), [-2.5, 3.0], 0.1);
+        assert!(
+            blind > 1.0 || share < 0.3,
+            "found from zero: {blind} px, {share}"
+        );
         assert!(
             m < 0.03 && within > 0.6,
             "median {m} px, {within} within 0.1 px"
@@ -761,6 +767,25 @@ mod tests {
         ] {
             assert!(LkFlow::new(640, 480, config).is_err(), "{config:?}");
         }
+    }
+
+    #[test]
+    fn bilinear_weights_sum_to_one_wherever_the_point_falls() {
+        // Near a pixel corner the three rounded weights used to pass 2⁷,
+        // and the fourth wrapped around.
+        for (x, y) in [
+            (0.004, 0.004),
+            (0.996, 0.004),
+            (0.004, 0.996),
+            (0.5, 0.5),
+            (0.3, 0.9),
+        ] {
+            let (_, w) = weights([3.0 + x, 5.0 + y]).unwrap();
+            assert_eq!(w.iter().sum::<u16>(), 1 << W_BITS, "{x}, {y}: {w:?}");
+            assert!(w.iter().all(|&v| v <= 1 << W_BITS), "{x}, {y}: {w:?}");
+        }
+        let (_, w) = weights([3.004, 5.004]).unwrap();
+        assert_eq!(w, [126, 1, 1, 0]);
     }
 
     #[test]

@@ -98,9 +98,25 @@ pub fn field_of_pair(
     field
 }
 
+/// [`error_stats`] of `flow` on a `width × height` pair of `motion`:
+/// from zero, then with the motion expected `error` px off.
+pub fn without_and_with_expectation(
+    flow: &mut dyn FlowEstimator,
+    motion: Motion,
+    (width, height): (usize, usize),
+    error: [f64; 2],
+    tolerance: f64,
+) -> [(f64, f64); 2] {
+    let (prev, cur) = shifted_pair(width, height, motion);
+    let blind = field_of_pair(flow, &prev, &cur, width, height);
+    flow.expect(Some(expected(motion, width, height, error)));
+    let guided = field_of_pair(flow, &prev, &cur, width, height);
+    [blind, guided].map(|field| error_stats(&field, motion, tolerance))
+}
+
 /// What a caller would expect for `motion` in a `width × height` frame,
 /// its offset `error` px off.
-pub fn expected(motion: Motion, width: usize, height: usize, error: [f64; 2]) -> ExpectedMotion {
+fn expected(motion: Motion, width: usize, height: usize, error: [f64; 2]) -> ExpectedMotion {
     let c = centre(width, height);
     let (s, k) = libm::sincos(motion.angle);
     ExpectedMotion {

@@ -782,10 +782,8 @@ impl Pipeline {
             return None;
         }
         let camera = &self.config.camera;
-        let focal = camera.focal();
-        let p = fit.model.apply_inverse([0.0, 0.0])?;
-        let prev = camera.project(derotation.undo([p[0] / focal, p[1] / focal]));
-        let centre = camera.project([0.0, 0.0]);
+        let prev = camera.project(centre_ray_before(fit, derotation, camera.focal())?);
+        let centre = [camera.intrinsics.cx, camera.intrinsics.cy];
         // prev = M⁻¹(cur): the inverse's linear part, less the identity.
         let m = &fit.model;
         let det = m.a * m.a + m.b * m.b;
@@ -945,11 +943,17 @@ fn image_motion(field: &MotionField, fit: &Result<Fit, FrameStatus>) -> ImageMot
 /// frame, of the ray now seen at the image centre. Under a pure rotation
 /// +θ about x the centre ray was at `y = −tan θ`, giving `+θ`.
 fn flow_angles(fit: &Fit, derotation: &Derotation, focal: f32) -> [f32; 2] {
-    let Some(p) = fit.model.apply_inverse([0.0, 0.0]) else {
+    let Some(prev) = centre_ray_before(fit, derotation, focal) else {
         return [0.0; 2];
     };
-    let prev = derotation.undo([p[0] / focal, p[1] / focal]);
     [-libm::atanf(prev[1]), libm::atanf(prev[0])]
+}
+
+/// The ray now seen at the image centre, as a normalized point of the
+/// previous frame (rotation not removed); `None` for a degenerate fit.
+fn centre_ray_before(fit: &Fit, derotation: &Derotation, focal: f32) -> Option<[f32; 2]> {
+    let p = fit.model.apply_inverse([0.0, 0.0])?;
+    Some(derotation.undo([p[0] / focal, p[1] / focal]))
 }
 
 /// Wraps an angle to (−π, π].

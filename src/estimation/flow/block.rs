@@ -118,8 +118,7 @@ impl FlowEstimator for BlockFlow {
     fn estimate(&mut self, payload: Payload<'_>, field: &mut MotionField) -> Result<(), FlowError> {
         if self.frames.take("block matching", 0.0, payload, field)? {
             let (cur, prev) = (self.frames.cur(), self.frames.prev());
-            let expected = self.expected;
-            match_grid(&self.config, expected, cur, prev, &mut self.top, field);
+            match_grid(&self.config, self.expected, cur, prev, &mut self.top, field);
         }
         Ok(())
     }

@@ -13,7 +13,9 @@
 //! either side of the best offset give the sub-pixel offset per axis
 //! (equiangular fit: SAD is V-shaped about its minimum, and a parabola
 //! through it is biased towards whole pixels). `cost` is the best
-//! full-size SAD.
+//! full-size SAD. Blocks flat beside structured ones are then dropped
+//! (see [`BlockConfig::min_eigen`]): their match is wherever the search
+//! started.
 
 use alloc::vec;
 use alloc::vec::Vec;
@@ -22,7 +24,7 @@ use super::luma::{sad, Block8, FramePair, Image, LumaError, Pyramid};
 use super::{ExpectedMotion, FlowError, FlowEstimator, FlowVector, MotionField, Payload};
 
 /// Settings of [`BlockFlow`].
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct BlockConfig {
     /// Block edge, px (at every level).
     pub block: usize,
@@ -32,18 +34,28 @@ pub struct BlockConfig {
     pub levels: usize,
     /// Search radius at the coarsest level, px of that level.
     pub radius: usize,
+    /// Smallest eigenvalue of a block's structure matrix, per pixel,
+    /// (gray levels/px)², that keeps its vector however flat the rest of
+    /// the frame is (0 keeps every block).
+    pub min_eigen: f32,
+    /// Share of the blocks, the most structured, kept in any frame however
+    /// flat they are.
+    pub keep_share: f32,
 }
 
 impl Default for BlockConfig {
     /// 8×8 blocks every 16 px, 4 levels, ±4 px at the coarsest: motion up
     /// to ±39 px per frame at full size (more where the cross searches
-    /// walk on).
+    /// walk on); blocks kept with an eigenvalue of 64 (gray levels/px)²,
+    /// or among the 25 % most structured.
     fn default() -> Self {
         Self {
             block: 8,
             step: 16,
             levels: 4,
             radius: 4,
+            min_eigen: 64.0,
+            keep_share: 0.25,
         }
     }
 }
@@ -73,6 +85,14 @@ impl BlockConfig {
         if !(1..=32).contains(&self.radius) {
             return Err(LumaError::Config("search radius outside 1..=32"));
         }
+        if !(self.min_eigen >= 0.0 && self.min_eigen.is_finite()) {
+            return Err(LumaError::Config(
+                "smallest eigenvalue not a finite value ≥ 0",
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.keep_share) {
+            return Err(LumaError::Config("share of blocks kept outside 0..=1"));
+        }
         Ok(())
     }
 }
@@ -87,6 +107,10 @@ pub struct BlockFlow {
     /// The motion the next pair is expected to show (see
     /// [`FlowEstimator::expect`]).
     expected: Option<ExpectedMotion>,
+    /// Each vector's structure eigenvalue, then the same sorted in part
+    /// (allocated once).
+    eigen: Vec<f32>,
+    ranked: Vec<f32>,
 }
 
 impl BlockFlow {
@@ -95,11 +119,14 @@ impl BlockFlow {
         config.validate().map_err(FlowError::Luma)?;
         let frames = FramePair::new(width, height, config.levels).map_err(FlowError::Luma)?;
         let top = vec![[0; 2]; max_tiles(width, height, &config)];
+        let blocks = max_blocks(width, height, &config);
         Ok(Self {
             config,
             frames,
             top,
             expected: None,
+            eigen: Vec::with_capacity(blocks),
+            ranked: Vec::with_capacity(blocks),
         })
     }
 
@@ -118,7 +145,16 @@ impl FlowEstimator for BlockFlow {
     fn estimate(&mut self, payload: Payload<'_>, field: &mut MotionField) -> Result<(), FlowError> {
         if self.frames.take("block matching", 0.0, payload, field)? {
             let (cur, prev) = (self.frames.cur(), self.frames.prev());
-            match_grid(&self.config, self.expected, cur, prev, &mut self.top, field);
+            match_grid(
+                &self.config,
+                self.expected,
+                cur,
+                prev,
+                &mut self.top,
+                &mut self.eigen,
+                field,
+            );
+            keep_structured(&self.config, &self.eigen, &mut self.ranked, field);
         }
         Ok(())
     }
@@ -148,18 +184,21 @@ pub fn anchors(len: usize, block: usize, step: usize) -> impl Iterator<Item = us
     (0..count).map(move |i| first + i * step + block / 2)
 }
 
-/// Matches every grid block of `cur` in `prev`, appending to `field`.
-/// With more than one level, the coarsest is searched once per block of
-/// a grid tiling that level (`top`: one offset per tile), and each grid
-/// block starts from the offset of the tile holding it.
+/// Matches every grid block of `cur` in `prev`, appending to `field` and
+/// each vector's structure eigenvalue to `eigen` (cleared first). With
+/// more than one level, the coarsest is searched once per block of a grid
+/// tiling that level (`top`: one offset per tile), and each grid block
+/// starts from the offset of the tile holding it.
 fn match_grid(
     config: &BlockConfig,
     expected: Option<ExpectedMotion>,
     cur: &Pyramid,
     prev: &Pyramid,
     top: &mut [[i32; 2]],
+    eigen: &mut Vec<f32>,
     field: &mut MotionField,
 ) {
+    eigen.clear();
     let b = config.block;
     let levels = config.levels;
     let tiles = if levels > 1 {
@@ -199,11 +238,80 @@ fn match_grid(
                 prev: [centre[0] + offset[0], centre[1] + offset[1]],
                 cost,
             };
-            if field.vectors.push(v).is_err() {
+            if eigen.len() == eigen.capacity() || field.vectors.push(v).is_err() {
                 return;
             }
+            eigen.push(structure_eigen(full, [ax, ay], b));
         }
     }
+}
+
+/// Drops the vectors of `field` (one per entry of `eigen`) whose block is
+/// flatter than [`BlockConfig::min_eigen`], unless it is among the
+/// [`BlockConfig::keep_share`] most structured of the frame, or the frame
+/// is evenly textured ([`EVEN_CONTRAST`]). A flat block beside structured
+/// ones (a brick face) matches wherever its search started, so its vector
+/// reads the coarse levels' whole-pixel motion rather than its own: at
+/// 1 px per frame, mostly none. `ranked` is scratch of `eigen`'s capacity.
+fn keep_structured(
+    config: &BlockConfig,
+    eigen: &[f32],
+    ranked: &mut Vec<f32>,
+    field: &mut MotionField,
+) {
+    let n = eigen.len().min(field.vectors.len());
+    if n == 0 || config.min_eigen <= 0.0 {
+        return;
+    }
+    ranked.clear();
+    ranked.extend_from_slice(&eigen[..n]);
+    let kept = libm::ceilf(config.keep_share * n as f32) as usize;
+    let floor = match kept.min(n) {
+        0 => config.min_eigen,
+        k => {
+            let (_, kth, _) = ranked.select_nth_unstable_by(n - k, f32::total_cmp);
+            config.min_eigen.min(*kth)
+        }
+    };
+    let (_, flattest, _) = ranked.select_nth_unstable_by(n / 10, f32::total_cmp);
+    if floor < EVEN_CONTRAST * *flattest {
+        return;
+    }
+    let mut write = 0;
+    for (read, &e) in eigen.iter().enumerate().take(n) {
+        if e >= floor {
+            field.vectors[write] = field.vectors[read];
+            write += 1;
+        }
+    }
+    field.vectors.truncate(write);
+}
+
+/// Smallest eigenvalue of the structure matrix (sums of products of the
+/// central-difference gradients) of the block under a full-size anchor,
+/// per pixel, (gray levels/px)²; 0 where the block touches the edge.
+fn structure_eigen(image: &Image, anchor: [usize; 2], b: usize) -> f32 {
+    let Some(t) = corner(image, anchor, 0, b) else {
+        return 0.0;
+    };
+    if t[0] == 0 || t[1] == 0 || t[0] + b + 1 > image.width || t[1] + b + 1 > image.height {
+        return 0.0;
+    }
+    let (mut xx, mut xy, mut yy) = (0i32, 0i32, 0i32);
+    for y in t[1]..t[1] + b {
+        let (up, row, down) = (image.row(0, y - 1), image.row(0, y), image.row(0, y + 1));
+        for x in t[0]..t[0] + b {
+            let gx = i32::from(row[x + 1]) - i32::from(row[x - 1]);
+            let gy = i32::from(down[x]) - i32::from(up[x]);
+            xx += gx * gx;
+            xy += gx * gy;
+            yy += gy * gy;
+        }
+    }
+    let (a, c, h) = (xx as f32, yy as f32, xy as f32);
+    let root = libm::sqrtf(0.25 * (a - c) * (a - c) + h * h);
+    // Central differences are twice the gradient.
+    (0.5 * (a + c) - root) / (4 * b * b) as f32
 }
 
 /// Tiles of `b × b` covering a level, row-major: (columns, rows).
@@ -255,6 +363,18 @@ fn search_tiles(
         *slot = search(&tpl, prev, centre, radius).map_or(centre, |(o, _)| o);
     }
     n
+}
+
+/// A frame whose blocks to keep are less than this many times as
+/// structured as its flattest tenth is evenly textured (weak texture,
+/// noise, blur): none of its blocks is flat beside the others, the coarse
+/// levels carry them all, and all are kept.
+const EVEN_CONTRAST: f32 = 3.0;
+
+/// Grid blocks of a frame.
+fn max_blocks(width: u32, height: u32, config: &BlockConfig) -> usize {
+    let (b, step) = (config.block, config.step);
+    anchors(width as usize, b, step).count() * anchors(height as usize, b, step).count()
 }
 
 /// Most tiles of the coarsest level a frame can have.
@@ -428,7 +548,8 @@ pub fn vee_minimum(l: u32, m: u32, h: u32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::super::testing::{
-        error_stats, field_of_pair, shifted_pair, without_and_with_expectation, Motion,
+        error_stats, field_of_pair, pair_of, shifted_pair, texture, without_and_with_expectation,
+        Motion,
     };
     use super::*;
 
@@ -507,6 +628,64 @@ mod tests {
             m < 0.2 && within > 0.6,
             "median {m} px, {within} within 0.3 px"
         );
+    }
+
+    #[test]
+    fn flat_blocks_beside_structured_ones_are_dropped() {
+        // Textured patches 32 px wide on a flat floor, 64 px apart, their
+        // edges blurred (a smooth window).
+        let patches = |x: f64, y: f64| {
+            let window = |v: f64| {
+                let u = v.rem_euclid(64.0) / 32.0;
+                if u < 1.0 {
+                    libm::sin(core::f64::consts::PI * u).powi(2)
+                } else {
+                    0.0
+                }
+            };
+            128.0 + (texture(x, y) - 128.0) * window(x) * window(y)
+        };
+        let motion = Motion::shift([0.8, -0.6]);
+        let (w, h) = (480, 384);
+        let (prev, cur) = pair_of(w, h, motion, patches);
+        let median = |config: BlockConfig| {
+            let mut flow = BlockFlow::new(w as u32, h as u32, config).unwrap();
+            let field = field_of_pair(&mut flow, &prev, &cur, w, h);
+            (error_stats(&field, motion, 0.3).0, field.vectors.len())
+        };
+        let every_block = BlockConfig {
+            min_eigen: 0.0,
+            ..BlockConfig::default()
+        };
+        let (all, n_all) = median(every_block);
+        let (kept, n_kept) = median(BlockConfig::default());
+        // Every flat block reads the coarse levels' whole-pixel motion: none.
+        assert!(all > 0.5, "every block: median error {all} px");
+        assert!(
+            kept < 0.2 && n_kept * 8 > n_all,
+            "{n_kept} kept: median error {kept} px"
+        );
+    }
+
+    #[test]
+    fn an_evenly_textured_frame_keeps_its_flat_blocks() {
+        let mut field = MotionField::new(64, 64);
+        let v = FlowVector {
+            cur: [0.0; 2],
+            prev: [0.0; 2],
+            cost: 0,
+        };
+        let even: Vec<f32> = (0..100).map(|i| 10.0 + 0.1 * i as f32).collect();
+        let mut uneven = even.clone();
+        uneven[60..].iter_mut().for_each(|e| *e = 100.0);
+        let config = BlockConfig::default();
+        let mut ranked = Vec::with_capacity(100);
+        for (eigen, kept) in [(&even, 100), (&uneven, 40)] {
+            field.vectors.clear();
+            (0..100).for_each(|_| field.vectors.push(v).unwrap());
+            keep_structured(&config, eigen, &mut ranked, &mut field);
+            assert_eq!(field.vectors.len(), kept);
+        }
     }
 
     #[test]

@@ -60,6 +60,16 @@ pub fn texture(x: f64, y: f64) -> f64 {
 
 /// The previous and current frame of `motion` (`width × height`, 8 bits).
 pub fn shifted_pair(width: usize, height: usize, motion: Motion) -> (Vec<u8>, Vec<u8>) {
+    pair_of(width, height, motion, texture)
+}
+
+/// The previous and current frame of `motion` over the ground `pattern`.
+pub fn pair_of(
+    width: usize,
+    height: usize,
+    motion: Motion,
+    pattern: impl Fn(f64, f64) -> f64,
+) -> (Vec<u8>, Vec<u8>) {
     let centre = centre(width, height);
     let gray = |v: f64| libm::round(v).clamp(0.0, 255.0) as u8;
     let mut prev = Vec::with_capacity(width * height);
@@ -68,11 +78,11 @@ pub fn shifted_pair(width: usize, height: usize, motion: Motion) -> (Vec<u8>, Ve
     for y in 0..height {
         for x in 0..width {
             let p = [x as f64, y as f64];
-            cur.push(gray(texture(p[0], p[1])));
+            cur.push(gray(pattern(p[0], p[1])));
             // The previous frame at q shows what the current one shows at
             // the point that moved to q.
             let q = inverse.prev_of(p, centre);
-            prev.push(gray(texture(q[0], q[1])));
+            prev.push(gray(pattern(q[0], q[1])));
         }
     }
     (prev, cur)

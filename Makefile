@@ -48,8 +48,11 @@ check:
 
 ## make unit: every Rust test; tests/fuzz_corpus.rs among them replays the
 ## committed fuzz corpora through the fuzz targets' checks (a second or so).
+## Then the library's own tests once more in a debug build, where integer
+## overflow panics instead of wrapping (about 3 min, most of it building).
 unit:
 	$(CARGO) test --release
+	$(CARGO) test --lib
 
 interop: build venv
 	$(PYTHON) -m pytest -q tests/interop

@@ -1,5 +1,5 @@
 //! Block matching on the CPU: the SAD of square blocks on a grid over the
-//! whole frame, coarse to fine, with a parabolic sub-pixel refinement.
+//! whole frame, coarse to fine, with an equiangular sub-pixel refinement.
 //!
 //! Each block of the current frame is searched for in the previous frame.
 //! With one level the search is exhaustive over ±`radius` px. With more,

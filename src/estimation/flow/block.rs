@@ -299,10 +299,13 @@ fn structure_eigen(image: &Image, anchor: [usize; 2], b: usize) -> f32 {
     }
     let (mut xx, mut xy, mut yy) = (0i32, 0i32, 0i32);
     for y in t[1]..t[1] + b {
-        let (up, row, down) = (image.row(0, y - 1), image.row(0, y), image.row(0, y + 1));
-        for x in t[0]..t[0] + b {
-            let gx = i32::from(row[x + 1]) - i32::from(row[x - 1]);
-            let gy = i32::from(down[x]) - i32::from(up[x]);
+        let left = &image.row(t[0] - 1, y)[..b];
+        let right = &image.row(t[0] + 1, y)[..b];
+        let up = &image.row(t[0], y - 1)[..b];
+        let down = &image.row(t[0], y + 1)[..b];
+        for (((&l, &r), &u), &d) in left.iter().zip(right).zip(up).zip(down) {
+            let gx = i32::from(r) - i32::from(l);
+            let gy = i32::from(d) - i32::from(u);
             xx += gx * gx;
             xy += gx * gy;
             yy += gy * gy;

@@ -107,9 +107,9 @@ pub struct BlockFlow {
     /// The motion the next pair is expected to show (see
     /// [`FlowEstimator::expect`]).
     expected: Option<ExpectedMotion>,
-    /// Each vector's structure eigenvalue, then the same sorted in part
-    /// (allocated once).
+    /// Each vector's structure eigenvalue (allocated once).
     eigen: Vec<f32>,
+    /// Scratch copy of `eigen` for ranking it (allocated once).
     ranked: Vec<f32>,
 }
 

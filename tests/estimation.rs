@@ -401,6 +401,30 @@ fn hovering_is_valid_zero_motion() {
     }
 }
 
+/// The quality of a hovering frame whose field is rounded to `step_px`,
+/// over one interval at `fps`.
+fn hover_quality(step_px: f32, fps: u64) -> u8 {
+    let pose = Pose::level(1.0, 0.0);
+    let mut f = field(&camera(), &pose, &pose);
+    f.step_px = step_px;
+    let dt_us = 1_000_000 / fps;
+    let samples = gyro(Vector3::zeros(), 2 * dt_us);
+    let e = Pipeline::new(config()).process(&f, 0, dt_us, &samples, Some(1.0));
+    assert_eq!(e.status, FrameStatus::Ok, "{step_px} px, {fps} fps");
+    e.quality
+}
+
+#[test]
+fn a_field_too_coarse_for_the_frame_rate_lowers_the_quality() {
+    // CME's 2-px vectors: 0.033 rad/s of rounding at 30 fps, 0.098 at 90.
+    assert_eq!(hover_quality(2.0, 30), 255);
+    let at_90 = hover_quality(2.0, 90);
+    assert!((85..=97).contains(&at_90), "2 px at 90 fps: {at_90}");
+    // Quarter-pel and unrounded fields keep full quality at any rate.
+    assert_eq!(hover_quality(0.25, 90), 255);
+    assert_eq!(hover_quality(0.0, 90), 255);
+}
+
 #[test]
 fn failures_give_quality_zero_and_no_guess_and_no_range_keeps_the_image_motion() {
     let mut pipeline = Pipeline::new(config());

@@ -105,6 +105,12 @@ pub struct PipelineConfig {
     pub min_inlier_ratio: f32,
     /// Inlier count at and above which quality is limited only by the ratio.
     pub full_quality_inliers: usize,
+    /// Flow-rate precision (rad/s, one σ) the field's rounding may leave
+    /// without reducing quality. A field rounded to steps of `s` px over a
+    /// frame interval `dt` is known to `s/√12` px, i.e. `s/(√12·f·dt)`
+    /// rad/s; beyond this value quality falls in proportion (CME's 2 px
+    /// at 30 fps keeps full quality, at 90 fps about a third).
+    pub full_quality_rate_sigma: f32,
     /// A range reading older than this is not used ([`latest_range`]).
     pub range_timeout_us: Micros,
     /// The rangefinder's shortest reading (m): it reads this for every
@@ -152,6 +158,7 @@ impl Default for PipelineConfig {
             min_inliers: 12,
             min_inlier_ratio: 0.25,
             full_quality_inliers: 100,
+            full_quality_rate_sigma: 0.035,
             range_timeout_us: 500_000,
             range_floor_m: Some(RangeLimits::default().min_m),
             gyro_extrapolation_us: 5_000,
@@ -529,7 +536,7 @@ impl Pipeline {
 
         // The quality describes the image alone: the flow angles are good
         // with or without a range (an autopilot may have its own).
-        est.quality = self.quality(&fit);
+        est.quality = self.quality(&fit, field.step_px, dt);
         let Some((_, d)) = displacement else {
             self.hold_position(t_us, dt);
             est.position = self.position;
@@ -717,12 +724,26 @@ impl Pipeline {
         Ok(fit)
     }
 
-    /// Quality 1–255 from the inlier ratio, reduced for few inliers.
-    fn quality(&self, fit: &Fit) -> u8 {
+    /// Quality 1–255 from the inlier ratio, reduced for few inliers and
+    /// for a field too coarse for the frame interval `dt` (s): see
+    /// [`PipelineConfig::full_quality_rate_sigma`].
+    fn quality(&self, fit: &Fit, step_px: f32, dt: f32) -> u8 {
         let full = self.config.full_quality_inliers.max(1) as f32;
         let count_factor = (fit.inliers as f32 / full).min(1.0);
-        let q = 255.0 * fit.inlier_ratio() * count_factor;
+        let q = 255.0 * fit.inlier_ratio() * count_factor * self.precision_factor(step_px, dt);
         (q.clamp(1.0, 255.0) + 0.5) as u8
+    }
+
+    /// 1 while rounding to `step_px` over `dt` s leaves the flow rate
+    /// within [`PipelineConfig::full_quality_rate_sigma`], else their ratio.
+    fn precision_factor(&self, step_px: f32, dt: f32) -> f32 {
+        let rounding_px = step_px / libm::sqrtf(12.0);
+        let rate_sigma = rounding_px / (self.config.camera.focal() * dt);
+        if rate_sigma > self.config.full_quality_rate_sigma {
+            self.config.full_quality_rate_sigma / rate_sigma
+        } else {
+            1.0
+        }
     }
 
     /// Camera displacement over the interval in the current level heading

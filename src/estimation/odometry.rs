@@ -739,11 +739,7 @@ impl Pipeline {
     fn precision_factor(&self, step_px: f32, dt: f32) -> f32 {
         let rounding_px = step_px / libm::sqrtf(12.0);
         let rate_sigma = rounding_px / (self.config.camera.focal() * dt);
-        if rate_sigma > self.config.full_quality_rate_sigma {
-            self.config.full_quality_rate_sigma / rate_sigma
-        } else {
-            1.0
-        }
+        (self.config.full_quality_rate_sigma / rate_sigma).min(1.0)
     }
 
     /// Camera displacement over the interval in the current level heading
